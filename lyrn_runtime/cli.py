@@ -1,0 +1,71 @@
+"""The ``lyrn`` command. Subcommands are imported lazily, so ``lyrn --help`` and the runtime
+commands never import torch or pybullet unless the chosen command needs them."""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+
+# name -> "module:attribute" of a click command or group; each lives next to the code it drives.
+_COMMANDS = {
+    "bench": ("lyrn_runtime.bench:bench_cmd", "Latency of every runtime stage and of the clustering."),
+    "calibrate": ("calibration.cli:calibrate", "Calibrate camera intrinsics, camera pose and table height."),
+    "datagen": ("lyrn_train.datagen:datagen_cmd", "Generate a labelled dataset in the simulator."),
+    "evaluate": ("lyrn_runtime.cli:evaluate", "Offline (Table I) and closed-loop (Table III) evaluation."),
+    "export": ("lyrn_train.export:export_cmd", "Export a checkpoint's single-branch network to ONNX."),
+    "run": ("lyrn_runtime.run:run_cmd", "Run the closed loop in the simulator or on a real UR5."),
+    "sim": ("lyrn_runtime.sim.commands:sim", "Simulator tools: snapshots and oracle grasp checks."),
+    "train": ("lyrn_train.train:train_cmd", "Train a LyRN network on a generated dataset."),
+}
+
+_EVALUATE = {
+    "offline": ("lyrn_train.evaluate:offline_cmd", "Table I metrics of a checkpoint on a dataset."),
+    "closed-loop": ("lyrn_train.closed_loop:closed_loop_cmd", "Table III protocol in the simulator."),
+}
+
+
+def _resolve(spec: str):
+    module, attr = spec.split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+class LazyGroup(click.Group):
+    """A click group whose subcommands are imported only when invoked (or asked for help)."""
+
+    def __init__(self, *args, lazy: dict | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lazy = lazy or {}
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(self.lazy))
+
+    def get_command(self, ctx, name):
+        if name in self.lazy:
+            try:
+                return _resolve(self.lazy[name][0])
+            except ImportError as e:  # an optional extra is missing: say which
+                raise click.ClickException(f"'lyrn {name}' is unavailable: {e}. Install the extra it needs "
+                                           f"(pip install 'lyrn[sim]' or 'lyrn[train]').") from e
+        return super().get_command(ctx, name)
+
+    def format_commands(self, ctx, formatter):
+        rows = [(n, self.lazy[n][1]) for n in sorted(self.lazy)]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+@click.group(cls=LazyGroup, lazy=_COMMANDS)
+@click.version_option(package_name="lyrn")
+def main():
+    """lyrn: the Lyapunov Reaching Network, from simulated data to an ONNX edge runtime driving a UR5."""
+
+
+@click.group(cls=LazyGroup, lazy=_EVALUATE)
+def evaluate():
+    """Evaluate a model offline (Table I) or in closed loop in the simulator (Table III)."""
+
+
+if __name__ == "__main__":
+    main()

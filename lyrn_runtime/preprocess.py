@@ -1,0 +1,81 @@
+"""The one preprocessing function shared by data generation, training and the runtime.
+
+Pipeline: full camera frame (BGR, any render scale) -> crop the workspace region -> resize to the
+network input (``cv2.INTER_AREA``) -> RGB uint8 ``(S_in, S_in, 3)``. ``to_network_input`` then makes
+the float tensor the ONNX graph takes (``(B, 3, S_in, S_in)`` RGB in [0, 1]); ImageNet mean/std
+normalisation is baked into the graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CropResize:
+    """Crop ``(x0, y0, w, h)`` in pixels of a frame of ``full_size = (width, height)``, resized to
+    ``input_size`` x ``input_size``. A frame rendered at another scale is cropped at the same
+    relative place."""
+
+    crop: tuple  # (x0, y0, w, h) px in the full-resolution frame
+    full_size: tuple  # (width, height) px of the full-resolution frame
+    input_size: int
+
+    def __post_init__(self):
+        x0, y0, w, h = self.crop
+        W, H = self.full_size
+        if w <= 0 or h <= 0 or x0 < 0 or y0 < 0 or x0 + w > W or y0 + h > H:
+            raise ValueError(f"crop {self.crop} does not lie inside a frame of size {self.full_size}")
+        if self.input_size < 8:
+            raise ValueError(f"input_size must be >= 8, got {self.input_size}")
+
+    def crop_at_scale(self, width: int, height: int) -> tuple[int, int, int, int]:
+        """The crop in pixels of a frame of ``(width, height)`` (same aspect as ``full_size``)."""
+        W, H = self.full_size
+        sx, sy = width / W, height / H
+        if abs(sx - sy) > 0.02 * max(sx, sy):
+            raise ValueError(f"frame {width}x{height} does not have the aspect ratio of {W}x{H}")
+        x0, y0, w, h = self.crop
+        return (int(round(x0 * sx)), int(round(y0 * sy)), int(round(w * sx)), int(round(h * sy)))
+
+    def full_to_input(self, uv: np.ndarray) -> np.ndarray:
+        """Map full-resolution pixel coordinates (..., 2) to network-input pixel coordinates."""
+        x0, y0, w, h = self.crop
+        uv = np.asarray(uv, float)
+        return np.stack([(uv[..., 0] - x0) * self.input_size / w, (uv[..., 1] - y0) * self.input_size / h], -1)
+
+
+def check_frame(image_bgr: np.ndarray) -> str | None:
+    """None when ``image_bgr`` is a usable (H, W, 3) uint8 frame, else the reason it is not."""
+    if not isinstance(image_bgr, np.ndarray):
+        return f"image must be a numpy array, got {type(image_bgr).__name__}"
+    if image_bgr.dtype != np.uint8:
+        return f"image dtype must be uint8, got {image_bgr.dtype}"
+    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
+        return f"image must have shape (H, W, 3), got {image_bgr.shape}"
+    if image_bgr.shape[0] < 8 or image_bgr.shape[1] < 8:
+        return f"image too small: {image_bgr.shape}"
+    return None
+
+
+def preprocess(image_bgr: np.ndarray, cr: CropResize) -> np.ndarray:
+    """Full frame (H, W, 3) uint8 BGR -> network image (S_in, S_in, 3) uint8 RGB."""
+    reason = check_frame(image_bgr)
+    if reason:
+        raise ValueError(reason)
+    x0, y0, w, h = cr.crop_at_scale(image_bgr.shape[1], image_bgr.shape[0])
+    roi = image_bgr[y0 : y0 + h, x0 : x0 + w]
+    interp = cv2.INTER_AREA if w >= cr.input_size else cv2.INTER_LINEAR
+    out = cv2.resize(roi, (cr.input_size, cr.input_size), interpolation=interp)
+    return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+
+
+def to_network_input(images_rgb: np.ndarray) -> np.ndarray:
+    """(S, S, 3) or (B, S, S, 3) uint8 RGB -> (B, 3, S, S) float32 in [0, 1]."""
+    x = np.asarray(images_rgb)
+    if x.ndim == 3:
+        x = x[None]
+    return np.ascontiguousarray(x.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1.0 / 255.0)
