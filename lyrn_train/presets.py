@@ -1,0 +1,59 @@
+"""Model/data presets in one place: input size, output grid and network width.
+
+Geometry: the camera's 768x768 workspace crop is resized to ``input_size``; the grid has
+``grid`` x ``grid`` cells, so one cell covers ``768 / grid`` crop pixels. The runtime keeps only cells
+with IoC > 0.6, so every mug must cover at least one full cell: its projected 3D box must be at least
+two cells wide. With the shipped camera the smallest mug box over the workspace is ~111 crop px, so
+cells must be <= ~55 crop px (grid >= 14). ``tests/train/test_presets.py`` checks this on sampled scenes.
+
+- ``paper``: the published model: 416x416 input, 13x13 grid (stride 32), full ResNet18, C = 256.
+  Cells of 59 crop px: with *this* camera a few far mugs fall under two cells; the paper's lab camera
+  was closer. For users with a GPU.
+- ``edge``: 128x128 input, 16x16 grid (stride 8, 48 crop px cells), half-width ResNet18, C = 128:
+  every mug covers >= 2.3 cells; ~2 ms inference on 2 CPU cores.
+- ``tiny``: for tests only (64x64, 8x8 grid, a very narrow network).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    input_size: int  # px, network input (square)
+    grid: int  # S, output cells per side
+    widths: tuple  # channels of conv2..conv5 (ResNet18: 64, 128, 256, 512)
+    fpn_channels: int  # C of the feature pyramid
+    head_hidden: int  # width of the 1x1 regression head
+    coordconv: bool = True
+
+    def __post_init__(self):
+        if self.input_size % self.grid:
+            raise ValueError(f"input_size {self.input_size} must be a multiple of grid {self.grid}")
+        stride = self.input_size // self.grid
+        if stride not in (8, 16, 32):
+            raise ValueError(f"input_size / grid must be a pyramid stride (8, 16, 32), got {stride}")
+
+    @property
+    def stride(self) -> int:
+        return self.input_size // self.grid
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    "tiny": Preset("tiny", input_size=64, grid=8, widths=(8, 16, 32, 64), fpn_channels=32, head_hidden=32),
+    "edge": Preset("edge", input_size=128, grid=16, widths=(32, 64, 128, 256), fpn_channels=128, head_hidden=128),
+    "paper": Preset("paper", input_size=416, grid=13, widths=(64, 128, 256, 512), fpn_channels=256,
+                    head_hidden=256, coordconv=False),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
