@@ -89,11 +89,13 @@ def clf_gradient(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray) -> np.nda
 class ClfConfig:
     """Singularity handling of ``u = -J^-1 vee(grad V)``.
 
-    The inverse is replaced by a damped (Levenberg-Marquardt style) inverse
-    ``J^T (J J^T + lambda^2 I)^-1`` with ``lambda^2 = damping_max * (1 - (s_min / sigma_threshold)^2)``
-    when the smallest singular value ``s_min`` of J drops below ``sigma_threshold`` (zero otherwise,
-    so away from singularities u is exactly eq. 2). The result is then scaled so that
-    ``max |u_i| <= u_max`` (rad/s, direction kept). Never NaN, never unbounded.
+    Away from singularities (smallest singular value ``s_min`` of J at least ``sigma_threshold``) u is
+    exactly eq. 2. Below it, u is the damped least-squares solution in the cLf's own metric Q:
+    ``u = -(J^T Q J + lambda^2 I)^-1 J^T Q g`` with
+    ``lambda^2 = damping_max * (1 - (s_min / sigma_threshold)^2)``, which equals eq. 2 at lambda = 0
+    and keeps ``dV/dt = g^T Q J u <= 0`` for every lambda (a descent direction even at a singularity).
+    The result is then scaled so that ``max |u_i| <= u_max`` (rad/s, direction kept). Never NaN,
+    never unbounded.
     """
 
     sigma_threshold: float = 0.05
@@ -107,17 +109,21 @@ class ClfConfig:
                 f"damping_max={self.damping_max}, u_max={self.u_max}"
             )
 
+    def to_dict(self) -> dict:
+        return {"sigma_threshold": self.sigma_threshold, "damping_max": self.damping_max, "u_max": self.u_max}
+
 
 DEFAULT_CLF = ClfConfig()
 
 
-def damped_inverse_apply(J: np.ndarray, b: np.ndarray, cfg: ClfConfig = DEFAULT_CLF) -> np.ndarray:
-    """``J^-1 b`` away from singularities, the damped inverse near them (see ``ClfConfig``)."""
+def damped_inverse_apply(J: np.ndarray, g: np.ndarray, cfg: ClfConfig = DEFAULT_CLF) -> np.ndarray:
+    """``J^-1 g`` away from singularities, the Q-weighted damped inverse near them (see ``ClfConfig``)."""
     s_min = np.linalg.svd(J, compute_uv=False)[-1]
     if s_min >= cfg.sigma_threshold:
-        return np.linalg.solve(J, b)
+        return np.linalg.solve(J, g)
     lam2 = cfg.damping_max * (1.0 - (s_min / cfg.sigma_threshold) ** 2)
-    return J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), b)
+    JtQ = J.T @ Q_DIFF
+    return np.linalg.solve(JtQ @ J + lam2 * np.eye(6), JtQ @ g)
 
 
 def clamp_norm_inf(u: np.ndarray, u_max: float) -> np.ndarray:
