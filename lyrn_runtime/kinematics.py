@@ -87,21 +87,42 @@ def skew(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
-def space_jacobian(q: np.ndarray) -> np.ndarray:
-    """Spatial Jacobian (6x6) of the flange in the base frame, rows ``(omega; v)``."""
-    frames = joint_frames(q)
-    J = np.zeros((6, 6))
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _space_jacobian(frames: list[np.ndarray]) -> np.ndarray:
+    J = np.empty((6, 6))
     for i in range(6):
         z, p = frames[i][:3, 2], frames[i][:3, 3]  # joint i+1 rotates about z of frame i
         J[:3, i] = z
-        J[3:, i] = -np.cross(z, p)  # v = -omega x p (spatial velocity at the base origin)
+        J[3:, i] = _cross(p, z)  # v = -omega x p: velocity of the point at the base origin
     return J
+
+
+def space_jacobian(q: np.ndarray) -> np.ndarray:
+    """Spatial Jacobian (6x6) of the flange in the base frame, rows ``(omega; v)``."""
+    return _space_jacobian(joint_frames(q))
+
+
+def fk_and_body_jacobian(q: np.ndarray, tcp: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_base_tcp, J_body)`` from one pass over the joint frames (the hot path of the cLf).
+
+    ``J_body = Ad(inv(T)) J_space`` with ``Ad(inv(T)) = [[R^T, 0], [-R^T [p]x, R^T]]``.
+    """
+    frames = joint_frames(q)
+    T = frames[-1] if tcp is None else frames[-1] @ np.asarray(tcp, dtype=float)
+    Js = _space_jacobian(frames)
+    R, p = T[:3, :3], T[:3, 3]
+    Jb = np.empty((6, 6))
+    Jb[:3] = R.T @ Js[:3]
+    Jb[3:] = R.T @ (Js[3:] - skew(p) @ Js[:3])
+    return T, Jb
 
 
 def body_jacobian(q: np.ndarray, tcp: np.ndarray | None = None) -> np.ndarray:
     """Body Jacobian (6x6) of the flange (or tcp) in its own frame: ``vee(inv(T) dT) = J dq``."""
-    T = forward_kinematics(q, tcp)
-    return adjoint(np.linalg.inv(T)) @ space_jacobian(q)
+    return fk_and_body_jacobian(q, tcp)[1]
 
 
 # --- Inverse kinematics ---------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lyrn_runtime.kinematics import T_FLANGE_TCP, body_jacobian, forward_kinematics
+from lyrn_runtime.kinematics import T_FLANGE_TCP, body_jacobian, fk_and_body_jacobian, forward_kinematics
 from lyrn_runtime.se3 import proj_se3, vee
 
 #: Q of eq. 5: ``tr(hat(a)^T hat(b)) = a^T Q b`` for twists ``(omega, v)``.
@@ -141,10 +141,10 @@ def clf_control(
 ) -> tuple[float, np.ndarray]:
     """``(V, u)``: the cLf value and ``u = -J^-1 vee(grad V)`` (6,) rad/s before any gain (eq. 2)."""
     q = np.asarray(q, float)
-    T_H = forward_kinematics(q, tcp)
+    T_H, J = fk_and_body_jacobian(q, tcp)
     T_G = symmetric_goal(T_H, T_base_goal, symmetry)
     g = vee(clf_gradient(T_H, T_G))
-    u = -damped_inverse_apply(body_jacobian(q, tcp), g, cfg)
+    u = -damped_inverse_apply(J, g, cfg)
     return clf_value(T_H, T_G), clamp_norm_inf(u, cfg.u_max)
 
 
