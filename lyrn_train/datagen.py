@@ -1,0 +1,355 @@
+"""Data generation (paper IV-B, IV-C): simulated scenes, start poses, cLf rollouts, exact labels,
+written as a sharded dataset folder by several processes, resumable and deterministic by seed.
+
+Per scene (seeded by ``scene_seed(seed, index)``): 1-3 identical mugs plus clutter from the simulator's
+scene sampler. Per sample: a reachable, collision-free start pose from ``sampling.sample_start_q``; one
+instance picked at random; the cLf controller run kinematically (``q += dt * gain * u``, u clamped to
+the joint speed limit) for a duration uniform in ``[0, T_max]``; at the end, the image (through the
+shared ``preprocess``) and, for every instance, ``V``, ``u`` (``clf_control``, damped and bounded),
+``T_base_goal``; ``J^T Q J`` at q; and the grid's ``ioc`` / ``owner`` maps. Format: docs/DESIGN.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import click
+import numpy as np
+
+from calibration.io import atomic_write_text
+from lyrn_runtime import kinematics as kin
+from lyrn_runtime.lyapunov import DEFAULT_CLF, MUG_SYMMETRY, clf_control, jtqj
+from lyrn_runtime.preprocess import CropResize, preprocess
+from lyrn_train.labels import ioc_and_owner, mug_box_input
+from lyrn_train.presets import get_preset
+from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
+
+DATASET_VERSION = 1
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Kinematic cLf rollout that places a sample between its start pose and a goal."""
+
+    dt: float = 0.05  # s, Euler step
+    gain: float = 1.0  # on u (rad/s per unit of u)
+    t_max: float = 6.0  # s, rollout duration ~ U[0, t_max]; ~V < 1e-4 is reached at about 4 s
+
+    def __post_init__(self):
+        if not (0 < self.dt <= 0.2):
+            raise ValueError(f"dt must be in (0, 0.2] s, got {self.dt}")
+        if self.gain <= 0 or self.t_max < 0:
+            raise ValueError(f"gain must be > 0 and t_max >= 0, got gain={self.gain}, t_max={self.t_max}")
+
+
+@dataclass(frozen=True)
+class DatagenConfig:
+    preset: str = "edge"
+    scenes: int = 100
+    samples_per_scene: int = 5
+    seed: int = 0
+    mugs: tuple = (1, 3)  # instances per scene, inclusive
+    scenes_per_shard: int = 20
+    val_every: int = 10  # scene i is validation when i % val_every == val_every - 1 (scene-level 90/10)
+    max_sample_tries: int = 10
+    start: StartPoseConfig = field(default_factory=StartPoseConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+
+    def __post_init__(self):
+        get_preset(self.preset)
+        if self.scenes < 1 or self.samples_per_scene < 1 or self.scenes_per_shard < 1:
+            raise ValueError(
+                f"scenes, samples_per_scene and scenes_per_shard must be >= 1, got "
+                f"{self.scenes}, {self.samples_per_scene}, {self.scenes_per_shard}"
+            )
+        if not (1 <= self.mugs[0] <= self.mugs[1] <= 4):
+            raise ValueError(f"mugs must be (lo, hi) with 1 <= lo <= hi <= 4, got {self.mugs}")
+
+    @property
+    def k_max(self) -> int:
+        return self.mugs[1]
+
+    @property
+    def n_shards(self) -> int:
+        return -(-self.scenes // self.scenes_per_shard)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def rollout(q0: np.ndarray, T_base_goal: np.ndarray, duration: float, cfg: RolloutConfig) -> np.ndarray:
+    """Joint angles after running the cLf controller kinematically for ``duration`` seconds."""
+    q = np.array(q0, float)
+    for _ in range(int(round(duration / cfg.dt))):
+        _, u = clf_control(q, T_base_goal)
+        qd = np.clip(cfg.gain * u, -kin.QD_MAX, kin.QD_MAX)
+        q = q + cfg.dt * qd
+    return q
+
+
+def instance_labels(q: np.ndarray, goals: list[np.ndarray], k_max: int) -> dict:
+    """V (K,), u (K, 6), T_base_goal (K, 4, 4) for every instance at q, NaN-padded to ``k_max``."""
+    V = np.full(k_max, np.nan, np.float32)
+    u = np.full((k_max, 6), np.nan, np.float32)
+    G = np.full((k_max, 4, 4), np.nan, np.float32)
+    for k, T_goal in enumerate(goals):
+        V[k], u[k] = clf_control(q, T_goal)
+        G[k] = T_goal
+    return {"V": V, "u": u, "T_base_goal": G}
+
+
+class SceneSampler:
+    """Generates the samples of one scene with a simulator instance (one per worker process)."""
+
+    def __init__(self, cfg: DatagenConfig, scene=None):
+        from lyrn_runtime.sim.scene import SimScene  # pybullet only where the simulator is used
+
+        self.cfg = cfg
+        self.preset = get_preset(cfg.preset)
+        self.scene = scene if scene is not None else SimScene()
+        calib = self.scene.camera.calib
+        self.cr = CropResize(calib.crop, calib.image_size, self.preset.input_size)
+        self.render_scale = self.preset.input_size / calib.crop[2]
+
+    def _collides(self, q) -> bool:
+        self.scene.set_q(q)
+        return bool(self.scene.in_collision())
+
+    def scene_samples(self, index: int) -> list[dict]:
+        cfg, p = self.cfg, self.preset
+        seed = scene_seed(cfg.seed, index, PURPOSE_TRAIN)
+        rng = np.random.default_rng(seed)
+        n_mugs = int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1))
+        self.scene.reset(seed, n_mugs=n_mugs)
+        calib = self.scene.camera.calib  # the (jittered) camera this scene renders with
+        goals = self.scene.mug_goals()
+        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, self.cr) for T in self.scene.mug_poses()])
+        ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
+        out = []
+        for _ in range(cfg.samples_per_scene):
+            for _try in range(cfg.max_sample_tries):
+                q0 = sample_start_q(rng, cfg.start, self._collides, calib.table_height)
+                if q0 is None:
+                    continue
+                k = int(rng.integers(n_mugs))
+                q = rollout(q0, goals[k], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout)
+                if self._collides(q):
+                    continue
+                image = preprocess(self.scene.render(self.render_scale), self.cr)
+                s = instance_labels(q, goals, cfg.k_max)
+                s.update(
+                    image=image, q=q.astype(np.float32), n_instances=np.int8(n_mugs), ioc=ioc, owner=owner,
+                    JtQJ=jtqj(q).astype(np.float32), followed=np.int8(k), scene_id=np.int64(index),
+                    split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
+                )
+                out.append(s)
+                break
+        return out
+
+
+SHARD_KEYS = ("image", "q", "V", "u", "T_base_goal", "n_instances", "ioc", "owner", "JtQJ", "followed",
+              "scene_id", "split")
+
+
+def shard_name(i: int) -> str:
+    return f"shard-{i:05d}.npz"
+
+
+def shard_scenes(cfg: DatagenConfig, i: int) -> range:
+    return range(i * cfg.scenes_per_shard, min((i + 1) * cfg.scenes_per_shard, cfg.scenes))
+
+
+def write_npz_atomic(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def stack_samples(samples: list[dict]) -> dict:
+    return {k: np.stack([s[k] for s in samples]) for k in SHARD_KEYS}
+
+
+def shard_is_complete(path: Path) -> int | None:
+    """Sample count of a readable shard with every key, else None."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not all(k in z.files for k in SHARD_KEYS):
+                return None
+            return int(z["q"].shape[0])
+    except Exception:
+        return None
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(cfg_dict: dict):
+    _WORKER["sampler"] = SceneSampler(config_from_dict(cfg_dict))
+
+
+def _worker_shard(args) -> tuple[int, int]:
+    i, out = args
+    sampler: SceneSampler = _WORKER["sampler"]
+    samples = [s for idx in shard_scenes(sampler.cfg, i) for s in sampler.scene_samples(idx)]
+    write_npz_atomic(Path(out) / shard_name(i), stack_samples(samples))
+    return i, len(samples)
+
+
+def config_from_dict(d: dict) -> DatagenConfig:
+    d = dict(d)
+    d["start"] = StartPoseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["start"].items()})
+    d["rollout"] = RolloutConfig(**d["rollout"])
+    d["mugs"] = tuple(d["mugs"])
+    return DatagenConfig(**d)
+
+
+def build_manifest(cfg: DatagenConfig, calib, shards: list[dict], complete: bool) -> dict:
+    p = get_preset(cfg.preset)
+    import numpy  # noqa: F401  (version recorded below)
+
+    n_val_scenes = sum(1 for i in range(cfg.scenes) if i % cfg.val_every == cfg.val_every - 1)
+    return {
+        "version": DATASET_VERSION,
+        "preset": p.to_dict(),
+        "input_size": p.input_size,
+        "grid": p.grid,
+        "K_max": cfg.k_max,
+        "crop": list(calib.crop),
+        "full_size": list(calib.image_size),
+        "calibration": calib.to_dict(),
+        "T_flange_tcp": kin.T_FLANGE_TCP.tolist(),
+        "symmetry": {"continuous_z": MUG_SYMMETRY.continuous_z, "discrete": [list(map(list, R)) for R in MUG_SYMMETRY.discrete]},
+        "channel_order": "RGB",
+        "clf": DEFAULT_CLF.to_dict(),
+        "u_bound_rad_s": DEFAULT_CLF.u_max,
+        "config": cfg.to_dict(),
+        "config_digest": cfg.digest(),
+        "seed": cfg.seed,
+        "n_scenes": cfg.scenes,
+        "samples_per_scene": cfg.samples_per_scene,
+        "split": {"rule": f"scene_index % {cfg.val_every} == {cfg.val_every - 1} -> val",
+                  "val_scenes": n_val_scenes, "train_scenes": cfg.scenes - n_val_scenes},
+        "shards": shards,
+        "counts": {"samples": sum(s["n"] for s in shards)},
+        "versions": {"lyrn_dataset": DATASET_VERSION, "numpy": np.__version__},
+        "complete": complete,
+    }
+
+
+def generate(cfg: DatagenConfig, out: str | os.PathLike, workers: int = 1, progress: bool = True) -> dict:
+    """Generate (or resume) the dataset ``out``; returns the manifest."""
+    from calibration.io import load as load_calibration
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    mpath = out / "manifest.json"
+    if mpath.exists():
+        old = json.loads(mpath.read_text())
+        if old.get("config_digest") != cfg.digest():
+            raise click.ClickException(f"{out} holds a dataset with another config; use a new --out folder")
+    for tmp in out.glob(".shard-*.tmp"):
+        tmp.unlink()
+    calib = load_calibration(None)
+    done = {}
+    for i in range(cfg.n_shards):
+        n = shard_is_complete(out / shard_name(i))
+        if n is not None:
+            done[i] = n
+    todo = [i for i in range(cfg.n_shards) if i not in done]
+
+    def shards_list():
+        return [{"name": shard_name(i), "n": done[i], "scene_range": [shard_scenes(cfg, i)[0], shard_scenes(cfg, i)[-1] + 1]}
+                for i in sorted(done)]
+
+    atomic_write_text(mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1))
+    total = cfg.scenes * cfg.samples_per_scene
+    t0 = time.monotonic()
+    produced = 0
+    with click.progressbar(length=total, label="datagen", show_pos=True, file=None if progress else open(os.devnull, "w"),
+                           item_show_func=lambda r: r) as bar:
+        bar.update(sum(done.values()))
+        if workers <= 1:
+            _worker_init(cfg.to_dict())
+            results = (_worker_shard((i, str(out))) for i in todo)
+            pool = None
+        else:
+            pool = mp.get_context("fork").Pool(workers, initializer=_worker_init, initargs=(cfg.to_dict(),))
+            results = pool.imap_unordered(_worker_shard, [(i, str(out)) for i in todo])
+        try:
+            for i, n in results:
+                done[i] = n
+                produced += n
+                bar.current_item = f"{produced / max(time.monotonic() - t0, 1e-9):.1f} samples/s"
+                bar.update(n)
+                atomic_write_text(mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1))
+        finally:
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+    manifest = build_manifest(cfg, calib, shards_list(), True)
+    manifest["generation"] = {"seconds": time.monotonic() - t0, "samples_generated": produced, "workers": workers}
+    atomic_write_text(mpath, json.dumps(manifest, indent=1))
+    return manifest
+
+
+@click.group("datagen", invoke_without_command=True)
+@click.option("--scenes", type=int, default=DatagenConfig.scenes, show_default=True, help="Number of scenes.")
+@click.option("--samples-per-scene", type=int, default=DatagenConfig.samples_per_scene, show_default=True,
+              help="Samples (start pose + rollout) per scene.")
+@click.option("--preset", type=click.Choice(["tiny", "edge", "paper"]), default=DatagenConfig.preset,
+              show_default=True, help="Input size and grid of the network the data is for.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@click.option("--seed", type=int, default=DatagenConfig.seed, show_default=True, help="Base seed of the scenes.")
+@click.option("--scenes-per-shard", type=int, default=DatagenConfig.scenes_per_shard, show_default=True,
+              help="Scenes per shard file (the unit of resume).")
+@click.option("--out", type=click.Path(file_okay=False), help="Dataset folder (created; resumed if it exists).")
+@click.pass_context
+def datagen_cmd(ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out):
+    """Generate a labelled dataset in the simulator (resumes an interrupted run in the same --out)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if not out:
+        raise click.UsageError("--out DIR is required")
+    cfg = DatagenConfig(preset=preset, scenes=scenes, samples_per_scene=samples_per_scene, seed=seed,
+                        scenes_per_shard=scenes_per_shard)
+    m = generate(cfg, out, workers=workers)
+    g = m["generation"]
+    size = sum(f.stat().st_size for f in Path(out).glob("shard-*.npz"))
+    click.echo(f"{m['counts']['samples']} samples in {len(m['shards'])} shards, {g['seconds']:.1f} s "
+               f"({g['samples_generated'] / max(g['seconds'], 1e-9):.1f} samples/s with {workers} workers), "
+               f"{size / 1e6:.1f} MB ({size / 1e6 / max(m['counts']['samples'], 1) * 1000:.1f} MB per 1000 samples)")
+
+
+@datagen_cmd.command("inspect")
+@click.argument("data", type=click.Path(exists=True, file_okay=False))
+@click.option("--index", type=int, default=0, show_default=True, help="Sample index over all shards.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="PNG to write.")
+@click.option("--scale", type=int, default=4, show_default=True, help="Upscaling of the network image.")
+def inspect_cmd(data, index, output, scale):
+    """Draw one sample: the image with the grid, IoC shading, cell owners and each instance's V and |u|."""
+    from lyrn_train.inspect import load_sample, render_sample
+
+    sample = load_sample(data, index)
+    img = render_sample(sample, scale)
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise click.ClickException("PNG encoding failed")
+    Path(output).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(output).with_name(f".{Path(output).name}.tmp")
+    tmp.write_bytes(buf.tobytes())
+    os.replace(tmp, output)
+    click.echo(f"wrote {output}")

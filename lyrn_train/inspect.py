@@ -1,0 +1,62 @@
+"""Pictures of dataset samples: the network image with the grid, IoC shading, the owner of each cell
+and each instance's V and |u|."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+PALETTE = [(66, 135, 245), (245, 96, 66), (80, 200, 120), (230, 200, 40), (180, 80, 220)]  # BGR
+
+
+def load_sample(data: str | Path, index: int) -> dict:
+    data = Path(data)
+    manifest = json.loads((data / "manifest.json").read_text())
+    for sh in manifest["shards"]:
+        if index < sh["n"]:
+            with np.load(data / sh["name"], allow_pickle=False) as z:
+                s = {k: z[k][index] for k in z.files}
+            s["grid"] = manifest["grid"]
+            return s
+        index -= sh["n"]
+    raise IndexError(f"sample index out of range: the dataset has {manifest['counts']['samples']} samples")
+
+
+def render_sample(s: dict, scale: int = 4) -> np.ndarray:
+    """BGR picture (H*scale, W*scale + panel, 3)."""
+    img = cv2.cvtColor(s["image"], cv2.COLOR_RGB2BGR)
+    S_in, G = img.shape[0], int(s["grid"])
+    big = cv2.resize(img, (S_in * scale, S_in * scale), interpolation=cv2.INTER_NEAREST)
+    cs = S_in * scale / G
+    overlay = big.copy()
+    for r in range(G):
+        for c in range(G):
+            k = int(s["owner"][r, c])
+            if k < 0:
+                continue
+            p0 = (int(c * cs), int(r * cs))
+            p1 = (int((c + 1) * cs), int((r + 1) * cs))
+            col = PALETTE[k % len(PALETTE)]
+            a = float(s["ioc"][r, c])
+            cv2.rectangle(overlay, p0, p1, tuple(int(a * v) for v in col), -1)
+    big = cv2.addWeighted(overlay, 0.5, big, 0.5, 0)
+    for i in range(G + 1):
+        x = int(i * cs)
+        cv2.line(big, (x, 0), (x, S_in * scale), (200, 200, 200), 1)
+        cv2.line(big, (0, x), (S_in * scale, x), (200, 200, 200), 1)
+    for r in range(G):
+        for c in range(G):
+            if s["ioc"][r, c] > 0.6:
+                cv2.circle(big, (int((c + 0.5) * cs), int((r + 0.5) * cs)), 3, (255, 255, 255), -1)
+    panel = np.full((big.shape[0], 260, 3), 30, np.uint8)
+    lines = [f"q = {np.round(s['q'], 2).tolist()}", f"followed: {int(s['followed'])}", "dots: IoC > 0.6", ""]
+    for k in range(int(s["n_instances"])):
+        V, u = float(s["V"][k]), np.abs(s["u"][k]).max()
+        lines.append(f"mug {k}: V={V:.4f}  |u|max={u:.3f}")
+    for i, t in enumerate(lines):
+        col = PALETTE[(i - 4) % len(PALETTE)] if i >= 4 else (230, 230, 230)
+        cv2.putText(panel, t[:40], (8, 22 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, col, 1, cv2.LINE_AA)
+    return np.concatenate([big, panel], 1)
