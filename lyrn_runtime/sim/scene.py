@@ -1,0 +1,457 @@
+"""The simulated lab: UR5 + gripper on a table, 1-4 identical mugs, clutter, the calibrated camera.
+
+Ready API (docs/DESIGN.md, stable):
+
+    scene = SimScene(calib=None, gui=False, config=SceneConfig())   # one DIRECT client, reused
+    scene.reset(seed, n_mugs=None, n_clutter=None)   # deterministic from seed (~ms: pooled bodies)
+    scene.mug_poses() -> list[(4,4)] T_base_mug      scene.mug_goals() -> list[(4,4)] T_base_goal
+    scene.set_q(q (6,) rad) / scene.get_q() -> (6,)  # kinematic reset / read of the arm joints
+    scene.in_collision() -> bool                     # arm or gripper vs table, mugs, clutter, itself
+    scene.render(scale) -> (H,W,3) uint8 BGR         # full calibrated frame (1280x768 * scale)
+    scene.camera (SimCamera: .calib, .read() -> (frame_bgr, t)), scene.move_mug(i, T_base_mug)
+    scene.client, scene.robot_id, scene.flange_link, scene.p (the pybullet module)
+    scene.step(n=1) advances physics by n steps of config.time_step (scene.time in s)
+
+The robot stands on the table (table top z = ``calib.table_height``, 0 in the default file). Bodies are
+created once and pooled: a reset moves the active mugs and distractors into the workspace, parks the
+others far away (outside the camera frustum, on a hidden plate) and re-randomises colours, textures,
+lighting and the camera pose jitter. Everything random comes from ``np.random.default_rng(seed)``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+
+from calibration.io import Calibration
+from calibration.io import load as load_calibration
+from lyrn_runtime.kinematics import Q_HOME
+from lyrn_runtime.objects import MUG, mug_goal
+from lyrn_runtime.sim.camera import Lighting, SimCamera
+from lyrn_runtime.sim.gripper import FINGER_NAMES, FingerDrive, gripper_urdf_links
+from lyrn_runtime.sim.mug import MugModel
+from lyrn_runtime.sim.ur5 import ARM_JOINTS, robot_urdf
+from lyrn_runtime.sim.util import pose_to_pq, pq_to_pose
+
+MAX_MUGS = 4
+PARK_X = 30.0  # m, where unused bodies wait (far outside the view)
+
+#: Distractors from pybullet_data (none of them mugs): (urdf, globalScaling, copies in the pool).
+CLUTTER = (
+    ("cube_small.urdf", 1.0, 2),
+    ("sphere_small.urdf", 1.0, 1),
+    ("duck_vhacd.urdf", 0.9, 2),
+    ("lego/lego.urdf", 2.0, 2),
+    ("jenga/jenga.urdf", 0.8, 2),
+    ("domino/domino.urdf", 1.5, 2),
+    ("teddy_vhacd.urdf", 0.6, 1),
+    ("random_urdfs/000/000.urdf", 1.0, 1),
+    ("random_urdfs/001/001.urdf", 1.0, 1),
+    ("random_urdfs/002/002.urdf", 1.0, 1),
+    ("random_urdfs/003/003.urdf", 1.0, 1),
+)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Scene sampler and physics settings (metres, radians, seconds)."""
+
+    n_mugs: tuple = (1, 4)  # inclusive range when reset() gets n_mugs=None
+    n_clutter: tuple = (0, 6)
+    workspace_x: tuple = (-0.16, 0.16)  # mug centres, base frame
+    workspace_y: tuple = (-0.62, -0.38)
+    clutter_x: tuple = (-0.36, 0.36)  # distractor centres
+    clutter_y: tuple = (-0.78, -0.26)
+    gap: float = 0.008  # m, minimum free space between footprints
+    randomize: bool = True  # colours, textures, lighting, camera jitter
+    camera_jitter_pos: float = 0.005  # m, std of the camera position jitter per axis
+    camera_jitter_rot: float = 0.004  # rad, std of the camera rotation jitter per axis
+    shadows: bool = False  # TinyRenderer shadows double the render time
+    time_step: float = 1.0 / 500.0  # s, physics step
+    solver_iterations: int = 50
+    collision_margin: float = 0.0  # m, in_collision reports pairs closer than this
+
+    def __post_init__(self):
+        lo, hi = self.n_mugs
+        if not (1 <= lo <= hi <= MAX_MUGS):
+            raise ValueError(f"n_mugs range must lie in [1, {MAX_MUGS}], got {self.n_mugs}")
+        lo, hi = self.n_clutter
+        if not (0 <= lo <= hi <= 6):
+            raise ValueError(f"n_clutter range must lie in [0, 6], got {self.n_clutter}")
+        for name in ("workspace_x", "workspace_y", "clutter_x", "clutter_y"):
+            a, b = getattr(self, name)
+            if not a < b:
+                raise ValueError(f"{name} must be (low, high) with low < high, got {(a, b)}")
+        if not (0.0 < self.time_step <= 0.01):
+            raise ValueError(f"time_step must be in (0, 0.01] s, got {self.time_step}")
+        if not (0.0 <= self.camera_jitter_pos <= 0.05 and 0.0 <= self.camera_jitter_rot <= 0.05):
+            raise ValueError("camera jitter must be in [0, 0.05] (m, rad), got "
+                             f"{self.camera_jitter_pos}, {self.camera_jitter_rot}")
+        if self.solver_iterations < 1:
+            raise ValueError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
+
+
+@dataclass
+class _Clutter:
+    body: int
+    radius: float  # m, footprint radius (from the AABB)
+    z0: float  # m, base height that puts the object's bottom on the table at identity orientation
+    rgba: tuple
+
+
+def _cache_dir() -> Path:
+    d = Path(os.environ.get("LYRN_SIM_CACHE", Path(tempfile.gettempdir()) / f"lyrn_sim_{os.getuid()}"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _write_once(name: str, text: str) -> Path:
+    """Write ``text`` to a content-addressed file in the cache folder (atomic) and return its path."""
+    path = _cache_dir() / f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:12]}.urdf"
+    if not path.exists():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    return path
+
+
+def _make_textures(n: int = 8) -> list[Path]:
+    """Procedural table textures (wood-like stripes, checkers, noise), written once to the cache."""
+    import cv2
+
+    rng = np.random.default_rng(1234)
+    out = []
+    for i in range(n):
+        path = _cache_dir() / f"table_tex_{i}.png"
+        out.append(path)
+        if path.exists():
+            continue
+        yy, xx = np.mgrid[0:256, 0:256] / 256.0
+        base = rng.uniform(60, 220, 3)
+        if i % 3 == 0:  # stripes
+            f = rng.uniform(8, 40)
+            v = 0.5 + 0.5 * np.sin(2 * np.pi * f * (yy + 0.05 * np.sin(2 * np.pi * 3 * xx)))
+        elif i % 3 == 1:  # checkers
+            k = int(rng.integers(4, 16))
+            v = ((np.floor(xx * k) + np.floor(yy * k)) % 2).astype(float)
+        else:  # blotchy noise
+            v = cv2.resize(rng.uniform(0, 1, (8, 8)), (256, 256), interpolation=cv2.INTER_CUBIC)
+        img = base[None, None, :] * (0.75 + 0.25 * v[..., None]) + rng.normal(0, 6, (256, 256, 3))
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.png")
+        cv2.imwrite(str(tmp), np.clip(img, 0, 255).astype(np.uint8))
+        os.replace(tmp, path)
+    return out
+
+
+class SimScene:
+    """One PyBullet client holding the lab; ``reset`` re-samples it deterministically from a seed."""
+
+    def __init__(self, calib: Calibration | None = None, gui: bool = False, config: SceneConfig | None = None):
+        self.p = pb
+        self.config = config or SceneConfig()
+        self.calib = calib if calib is not None else load_calibration()
+        self.client = pb.connect(pb.GUI if gui else pb.DIRECT)
+        self.time = 0.0
+        self.seed: int | None = None
+        self._build_static()
+        self._build_robot()
+        self._build_pools()
+        self.camera = SimCamera(self.calib, pb, self.client, clock=lambda: self.time)
+        self.reset(0)
+
+    # --- construction (once) -------------------------------------------------------------------
+    def _build_static(self) -> None:
+        c, cfg = self.client, self.config
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=cfg.time_step, numSolverIterations=cfg.solver_iterations,
+                                     physicsClientId=c)
+        zt = self.calib.table_height
+        half = [0.8, 0.75, 0.03]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        self.table_id = pb.createMultiBody(0, col, vis, basePosition=[0, -0.35, zt - half[2]], physicsClientId=c)
+        pb.changeDynamics(self.table_id, -1, lateralFriction=0.8, physicsClientId=c)
+        fvis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[4, 4, 0.01], physicsClientId=c)
+        self.floor_id = pb.createMultiBody(0, -1, fvis, basePosition=[0, 0, zt - 0.75], physicsClientId=c)
+        wvis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[4, 0.01, 2], physicsClientId=c)
+        self.wall_id = pb.createMultiBody(0, -1, wvis, basePosition=[0, -2.5, zt], physicsClientId=c)
+        pcol = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[3, 3, 0.05], physicsClientId=c)
+        self.park_id = pb.createMultiBody(0, pcol, -1, basePosition=[PARK_X, 0, zt - 0.05], physicsClientId=c)
+        self.textures = [pb.loadTexture(str(t), physicsClientId=c) for t in _make_textures()]
+
+    def _build_robot(self) -> None:
+        c = self.client
+        urdf = _write_once("lyrn_ur5", robot_urdf(gripper_urdf_links("flange")))
+        flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_INERTIA_FROM_FILE
+        self.robot_id = pb.loadURDF(str(urdf), [0, 0, self.calib.table_height], useFixedBase=True, flags=flags,
+                                    physicsClientId=c)
+        names = {pb.getJointInfo(self.robot_id, j, physicsClientId=c)[1].decode(): j
+                 for j in range(pb.getNumJoints(self.robot_id, physicsClientId=c))}
+        self.links = {pb.getJointInfo(self.robot_id, j, physicsClientId=c)[12].decode(): j
+                      for j in range(pb.getNumJoints(self.robot_id, physicsClientId=c))}
+        self.arm_joints = [names[n] for n in ARM_JOINTS]
+        self.finger_joints = tuple(names[f"{n}_joint"] for n in FINGER_NAMES)
+        self.flange_link = self.links["flange"]
+        self.gripper = FingerDrive(pb, c, self.robot_id, self.finger_joints)
+        # self-collision pairs checked by in_collision (physics uses the same filter)
+        chain = [-1] + self.arm_joints + [self.flange_link, self.links["gripper_palm"], *self.finger_joints]
+        order = {link: i for i, link in enumerate(chain)}
+        tool = {self.flange_link, self.links["gripper_palm"], *self.finger_joints}
+        self.self_pairs = []
+        for a in chain:
+            for b in chain:
+                if order[a] >= order[b]:
+                    continue
+                skip = order[b] - order[a] < 2 or (a in tool and b in tool) or (a == self.arm_joints[5] and b in tool)
+                if skip:
+                    pb.setCollisionFilterPair(self.robot_id, self.robot_id, a, b, 0, physicsClientId=c)
+                else:
+                    self.self_pairs.append((a, b))
+        for j in range(-1, pb.getNumJoints(self.robot_id, physicsClientId=c)):
+            pb.changeDynamics(self.robot_id, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        for j in self.finger_joints:
+            pb.changeDynamics(self.robot_id, j, lateralFriction=2.0, physicsClientId=c)
+
+    def _build_pools(self) -> None:
+        c = self.client
+        self.mug_model = MugModel(pb, c)
+        self.mug_pool = [self.mug_model.create(self._park_pose(i)) for i in range(MAX_MUGS)]
+        self.clutter_pool: list[_Clutter] = []
+        for name, scale, copies in CLUTTER:
+            for _ in range(copies):
+                k = len(self.clutter_pool)
+                body = pb.loadURDF(name, [0, 0, 0], globalScaling=scale, physicsClientId=c)
+                lo, hi = pb.getAABB(body, -1, physicsClientId=c)
+                radius = 0.5 * float(np.hypot(hi[0] - lo[0], hi[1] - lo[1]))
+                rgba = tuple(pb.getVisualShapeData(body, physicsClientId=c)[0][7])
+                self.clutter_pool.append(_Clutter(body, radius, -lo[2] + 1e-4, rgba))
+                pos, quat = pose_to_pq(self._park_pose(MAX_MUGS + k))
+                pb.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=c)
+        self.active_mugs: list[int] = []
+        self.active_clutter: list[_Clutter] = []
+
+    def _park_pose(self, k: int) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = [PARK_X + 0.3 * (k % 8), 0.3 * (k // 8), self.calib.table_height + 0.001]
+        return T
+
+    # --- sampling ------------------------------------------------------------------------------
+    def reset(self, seed: int, n_mugs: int | None = None, n_clutter: int | None = None) -> None:
+        """Rebuild the scene deterministically from ``seed``; the arm goes to ``Q_HOME``, gripper closed."""
+        cfg, c = self.config, self.client
+        rng = np.random.default_rng(seed)
+        n_mugs = int(rng.integers(cfg.n_mugs[0], cfg.n_mugs[1] + 1)) if n_mugs is None else int(n_mugs)
+        n_clutter = int(rng.integers(cfg.n_clutter[0], cfg.n_clutter[1] + 1)) if n_clutter is None else int(n_clutter)
+        if not (1 <= n_mugs <= MAX_MUGS):
+            raise ValueError(f"n_mugs must be in [1, {MAX_MUGS}], got {n_mugs}")
+        if not (0 <= n_clutter <= 6):
+            raise ValueError(f"n_clutter must be in [0, 6], got {n_clutter}")
+        self.seed, self.time = seed, 0.0
+        footprints: list[tuple[np.ndarray, float]] = []  # (centre (2,), radius)
+        mug_T = [self._sample_mug(rng, footprints) for _ in range(n_mugs)]
+        chosen = rng.choice(len(self.clutter_pool), size=n_clutter, replace=False) if n_clutter else []
+        clutter_T = []
+        for k in chosen:
+            T = self._sample_clutter(rng, self.clutter_pool[k], footprints)
+            if T is not None:
+                clutter_T.append((self.clutter_pool[k], T))
+        self.active_mugs = self.mug_pool[:n_mugs]
+        for i, body in enumerate(self.mug_pool):
+            self._place(body, mug_T[i] @ np.linalg.inv(self.mug_model.T_com_mug) if i < n_mugs
+                        else self._park_pose(i) @ np.linalg.inv(self.mug_model.T_com_mug))
+        self.active_clutter = [cl for cl, _ in clutter_T]
+        active = {cl.body for cl in self.active_clutter}
+        for k, cl in enumerate(self.clutter_pool):
+            if cl.body not in active:
+                self._place(cl.body, self._park_pose(MAX_MUGS + k) @ _tz(cl.z0))
+        for cl, T in clutter_T:
+            self._place(cl.body, T)
+        self._randomize(rng)
+        self.set_q(Q_HOME)
+        self.gripper.reset_closed()
+
+    def _sample_mug(self, rng: np.random.Generator, footprints: list) -> np.ndarray:
+        cfg, ro = self.config, MUG.outer_radius
+        rh = MUG.handle_width  # handle footprint: a disc at the handle's middle
+        for _ in range(2000):
+            xy = np.array([rng.uniform(*cfg.workspace_x), rng.uniform(*cfg.workspace_y)])
+            yaw = rng.uniform(-np.pi, np.pi)
+            hxy = xy + (ro + MUG.handle_reach / 2) * np.array([np.cos(yaw), np.sin(yaw)])
+            discs = [(xy, ro), (hxy, rh)]
+            if all(np.linalg.norm(a - b) >= ra + rb + cfg.gap for a, ra in discs for b, rb in footprints):
+                footprints.extend(discs)
+                return _planar_pose(xy, yaw, self.calib.table_height)
+        raise RuntimeError("could not place the mugs without overlap (workspace too small for the count)")
+
+    def _sample_clutter(self, rng: np.random.Generator, cl: _Clutter, footprints: list) -> np.ndarray | None:
+        cfg = self.config
+        for _ in range(200):
+            xy = np.array([rng.uniform(*cfg.clutter_x), rng.uniform(*cfg.clutter_y)])
+            if np.linalg.norm(xy) < 0.22 + cl.radius:  # keep clear of the robot base
+                continue
+            if all(np.linalg.norm(xy - b) >= cl.radius + rb + cfg.gap for b, rb in footprints):
+                footprints.append((xy, cl.radius))
+                T = _planar_pose(xy, rng.uniform(-np.pi, np.pi), self.calib.table_height)
+                return T @ _tz(cl.z0)
+        return None
+
+    def _place(self, body: int, T_com: np.ndarray) -> None:
+        pos, quat = pose_to_pq(T_com)
+        self.p.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=self.client)
+        self.p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+
+    def _randomize(self, rng: np.random.Generator) -> None:
+        """Colours, table texture, lighting and camera pose jitter (drawn even when off, for stable seeds)."""
+        pb_, c, cfg = self.p, self.client, self.config
+        draws = {
+            "mug": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.0, 0.9), rng.uniform(0.35, 1.0)),
+            "table": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.0, 0.4), rng.uniform(0.55, 1.0)),
+            "tex": int(rng.integers(-1, len(self.textures))),
+            "floor": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0, 0.5), rng.uniform(0.2, 0.8)),
+            "wall": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0, 0.3), rng.uniform(0.4, 0.95)),
+            "arm": rng.uniform(0.55, 0.85),
+            "clutter": [_hsv_rgba(rng.uniform(0, 1), rng.uniform(0.3, 1), rng.uniform(0.3, 1)) for _ in range(6)],
+            "light_dir": (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.6, 1.5)),
+            "light_col": tuple(rng.uniform(0.85, 1.0, 3)),
+            "ambient": rng.uniform(0.35, 0.7), "diffuse": rng.uniform(0.3, 0.7), "specular": rng.uniform(0.0, 0.3),
+            "cam_dp": rng.normal(0, cfg.camera_jitter_pos, 3), "cam_dr": rng.normal(0, cfg.camera_jitter_rot, 3),
+        }
+        if not cfg.randomize:
+            self.camera.T_base_cam, self.camera.lighting = None, Lighting(shadow=cfg.shadows)
+            self._apply_colors(None)
+            return
+        self._apply_colors(draws)
+        self.camera.lighting = Lighting(draws["light_dir"], draws["light_col"], draws["ambient"], draws["diffuse"],
+                                        draws["specular"], cfg.shadows)
+        T = np.array(self.calib.T_base_cam)
+        from scipy.spatial.transform import Rotation
+
+        T[:3, :3] = Rotation.from_rotvec(draws["cam_dr"]).as_matrix() @ T[:3, :3]
+        T[:3, 3] += draws["cam_dp"]
+        self.camera.T_base_cam = T
+
+    def _apply_colors(self, d: dict | None) -> None:
+        pb_, c = self.p, self.client
+        mug = d["mug"] if d else (0.85, 0.85, 0.85, 1.0)
+        for body in self.mug_pool:
+            pb_.changeVisualShape(body, -1, rgbaColor=mug, physicsClientId=c)
+        tex = d["tex"] if d else -1
+        pb_.changeVisualShape(self.table_id, -1, rgbaColor=d["table"] if d else (0.8, 0.7, 0.55, 1.0),
+                              textureUniqueId=self.textures[tex] if tex >= 0 else -1, physicsClientId=c)
+        pb_.changeVisualShape(self.floor_id, -1, rgbaColor=d["floor"] if d else (0.4, 0.4, 0.4, 1), physicsClientId=c)
+        pb_.changeVisualShape(self.wall_id, -1, rgbaColor=d["wall"] if d else (0.8, 0.8, 0.8, 1), physicsClientId=c)
+        g = d["arm"] if d else 0.7
+        for j in self.arm_joints:
+            pb_.changeVisualShape(self.robot_id, j, rgbaColor=(g, g + 0.01, g + 0.03, 1.0), physicsClientId=c)
+        for k, cl in enumerate(self.active_clutter):
+            rgba = d["clutter"][k] if d else cl.rgba
+            pb_.changeVisualShape(cl.body, -1, rgbaColor=rgba, physicsClientId=c)
+
+    # --- state -----------------------------------------------------------------------------------
+    def mug_poses(self) -> list[np.ndarray]:
+        """``T_base_mug`` (4,4) of every active mug (mug frame: centre of the bottom face, z up)."""
+        out = []
+        for body in self.active_mugs:
+            pos, quat = self.p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            out.append(pq_to_pose(pos, quat) @ self.mug_model.T_com_mug)
+        return out
+
+    def mug_goals(self) -> list[np.ndarray]:
+        """``T_base_goal`` (4,4) of every active mug (``objects.mug_goal``)."""
+        return [mug_goal(T) for T in self.mug_poses()]
+
+    def move_mug(self, i: int, T_base_mug: np.ndarray) -> None:
+        """Teleport active mug ``i`` to ``T_base_mug`` (velocity zeroed)."""
+        if not (0 <= i < len(self.active_mugs)):
+            raise IndexError(f"mug index {i} out of range [0, {len(self.active_mugs)})")
+        self._place(self.active_mugs[i], np.asarray(T_base_mug, float) @ np.linalg.inv(self.mug_model.T_com_mug))
+
+    def set_q(self, q: np.ndarray) -> None:
+        """Kinematic reset of the six arm joints to ``q`` (6,) rad, zero velocity."""
+        q = np.asarray(q, float)
+        if q.shape != (6,):
+            raise ValueError(f"q must have shape (6,), got {q.shape}")
+        for j, qi in zip(self.arm_joints, q):
+            self.p.resetJointState(self.robot_id, j, float(qi), 0.0, physicsClientId=self.client)
+
+    def get_q(self) -> np.ndarray:
+        """Arm joint angles (6,) rad."""
+        states = self.p.getJointStates(self.robot_id, self.arm_joints, physicsClientId=self.client)
+        return np.array([s[0] for s in states])
+
+    def get_qd(self) -> np.ndarray:
+        states = self.p.getJointStates(self.robot_id, self.arm_joints, physicsClientId=self.client)
+        return np.array([s[1] for s in states])
+
+    def collisions(self, include_objects: bool = True) -> list[str]:
+        """Names of what the arm or gripper touches (closer than ``config.collision_margin``)."""
+        pb_, c, r, m = self.p, self.client, self.robot_id, self.config.collision_margin
+        hits = []
+        others = [("table", self.table_id)]
+        if include_objects:
+            others += [(f"mug{i}", b) for i, b in enumerate(self.active_mugs)]
+            others += [(f"clutter{i}", cl.body) for i, cl in enumerate(self.active_clutter)]
+        for name, body in others:
+            pts = pb_.getClosestPoints(r, body, m, physicsClientId=c)
+            if any(p[3] != -1 or name != "table" for p in pts):  # the base stands on the table
+                hits.append(name)
+        for a, b in self.self_pairs:
+            if pb_.getClosestPoints(r, r, m, linkIndexA=a, linkIndexB=b, physicsClientId=c):
+                hits.append(f"self:{a}-{b}")
+        return hits
+
+    def in_collision(self) -> bool:
+        """True when the arm or gripper touches the table, a mug, a distractor or itself."""
+        return bool(self.collisions())
+
+    def render(self, scale: float = 1.0) -> np.ndarray:
+        """Full frame of the calibrated camera at ``scale`` of its size, (H, W, 3) uint8 BGR."""
+        return self.camera.render(scale)
+
+    def step(self, n: int = 1) -> None:
+        """Advance physics by ``n`` steps of ``config.time_step``."""
+        for _ in range(n):
+            self.p.stepSimulation(physicsClientId=self.client)
+            self.time += self.config.time_step
+
+    def close(self) -> None:
+        if self.client is not None and self.p.isConnected(self.client):
+            self.p.disconnect(self.client)
+        self.client = None
+
+    def __enter__(self) -> SimScene:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _tz(z: float) -> np.ndarray:
+    T = np.eye(4)
+    T[2, 3] = z
+    return T
+
+
+def _planar_pose(xy: np.ndarray, yaw: float, z: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = [xy[0], xy[1], z]
+    return T
+
+
+def _hsv_rgba(h: float, s: float, v: float) -> tuple:
+    import colorsys
+
+    return (*colorsys.hsv_to_rgb(h, s, v), 1.0)
+
+
+__all__ = ["SceneConfig", "SimScene", "SimCamera"]
