@@ -1,0 +1,205 @@
+"""Affinity propagation (Frey & Dueck 2007) in numpy, for the few (N <= ~50) kept cells of one frame.
+
+Same semantics as scikit-learn's ``AffinityPropagation`` (affinity "euclidean"): similarity
+``S_ij = -||x_i - x_j||^2``, default preference = median of S (diagonal zeros included), damped
+responsibility/availability updates, convergence when the exemplar set has not changed for
+``convergence_iter`` iterations (checked from iteration ``convergence_iter`` on, as scikit-learn does),
+the same exemplar refinement and the same gapless label numbering.
+
+Differences, all deliberate:
+
+- scikit-learn adds random noise of relative size ``eps`` to S to break ties (from the global numpy RNG
+  by default); here the noise is a fixed pattern: the draws scikit-learn makes with ``random_state=0``.
+  Equal inputs give equal outputs, and the labels equal ``AffinityPropagation(random_state=0)``'s
+  (tests: randomised inputs where scikit-learn converges). With other seeds scikit-learn itself
+  differs on exact ties (for odd N the median preference equals one of the similarities).
+- Edge cases return without iterating, all deterministic:
+  N = 0 -> ``labels (0,)``, ``exemplars (0,)``; N = 1 -> one cluster;
+  all off-diagonal similarities equal (N = 2, all-equal points, ...) -> scikit-learn's rule: every point
+  its own cluster if the preference exceeds the similarity, else one cluster with exemplar 0.
+- Non-convergence within ``max_iter``: the exemplars of the last iteration are used (scikit-learn does
+  the same and warns); if there are none, ``labels`` are all -1 and ``exemplars`` is empty (as
+  scikit-learn). ``affinity_propagation_result`` also reports ``converged`` and ``n_iter``; no warnings.
+
+The per-iteration work is ~20 numpy calls on (N, N) arrays with preallocated buffers and flat
+``take``/``put`` instead of fancy indexing; there is no Python loop over points or clusters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_EPS = np.finfo(np.float64).eps
+_TINY = np.finfo(np.float64).tiny
+
+
+@dataclass(frozen=True)
+class APResult:
+    labels: np.ndarray  # (N,) int64, 0..M-1 (all -1 when no exemplar was found)
+    exemplars: np.ndarray  # (M,) int64 indices into X, sorted
+    converged: bool
+    n_iter: int
+
+
+def neg_sq_euclidean(X: np.ndarray) -> np.ndarray:
+    """(N, D) -> (N, N) ``-||x_i - x_j||^2``, computed as scikit-learn's ``euclidean_distances(squared=True)``
+    does (``|x|^2 - 2 x.y + |y|^2``, clipped at 0, exact zero diagonal), so both see the same ties."""
+    sq = np.einsum("ij,ij->i", X, X)
+    D = -2.0 * (X @ X.T)
+    D += sq[:, None]
+    D += sq[None, :]
+    np.maximum(D, 0.0, out=D)
+    np.fill_diagonal(D, 0.0)
+    return -D
+
+
+_PATTERN_N = 64
+_pattern_stream: list[np.ndarray] = []  # lazily filled, read-only: a constant, not state
+
+
+def _tie_break_pattern(n: int) -> np.ndarray:
+    """The fixed (n, n) tie-breaking pattern: the first n*n draws of ``RandomState(0).standard_normal``,
+    i.e. exactly the noise scikit-learn adds with ``random_state=0``. Deterministic; cached up to N = 64."""
+    if n > _PATTERN_N:
+        return np.random.RandomState(0).standard_normal((n, n))
+    if not _pattern_stream:
+        stream = np.random.RandomState(0).standard_normal(_PATTERN_N * _PATTERN_N)
+        stream.flags.writeable = False
+        _pattern_stream.append(stream)
+    return _pattern_stream[0][: n * n].reshape(n, n)
+
+
+def _equal_case(S: np.ndarray, preference: float) -> APResult | None:
+    n = S.shape[0]
+    off = S[~np.eye(n, dtype=bool)]
+    if n > 1 and not np.all(off == off[0]):
+        return None
+    if n > 1 and preference > off[0]:  # every point its own exemplar
+        return APResult(np.arange(n), np.arange(n), True, 0)
+    return APResult(np.zeros(n, dtype=np.int64), np.zeros(1, dtype=np.int64), True, 0)
+
+
+def affinity_propagation_result(
+    X: np.ndarray,
+    damping: float = 0.5,
+    preference: float | None = None,
+    max_iter: int = 200,
+    convergence_iter: int = 15,
+) -> APResult:
+    """Cluster the rows of ``X`` (N, D); see the module docstring for semantics and edge cases."""
+    if not 0.5 <= damping < 1.0:
+        raise ValueError(f"damping must be in [0.5, 1), got {damping}")
+    if max_iter < 1 or convergence_iter < 1:
+        raise ValueError(f"max_iter and convergence_iter must be >= 1, got {max_iter}, {convergence_iter}")
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2:
+        raise ValueError(f"X must have shape (N, D), got {X.shape}")
+    n = X.shape[0]
+    if n == 0:
+        return APResult(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), True, 0)
+    if not np.all(np.isfinite(X)):
+        raise ValueError("X contains NaN or inf")
+    S = neg_sq_euclidean(X)
+    pref = float(np.median(S)) if preference is None else float(preference)
+    eq = _equal_case(S, pref)
+    if eq is not None:
+        return eq
+    np.fill_diagonal(S, pref)
+    S += (_EPS * S + _TINY * 100.0) * _tie_break_pattern(n)
+    labels, exemplars, converged, n_iter = _iterate(S, damping, max_iter, convergence_iter)
+    return APResult(labels, exemplars, converged, n_iter)
+
+
+def affinity_propagation(
+    X: np.ndarray,
+    damping: float = 0.5,
+    preference: float | None = None,
+    max_iter: int = 200,
+    convergence_iter: int = 15,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(labels (N,), exemplar_indices (M,))`` of the rows of ``X`` (N, D), as scikit-learn's
+    ``AffinityPropagation(damping, preference, max_iter, convergence_iter).fit(X)`` gives
+    ``(labels_, cluster_centers_indices_)``."""
+    r = affinity_propagation_result(X, damping, preference, max_iter, convergence_iter)
+    return r.labels, r.exemplars
+
+
+def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int):
+    """scikit-learn's damped message passing, with preallocated buffers and flat take/put (the cost is the
+    ~25 numpy calls per iteration, not the arithmetic, for N <= 50)."""
+    n = S.shape[0]
+    keep, new = damping, 1.0 - damping
+    A, R, tmp = np.zeros((n, n)), np.zeros((n, n)), np.empty((n, n))
+    tmp_flat, S_flat, R_flat, A_flat = tmp.reshape(-1), S.reshape(-1), R.reshape(-1), A.reshape(-1)
+    diag = np.arange(n) * (n + 1)  # flat indices of the diagonal
+    row0 = np.arange(n) * n
+    Y = np.empty((n, 1))  # row max of A + S, as a column for broadcasting
+    Y_flat = Y.reshape(-1)
+    Y2, R_d, dA, E_val = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    I, I2 = np.empty(n, dtype=np.intp), np.empty(n, dtype=np.intp)
+    add, sub, maximum, mul, greater = np.add, np.subtract, np.maximum, np.multiply, np.greater
+    argmax, col_sum, take_t, put_t = tmp.argmax, np.add.reduce, tmp_flat.take, tmp_flat.put
+    E = np.zeros(n, dtype=bool)
+    E_prev = b""
+    stable = 0  # consecutive iterations with an unchanged exemplar set
+    converged = False
+    for it in range(max_iter):
+        # responsibilities: r(i,k) = s(i,k) - max_{k' != k} (a(i,k') + s(i,k'))
+        add(A, S, out=tmp)
+        argmax(axis=1, out=I)
+        add(I, row0, out=I)  # flat index of each row's max
+        take_t(I, out=Y_flat)
+        put_t(I, -np.inf)
+        argmax(axis=1, out=I2)
+        add(I2, row0, out=I2)
+        take_t(I2, out=Y2)
+        sub(S, Y, out=tmp)
+        sub(S_flat.take(I), Y2, out=Y2)
+        put_t(I, Y2)
+        mul(tmp, new, out=tmp)
+        mul(R, keep, out=R)
+        add(R, tmp, out=R)
+        # availabilities: a(i,k) = min(0, r(k,k) + sum_{i' not in {i,k}} max(0, r(i',k))),
+        # a(k,k) = sum_{i' != k} max(0, r(i',k))
+        maximum(R, 0.0, out=tmp)
+        R_flat.take(diag, out=R_d)
+        put_t(diag, R_d)
+        sub(tmp, col_sum(tmp, axis=0), out=tmp)  # -A_new before the clip
+        take_t(diag, out=dA)
+        maximum(tmp, 0.0, out=tmp)
+        put_t(diag, dA)
+        mul(tmp, new, out=tmp)
+        mul(A, keep, out=A)
+        sub(A, tmp, out=A)
+        A_flat.take(diag, out=E_val)
+        add(E_val, R_d, out=E_val)
+        greater(E_val, 0.0, out=E)
+        E_bytes = E.tobytes()
+        stable = stable + 1 if E_bytes == E_prev else 0
+        E_prev = E_bytes
+        if it >= convergence_iter and stable >= convergence_iter - 1 and E.any():
+            converged = True
+            break
+    labels, exemplars = _assign(S, np.flatnonzero(E))
+    return labels, exemplars, converged, it + 1
+
+
+def _assign(S: np.ndarray, I: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """scikit-learn's final step: assign to the most similar exemplar, refine each cluster's exemplar to
+    the member maximising the summed similarity of its members, re-assign, number labels 0..M-1."""
+    n, K = S.shape[0], I.size
+    if K == 0:
+        return np.full(n, -1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    c = S[:, I].argmax(axis=1)
+    c[I] = np.arange(K)
+    onehot = c[None, :] == np.arange(K)[:, None]  # (K, N): member j of cluster k
+    score = onehot.astype(np.float64) @ S  # (K, N): sum over members i of S[i, j]
+    score[~onehot] = -np.inf
+    I = score.argmax(axis=1)
+    c = S[:, I].argmax(axis=1)
+    c[I] = np.arange(K)
+    labels = I[c]
+    exemplars = np.unique(labels)
+    return np.searchsorted(exemplars, labels).astype(np.int64), exemplars.astype(np.int64)

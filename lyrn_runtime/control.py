@@ -1,0 +1,104 @@
+"""The velocity control law applied to the network's raw prediction, as pure functions.
+
+Per frame: ``u_hat`` (6,) rad/s (the chosen cluster's mean u) -> momentum
+``u_bar_t = eta * u_bar_(t-1) + (1 - eta) * u_hat_t`` (paper, section V, eta = 0.6) -> gain ->
+per-joint velocity clamp ``|qd_i| <= qd_max_i`` -> per-joint acceleration clamp
+``|qd_i - qd_prev_i| <= qdd_max_i * dt``. Without a target the command decays to zero
+(``u_hat = 0`` through the momentum, then ``decay``). Every function returns a new array.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lyrn_runtime.kinematics import QD_MAX, QDD_MAX
+
+
+def _vec6(name: str, v) -> np.ndarray:
+    a = np.broadcast_to(np.asarray(v, dtype=float), (6,)).copy()
+    if not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"{name} must be 6 positive finite values, got {a.tolist()}")
+    return a
+
+
+@dataclass
+class ControlConfig:
+    """Control-law parameters, validated on construction (bounds and units in the messages)."""
+
+    eta: float = 0.6  # momentum in [0, 1); 0 = no momentum (paper: 0.6)
+    gain: float = 1.0  # dimensionless multiplier of u_bar, in (0, 10]
+    qd_max: np.ndarray = field(default_factory=lambda: QD_MAX.copy())  # (6,) rad/s, <= UR5 QD_MAX
+    qdd_max: np.ndarray = field(default_factory=lambda: QDD_MAX.copy())  # (6,) rad/s^2
+    dt: float = 0.02  # s, nominal time between two policy steps (camera frame period, 50 Hz)
+    decay: float = 0.5  # per-step factor on the command without a target, in [0, 1)
+    zero_below: float = 1e-3  # rad/s: a decaying command below this (max |qd_i|) is set to exactly zero
+    v_converged: float = 5e-4  # cLf value below which a frame counts as converged (V units: m^2-like, >= 0)
+    k_converged: int = 5  # consecutive converged frames to report ``converged`` (>= 1)
+
+    def __post_init__(self):
+        if not 0.0 <= self.eta < 1.0:
+            raise ValueError(f"eta must be in [0, 1) (dimensionless momentum), got {self.eta}")
+        if not 0.0 < self.gain <= 10.0:
+            raise ValueError(f"gain must be in (0, 10] (dimensionless), got {self.gain}")
+        self.qd_max = _vec6("qd_max (rad/s)", self.qd_max)
+        if np.any(self.qd_max > QD_MAX + 1e-9):
+            raise ValueError(f"qd_max must not exceed the UR5 limit {QD_MAX.tolist()} rad/s, got {self.qd_max}")
+        self.qdd_max = _vec6("qdd_max (rad/s^2)", self.qdd_max)
+        if not 1e-4 <= self.dt <= 1.0:
+            raise ValueError(f"dt must be in [1e-4, 1] s, got {self.dt}")
+        if not 0.0 <= self.decay < 1.0:
+            raise ValueError(f"decay must be in [0, 1) (per step), got {self.decay}")
+        if not 0.0 <= self.zero_below < 0.1:
+            raise ValueError(f"zero_below must be in [0, 0.1) rad/s, got {self.zero_below}")
+        if not 0.0 <= self.v_converged:
+            raise ValueError(f"v_converged must be >= 0 (cLf value), got {self.v_converged}")
+        if int(self.k_converged) != self.k_converged or self.k_converged < 1:
+            raise ValueError(f"k_converged must be an integer >= 1 (frames), got {self.k_converged}")
+
+
+def momentum(u_bar_prev: np.ndarray, u_hat: np.ndarray, eta: float) -> np.ndarray:
+    """``eta * u_bar_prev + (1 - eta) * u_hat`` (6,) rad/s."""
+    return eta * np.asarray(u_bar_prev, float) + (1.0 - eta) * np.asarray(u_hat, float)
+
+
+def apply_gain(u: np.ndarray, gain: float) -> np.ndarray:
+    return gain * np.asarray(u, float)
+
+
+def clamp_velocity(qd: np.ndarray, qd_max: np.ndarray) -> np.ndarray:
+    """Per-joint clip to ``[-qd_max, qd_max]`` rad/s (joints clipped independently)."""
+    return np.clip(np.asarray(qd, float), -qd_max, qd_max)
+
+
+def clamp_acceleration(qd: np.ndarray, qd_prev: np.ndarray, qdd_max: np.ndarray, dt: float) -> np.ndarray:
+    """Per-joint clip of the change from ``qd_prev`` to ``[-qdd_max * dt, qdd_max * dt]`` rad/s."""
+    qd_prev = np.asarray(qd_prev, float)
+    step = np.asarray(qdd_max, float) * float(dt)
+    return qd_prev + np.clip(np.asarray(qd, float) - qd_prev, -step, step)
+
+
+def decay(qd: np.ndarray, factor: float, zero_below: float) -> np.ndarray:
+    """``factor * qd``, exactly zero once ``max |qd_i| < zero_below`` rad/s."""
+    out = factor * np.asarray(qd, float)
+    return np.zeros(6) if float(np.max(np.abs(out))) < zero_below else out
+
+
+def command(u_hat: np.ndarray | None, u_bar_prev: np.ndarray, qd_prev: np.ndarray, cfg: ControlConfig,
+            dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One control step: ``(qd (6,) rad/s to send, u_bar (6,) new momentum state)``.
+
+    ``u_hat = None`` (no target): the momentum state decays (``decay``) and so does the command.
+    The acceleration clamp uses ``dt`` (s since the previous step; ``cfg.dt`` when None).
+    """
+    dt = cfg.dt if dt is None else float(dt)
+    if u_hat is None:
+        u_bar = decay(u_bar_prev, cfg.decay, cfg.zero_below / cfg.gain)
+    else:
+        u_bar = momentum(u_bar_prev, u_hat, cfg.eta)
+    qd = clamp_velocity(apply_gain(u_bar, cfg.gain), cfg.qd_max)
+    qd = clamp_acceleration(qd, qd_prev, cfg.qdd_max, dt)
+    if u_hat is None and float(np.max(np.abs(qd))) < cfg.zero_below:
+        qd = np.zeros(6)
+    return qd, u_bar

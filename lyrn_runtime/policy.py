@@ -1,0 +1,375 @@
+"""The ONNX edge policy: one camera frame and the joint angles in, a joint-velocity command out.
+
+``Policy.step(image_bgr, q)``: shared preprocessing (crop + resize + RGB) -> onnxruntime ->
+cells with IoC > threshold -> affinity propagation over their 7-vectors ``(V, u)`` -> per-cluster
+means -> the cluster with minimum V -> momentum -> gain -> velocity and acceleration clamps
+(``lyrn_runtime.control``). Everything the policy needs is read from the ONNX file's
+``metadata_props`` (keys in docs/DESIGN.md). No threads, no globals, no torch.
+
+``Policy.step`` never raises on bad input: a NaN or wrong-shaped ``q``, a frame of the wrong shape or
+dtype, or a non-finite network output give ``status="stopped"``, zero velocity and a ``reason``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lyrn_runtime.cluster import affinity_propagation
+from lyrn_runtime.control import ControlConfig, command
+from lyrn_runtime.preprocess import CropResize, check_frame, preprocess, to_network_input
+
+STATUSES = ("tracking", "no_target", "converged", "stopped")
+
+#: metadata_props keys the runtime requires (all strings; JSON where structured), see docs/DESIGN.md.
+REQUIRED_KEYS = (
+    "lyrn.version", "lyrn.preset", "lyrn.input_size", "lyrn.grid", "lyrn.crop", "lyrn.full_size",
+    "lyrn.resize", "lyrn.channel_order", "lyrn.normalisation", "lyrn.ioc_threshold", "lyrn.momentum_eta",
+    "lyrn.config_digest", "lyrn.lambda_diff", "lyrn.T_flange_tcp", "lyrn.opset",
+)
+
+
+class PolicyLoadError(RuntimeError):
+    """The ONNX file is missing, unreadable, not a lyrn model, or lacks a metadata key (named)."""
+
+
+@dataclass(frozen=True)
+class ModelMeta:
+    """The parsed ``metadata_props`` of a lyrn ONNX model."""
+
+    version: str
+    preset: str
+    input_size: int  # px, square network input
+    grid: int  # S, output cells per side
+    crop: tuple  # (x0, y0, w, h) px in the full frame
+    full_size: tuple  # (W, H) px of the full frame
+    resize: str
+    channel_order: str
+    normalisation: str
+    ioc_threshold: float
+    momentum_eta: float
+    config_digest: str
+    lambda_diff: float
+    T_flange_tcp: np.ndarray  # (4, 4)
+    opset: int
+    extra: dict = field(default_factory=dict)  # any other lyrn.* keys, as strings
+
+    @classmethod
+    def from_props(cls, props: dict, source: str = "model") -> ModelMeta:
+        missing = [k for k in REQUIRED_KEYS if k not in props]
+        if missing:
+            raise PolicyLoadError(f"{source}: metadata_props lacks {missing} (was it written by 'lyrn export'?)")
+
+        def parse(key, fn):
+            try:
+                return fn(props[key])
+            except (ValueError, TypeError, json.JSONDecodeError) as e:
+                raise PolicyLoadError(f"{source}: metadata {key}={props[key]!r} is invalid: {e}") from None
+
+        T = parse("lyrn.T_flange_tcp", lambda s: np.asarray(json.loads(s), dtype=float).reshape(4, 4))
+        meta = cls(
+            version=props["lyrn.version"], preset=props["lyrn.preset"],
+            input_size=parse("lyrn.input_size", int), grid=parse("lyrn.grid", int),
+            crop=parse("lyrn.crop", lambda s: tuple(int(v) for v in json.loads(s))),
+            full_size=parse("lyrn.full_size", lambda s: tuple(int(v) for v in json.loads(s))),
+            resize=props["lyrn.resize"], channel_order=props["lyrn.channel_order"],
+            normalisation=props["lyrn.normalisation"],
+            ioc_threshold=parse("lyrn.ioc_threshold", float), momentum_eta=parse("lyrn.momentum_eta", float),
+            config_digest=props["lyrn.config_digest"], lambda_diff=parse("lyrn.lambda_diff", float),
+            T_flange_tcp=T, opset=parse("lyrn.opset", int),
+            extra={k: v for k, v in props.items() if k.startswith("lyrn.") and k not in REQUIRED_KEYS},
+        )
+        if meta.channel_order != "RGB":
+            raise PolicyLoadError(f"{source}: lyrn.channel_order must be 'RGB', got {meta.channel_order!r}")
+        if len(meta.crop) != 4 or len(meta.full_size) != 2:
+            raise PolicyLoadError(f"{source}: lyrn.crop needs 4 values and lyrn.full_size 2")
+        if not 0.0 <= meta.ioc_threshold < 1.0 or not 0.0 <= meta.momentum_eta < 1.0:
+            raise PolicyLoadError(f"{source}: ioc_threshold and momentum_eta must be in [0, 1)")
+        return meta
+
+    def to_props(self) -> dict:
+        """The inverse of ``from_props`` (what ``lyrn export`` writes)."""
+        props = {
+            "lyrn.version": self.version, "lyrn.preset": self.preset, "lyrn.input_size": str(self.input_size),
+            "lyrn.grid": str(self.grid), "lyrn.crop": json.dumps(list(self.crop)),
+            "lyrn.full_size": json.dumps(list(self.full_size)), "lyrn.resize": self.resize,
+            "lyrn.channel_order": self.channel_order, "lyrn.normalisation": self.normalisation,
+            "lyrn.ioc_threshold": repr(float(self.ioc_threshold)), "lyrn.momentum_eta": repr(float(self.momentum_eta)),
+            "lyrn.config_digest": self.config_digest, "lyrn.lambda_diff": repr(float(self.lambda_diff)),
+            "lyrn.T_flange_tcp": json.dumps(np.asarray(self.T_flange_tcp, float).tolist()),
+            "lyrn.opset": str(self.opset),
+        }
+        props.update(self.extra)
+        return props
+
+    @property
+    def crop_resize(self) -> CropResize:
+        return CropResize(crop=self.crop, full_size=self.full_size, input_size=self.input_size)
+
+
+@dataclass
+class Command:
+    """One policy step's output. ``qd`` is what to send with ``speedJ``."""
+
+    qd: np.ndarray  # (6,) rad/s joint velocity command (zeros unless tracking or decaying)
+    clf: float | None  # predicted cLf value V of the followed cluster (None without a target)
+    status: str  # tracking | no_target | converged | stopped
+    reason: str = ""  # why (always set for stopped)
+    n_cells: int = 0  # cells with IoC > threshold
+    clusters: int = 0  # clusters among them
+    chosen: int | None = None  # index of the followed cluster
+    u_hat: np.ndarray | None = None  # (6,) rad/s raw mean u of the followed cluster (before momentum)
+    cluster_V: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,) mean V per cluster
+    cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))  # (n, 2) (row, col)
+    labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (n,) cluster per cell
+    timings: dict = field(default_factory=dict)  # stage -> seconds (preprocess, inference, postprocess, ...)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Result of threshold + clustering + min-V selection on one output grid."""
+
+    cells: np.ndarray  # (n, 2) (row, col) of cells with IoC > threshold
+    labels: np.ndarray  # (n,) cluster of each kept cell
+    cluster_V: np.ndarray  # (M,) mean V
+    cluster_u: np.ndarray  # (M, 6) mean u, rad/s
+    chosen: int | None  # argmin cluster_V, None when n = 0
+
+
+def select_target(ioc: np.ndarray, V: np.ndarray, u: np.ndarray, threshold: float,
+                  damping: float = 0.5) -> Selection:
+    """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
+    average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
+    If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster."""
+    rows, cols = np.nonzero(ioc > threshold)
+    n = rows.size
+    if n == 0:
+        return Selection(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None)
+    X = np.empty((n, 7))
+    X[:, 0] = V[rows, cols]
+    X[:, 1:] = u[rows, cols]
+    labels, _ = affinity_propagation(X, damping=damping)
+    if labels.size and labels[0] < 0:
+        labels = np.arange(n)
+    M = int(labels.max()) + 1
+    onehot = (labels[None, :] == np.arange(M)[:, None]).astype(np.float64)  # (M, n)
+    means = (onehot @ X) / onehot.sum(axis=1, keepdims=True)  # (M, 7)
+    chosen = int(np.argmin(means[:, 0]))
+    return Selection(np.stack([rows, cols], 1).astype(np.int64), labels, means[:, 0], means[:, 1:], chosen)
+
+
+def check_q(q) -> tuple[np.ndarray | None, str | None]:
+    """``(q (6,) float64, None)`` when usable, else ``(None, reason)``."""
+    try:
+        a = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        return None, f"q is not numeric: {e}"
+    if a.shape != (6,):
+        return None, f"q must have shape (6,) rad, got {a.shape}"
+    if not np.all(np.isfinite(a)):
+        return None, f"q contains NaN or inf: {a.tolist()}"
+    return a, None
+
+
+class _ControlState:
+    """Momentum and convergence bookkeeping shared by the network policy and the oracle."""
+
+    def __init__(self, control: ControlConfig):
+        self.control = control
+        self.reset()
+
+    def reset(self) -> None:
+        self.u_bar = np.zeros(6)  # (6,) rad/s momentum state
+        self.qd_prev = np.zeros(6)  # (6,) rad/s last command
+        self.n_below = 0  # consecutive frames with V < v_converged
+
+    def stop(self, reason: str, **kw) -> Command:
+        self.reset()
+        return Command(qd=np.zeros(6), clf=None, status="stopped", reason=reason, **kw)
+
+    def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None, **kw) -> Command:
+        cfg = self.control
+        if u_hat is None:
+            self.n_below = 0
+            qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
+            self.qd_prev = qd
+            return Command(qd=qd, clf=None, status="no_target", reason="no cell above the IoC threshold", **kw)
+        self.n_below = self.n_below + 1 if clf < cfg.v_converged else 0
+        if self.n_below >= cfg.k_converged:
+            self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
+            return Command(qd=np.zeros(6), clf=clf, status="converged", u_hat=u_hat,
+                           reason=f"V < {cfg.v_converged:g} for {self.n_below} frames", **kw)
+        qd, self.u_bar = command(u_hat, self.u_bar, self.qd_prev, cfg, dt)
+        self.qd_prev = qd
+        return Command(qd=qd, clf=clf, status="tracking", u_hat=u_hat, **kw)
+
+
+def make_session_options(threads: int):
+    """onnxruntime options tuned for one small model at batch 1 on a few CPU cores."""
+    import onnxruntime as ort
+
+    if int(threads) < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.enable_mem_pattern = True
+    so.enable_cpu_mem_arena = True
+    so.log_severity_level = 3
+    return so
+
+
+class Policy:
+    """The LyRN edge policy. Build with ``Policy.load(path)``; ``Policy(meta)`` (no session) gives the
+    post-processing path only (``postprocess``), for tests and offline analysis."""
+
+    def __init__(self, meta: ModelMeta, session=None, control: ControlConfig | None = None,
+                 ioc_threshold: float | None = None):
+        self.meta = meta
+        self.session = session
+        self.control = control if control is not None else ControlConfig(eta=meta.momentum_eta)
+        self.ioc_threshold = meta.ioc_threshold if ioc_threshold is None else float(ioc_threshold)
+        if not 0.0 <= self.ioc_threshold < 1.0:
+            raise ValueError(f"ioc_threshold must be in [0, 1), got {self.ioc_threshold}")
+        self.crop_resize = meta.crop_resize
+        self._state = _ControlState(self.control)
+        if session is not None:
+            self._check_session(session)
+
+    # -- construction --------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path, threads: int = 2, control: ControlConfig | None = None,
+             ioc_threshold: float | None = None, providers: Sequence[str] = ("CPUExecutionProvider",)) -> Policy:
+        """Open ``path`` with onnxruntime (``threads`` intra-op threads, all graph optimisations) and read
+        the lyrn metadata. Raises ``PolicyLoadError`` with the reason for a missing or corrupt file."""
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise PolicyLoadError(f"model file {path} does not exist (export one with 'lyrn export')")
+        try:
+            sess = ort.InferenceSession(str(path), sess_options=make_session_options(threads),
+                                        providers=list(providers))
+        except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
+            raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
+        meta = ModelMeta.from_props(dict(sess.get_modelmeta().custom_metadata_map), source=str(path))
+        return cls(meta, session=sess, control=control, ioc_threshold=ioc_threshold)
+
+    def _check_session(self, sess) -> None:
+        ins = {i.name: i for i in sess.get_inputs()}
+        outs = [o.name for o in sess.get_outputs()]
+        if set(ins) != {"image", "q"} or not {"ioc", "V", "u"} <= set(outs):
+            raise PolicyLoadError(f"model inputs {sorted(ins)} / outputs {outs} are not lyrn's "
+                                  "(image, q) -> (ioc, V, u)")
+        self._out_names = ["ioc", "V", "u"]
+
+    # -- state ---------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Clear the momentum, the last command and the convergence counter."""
+        self._state.reset()
+
+    @property
+    def T_flange_tcp(self) -> np.ndarray:
+        return self.meta.T_flange_tcp
+
+    # -- the step --------------------------------------------------------------------------------
+    def infer(self, image_rgb: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Network only: (S_in, S_in, 3) uint8 RGB and q (6,) -> ioc (S,S), V (S,S), u (S,S,6)."""
+        if self.session is None:
+            raise RuntimeError("this Policy has no onnxruntime session (build it with Policy.load)")
+        feeds = {"image": to_network_input(image_rgb), "q": np.asarray(q, np.float32).reshape(1, 6)}
+        ioc, V, u = self.session.run(self._out_names, feeds)
+        return ioc[0], V[0], u[0]
+
+    def step(self, image_bgr: np.ndarray, q: np.ndarray, dt: float | None = None) -> Command:
+        """One frame: (H, W, 3) uint8 BGR full camera frame (any scale of ``full_size``) and q (6,) rad
+        -> ``Command``. ``dt``: s since the previous step (acceleration clamp; default control.dt)."""
+        t0 = time.perf_counter()
+        q_ok, why = check_q(q)
+        if why is None:
+            why = check_frame(image_bgr)
+        if why is not None:
+            return self._state.stop(why, timings={"total": time.perf_counter() - t0})
+        try:
+            rgb = preprocess(image_bgr, self.crop_resize)
+        except ValueError as e:
+            return self._state.stop(f"frame rejected by preprocessing: {e}")
+        t1 = time.perf_counter()
+        try:
+            ioc, V, u = self.infer(rgb, q_ok)
+        except Exception as e:  # never raise inside the loop
+            return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
+        t2 = time.perf_counter()
+        cmd = self.postprocess(ioc, V, u, dt=dt)
+        cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, total=time.perf_counter() - t0)
+        return cmd
+
+    def postprocess(self, ioc: np.ndarray, V: np.ndarray, u: np.ndarray, dt: float | None = None) -> Command:
+        """Network outputs of one frame (ioc (S,S), V (S,S), u (S,S,6)) -> ``Command``, updating the momentum.
+        The path ``step`` takes after inference; usable without onnxruntime."""
+        t0 = time.perf_counter()
+        S = self.meta.grid
+        ioc, V, u = np.asarray(ioc), np.asarray(V), np.asarray(u)
+        if ioc.shape != (S, S) or V.shape != (S, S) or u.shape != (S, S, 6):
+            return self._state.stop(f"network outputs have shapes {ioc.shape}, {V.shape}, {u.shape}; "
+                                    f"expected ({S},{S}), ({S},{S}), ({S},{S},6)")
+        keep = ioc > self.ioc_threshold
+        if not (np.all(np.isfinite(ioc)) and np.all(np.isfinite(V[keep])) and np.all(np.isfinite(u[keep]))):
+            return self._state.stop("network output contains NaN or inf")
+        sel = select_target(ioc, V, u, self.ioc_threshold)
+        t1 = time.perf_counter()
+        extra = dict(n_cells=int(sel.cells.shape[0]), clusters=int(sel.cluster_V.size), chosen=sel.chosen,
+                     cluster_V=sel.cluster_V, cells=sel.cells, labels=sel.labels)
+        if sel.chosen is None:
+            cmd = self._state.advance(None, None, dt, **extra)
+        else:
+            cmd = self._state.advance(sel.cluster_u[sel.chosen].copy(), float(sel.cluster_V[sel.chosen]), dt,
+                                      **extra)
+        cmd.timings.update(postprocess=t1 - t0, control=time.perf_counter() - t1)
+        return cmd
+
+
+class OraclePolicy:
+    """Follows the ground-truth cLf control of the goal with the smallest V (the ``--oracle`` mode), with
+    the same momentum, gain, clamps and statuses as ``Policy``. ``goals()`` returns the current goal
+    frames ``T_base_goal`` (4, 4); the image is only checked, not used."""
+
+    def __init__(self, goals: Callable[[], Sequence[np.ndarray]], tcp: np.ndarray | None = None,
+                 control: ControlConfig | None = None):
+        from lyrn_runtime.kinematics import T_FLANGE_TCP
+
+        self.goals = goals
+        self.tcp = T_FLANGE_TCP if tcp is None else np.asarray(tcp, float)
+        self.control = control if control is not None else ControlConfig()
+        self._state = _ControlState(self.control)
+        self.T_flange_tcp = self.tcp
+
+    def reset(self) -> None:
+        self._state.reset()
+
+    def step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float | None = None) -> Command:
+        from lyrn_runtime.lyapunov import clf_control
+
+        t0 = time.perf_counter()
+        q_ok, why = check_q(q)
+        if why is None and image_bgr is not None:
+            why = check_frame(image_bgr)
+        if why is not None:
+            return self._state.stop(why)
+        goals = list(self.goals())
+        if not goals:
+            return self._state.advance(None, None, dt)
+        Vu = [clf_control(q_ok, T, tcp=self.tcp) for T in goals]
+        Vs = np.array([v for v, _ in Vu])
+        k = int(np.argmin(Vs))
+        cmd = self._state.advance(np.asarray(Vu[k][1], float), float(Vs[k]), dt, n_cells=len(goals),
+                                  clusters=len(goals), chosen=k, cluster_V=Vs)
+        cmd.timings["total"] = time.perf_counter() - t0
+        return cmd
