@@ -3,8 +3,8 @@
 Geometry: the camera's 768x768 workspace crop is resized to ``input_size``; the grid has
 ``grid`` x ``grid`` cells, so one cell covers ``768 / grid`` crop pixels. The runtime keeps only cells
 with IoC > 0.6, so every mug must cover at least one full cell: its projected 3D box must be at least
-two cells wide. With the shipped camera the smallest mug box over the workspace is ~111 crop px, so
-cells must be <= ~55 crop px (grid >= 14). ``tests/train/test_presets.py`` checks this on sampled scenes.
+two cells wide. With the shipped camera the smallest mug box over the workspace is ~107 crop px, so
+cells must be <= ~53 crop px (grid >= 15). ``tests/train/test_presets.py`` checks this on sampled scenes.
 
 - ``paper``: the published model: 416x416 input, 13x13 grid (stride 32), full ResNet18, C = 256.
   Cells of 59 crop px: with *this* camera a few far mugs fall under two cells; the paper's lab camera
