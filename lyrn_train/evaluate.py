@@ -1,0 +1,150 @@
+"""Offline metrics of paper Table I on a dataset split; the same function feeds the per-epoch log.
+
+Keys of ``offline_metrics`` (object cells = target ``ioc > 0``, as in the loss; ``*_conf`` = only the
+cells the runtime would keep, target ``ioc > 0.6``):
+- ``V_mae``, ``V_mre``, ``u_mae``, ``u_mre`` (MRE = |y - y^| / (|y| + 1e-3), u averaged over the 6 joints),
+  ``V_mae_conf``, ``u_mae_conf``;
+- ``diff_error``: mean |eq. 6 residual| over object cells and joints, without lambda_diff, at the
+  perturbation ``delta`` (default the schedule's floor, 0.003 rad, so epochs and runs compare);
+- ``ioc_precision``, ``ioc_recall``: predicted ``ioc^ > 0.6`` against target ``ioc > 0.6``; ``ioc_mae``;
+- ``n_samples``, ``n_object_cells``, ``score`` = 0.2 V_mae + u_mae (the ``best.pt`` criterion: eq. 4 weights).
+"""
+
+from __future__ import annotations
+
+import click
+import numpy as np
+import torch
+
+from lyrn_train.dataset import LyrnDataset
+from lyrn_train.loss import DELTA_MIN, LossConfig, TrainStep, differential_residuals
+
+IOC_THRESHOLD = 0.6  # the runtime's threshold (ONNX metadata lyrn.ioc_threshold)
+MRE_EPS = 1e-3
+
+
+def _batch_sums(out: dict, batch: dict, delta: float) -> dict:
+    obj = batch["ioc"] > 0
+    conf = batch["ioc"] > IOC_THRESHOLD
+    eV = (out["V"] - batch["V_cell"]).abs()  # (B, S, S)
+    eu = (out["u"] - batch["u_cell"]).abs()  # (B, S, S, 6)
+    r = differential_residuals(out["u"], out["V"], out["V_perturbed"], batch["JtQJ"], delta).abs()
+    pred = out["ioc"] > IOC_THRESHOLD
+    return {
+        "n_obj": obj.sum(),
+        "n_conf": conf.sum(),
+        "V_ae": eV[obj].sum(),
+        "V_re": (eV / (batch["V_cell"].abs() + MRE_EPS))[obj].sum(),
+        "u_ae": eu[obj].sum() / 6,
+        "u_re": (eu / (batch["u_cell"].abs() + MRE_EPS))[obj].sum() / 6,
+        "V_ae_conf": eV[conf].sum(),
+        "u_ae_conf": eu[conf].sum() / 6,
+        "diff": r[obj].sum() / 6,
+        "tp": (pred & conf).sum(),
+        "pred_pos": pred.sum(),
+        "ioc_ae": (out["ioc"] - batch["ioc"]).abs().sum(),
+        "cells": torch.tensor(obj.numel()),
+    }
+
+
+@torch.no_grad()
+def offline_metrics(
+    model,
+    dataset: LyrnDataset,
+    batch_size: int = 64,
+    delta: float = DELTA_MIN,
+    max_samples: int | None = None,
+    device: str = "cpu",
+) -> dict:
+    """Table I metrics of ``model`` on every sample of ``dataset`` (no augmentation); see module doc."""
+    was_training = model.training
+    model.eval()
+    step = TrainStep(model)
+    n = len(dataset) if max_samples is None else min(len(dataset), max_samples)
+    acc: dict = {}
+    for i in range(0, n, batch_size):
+        batch = dataset.batch(np.arange(i, min(n, i + batch_size)), device=device)
+        for k, v in _batch_sums(step(batch["image"], batch["q"], delta), batch, delta).items():
+            acc[k] = acc.get(k, 0.0) + float(v)
+    model.train(was_training)
+    return _finish(acc, n)
+
+
+def _finish(a: dict, n: int) -> dict:
+    n_obj, n_conf = max(a["n_obj"], 1.0), max(a["n_conf"], 1.0)
+    m = {
+        "V_mae": a["V_ae"] / n_obj,
+        "V_mre": a["V_re"] / n_obj,
+        "u_mae": a["u_ae"] / n_obj,
+        "u_mre": a["u_re"] / n_obj,
+        "V_mae_conf": a["V_ae_conf"] / n_conf,
+        "u_mae_conf": a["u_ae_conf"] / n_conf,
+        "diff_error": a["diff"] / n_obj,
+        "ioc_precision": a["tp"] / max(a["pred_pos"], 1.0),
+        "ioc_recall": a["tp"] / n_conf,
+        "ioc_mae": a["ioc_ae"] / max(a["cells"], 1.0),
+        "n_samples": n,
+        "n_object_cells": int(a["n_obj"]),
+    }
+    cfg = LossConfig()
+    m["score"] = cfg.lambda_V * m["V_mae"] + cfg.lambda_u * m["u_mae"]
+    return m
+
+
+@click.command("offline")
+@click.argument("ckpt", type=click.Path(exists=True, dir_okay=False))
+@click.option(
+    "--data",
+    "data",
+    required=True,
+    type=click.Path(exists=True, file_okay=False),
+    help="Dataset folder written by 'lyrn datagen' (manifest.json + shard-*.npz).",
+)
+@click.option(
+    "--split",
+    type=click.Choice(["val", "train"]),
+    default="val",
+    show_default=True,
+    help="Which split to evaluate (scene-level 90/10 split of the dataset).",
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Write the metrics here (JSON; V dimensionless, u in rad/s, delta in rad).",
+)
+@click.option(
+    "--batch-size", type=click.IntRange(1), default=64, show_default=True, help="Samples per batch."
+)
+@click.option(
+    "--delta",
+    type=click.FloatRange(min=0, min_open=True),
+    default=DELTA_MIN,
+    show_default=True,
+    help="Joint perturbation of the differential-error metric, rad.",
+)
+@click.option(
+    "--max-samples", type=click.IntRange(1), default=None, help="Evaluate only the first N samples."
+)
+@click.option(
+    "--threads", type=click.IntRange(1), default=2, show_default=True, help="CPU threads for torch."
+)
+def offline_cmd(ckpt, data, split, json_path, batch_size, delta, max_samples, threads):
+    """Table I metrics (MAE/MRE of V and u, differential error, IoC precision/recall at 0.6) of CKPT."""
+    import json
+
+    from calibration.io import atomic_write_text
+    from lyrn_train.network import load_checkpoint
+
+    torch.set_num_threads(threads)
+    model, ck = load_checkpoint(ckpt)
+    ds = LyrnDataset(data, split, preset=model.preset, max_samples=max_samples)
+    m = offline_metrics(model, ds, batch_size=batch_size, delta=delta)
+    m.update(
+        {"checkpoint": str(ckpt), "epoch": ck.get("epoch"), "data": str(data), "split": split, "delta": delta}
+    )
+    for k in ("V_mae", "V_mre", "u_mae", "u_mre", "diff_error", "ioc_precision", "ioc_recall"):
+        click.echo(f"{k:>14s}: {m[k]:.5f}")
+    if json_path:
+        atomic_write_text(json_path, json.dumps(m, indent=2))

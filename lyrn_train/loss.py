@@ -1,0 +1,129 @@
+"""The LyRN training loss: ``L = L_reg (eq. 4) + L_diff (eq. 6)``.
+
+Batch tensors (``lyrn_train.dataset``): ``ioc`` (B, S, S) target IoC, ``V_cell`` (B, S, S) and
+``u_cell`` (B, S, S, 6) the cLf value and control of each cell's ``owner`` instance, ``JtQJ`` (B, 6, 6),
+``q`` (B, 6). Object cells are ``ioc > 0``; all sums run over the whole batch and are divided by the
+batch's object-cell (or no-object-cell) count.
+
+- ``L_reg = 1/N_obj sum_obj (lambda_V |V - V^| + lambda_u/6 sum_j |u_j - u^_j| + lambda_obj |C - C^|)
+  + lambda_noobj / N_noobj sum_noobj |C - C^|``.
+- ``L_diff = lambda_diff / (6 N_obj) sum_obj sum_i |e_i^T JtQJ u^ + (V^(q + d e_i) - V^(q)) / d|``:
+  the Siamese pass of paper Fig. 2: the head re-evaluated at the six perturbed joint vectors on the SAME
+  image features (one batched head call of 6B rows); gradients flow through both branches.
+- ``delta_schedule(epoch)``: d = 0.05 rad, minus 0.002 rad per epoch, floor 0.003 rad (paper IV-C).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+DELTA_START = 0.05  # rad, perturbation at epoch 0
+DELTA_STEP = 0.002  # rad, decrease per epoch
+DELTA_MIN = 0.003  # rad, floor (also the perturbation of the offline differential-error metric)
+
+
+def delta_schedule(epoch: int) -> float:
+    """Joint perturbation d (rad) used by L_diff during epoch ``epoch`` (0-based)."""
+    return max(DELTA_MIN, DELTA_START - DELTA_STEP * int(epoch))
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of eq. 4 and eq. 6 (paper IV-C). ``lambda_diff = 0`` is the vanilla-regression baseline
+    and skips the Siamese pass."""
+
+    lambda_V: float = 0.2
+    lambda_u: float = 1.0  # divided by 6 in the loss (mean over the joints)
+    lambda_obj: float = 0.8
+    lambda_noobj: float = 0.08
+    lambda_diff: float = 0.1
+
+    def __post_init__(self):
+        for name in ("lambda_V", "lambda_u", "lambda_obj", "lambda_noobj", "lambda_diff"):
+            v = getattr(self, name)
+            if not (v >= 0.0 and v < float("inf")):
+                raise ValueError(f"LossConfig.{name} must be finite and >= 0, got {v}")
+
+
+def perturbed_q(q: torch.Tensor, delta: float) -> torch.Tensor:
+    """(B, 6) -> (6 * B, 6): row ``i * B + b`` is ``q_b + delta e_i``."""
+    eye = torch.eye(6, dtype=q.dtype, device=q.device)
+    return (q[None] + delta * eye[:, None, :]).reshape(-1, 6)
+
+
+def siamese_values(model, emb: torch.Tensor, q: torch.Tensor, delta: float) -> torch.Tensor:
+    """V^ at ``q + delta e_i`` on the same embedding: (B, H, S, S), (B, 6) -> (B, S, S, 6)."""
+    B = q.shape[0]
+    emb6 = emb.repeat(6, 1, 1, 1)  # (6B, H, S, S), block i = perturbation of joint i
+    _, V6, _ = model.head_embedded(emb6, perturbed_q(q, delta))  # (6B, S, S)
+    return V6.reshape(6, B, *V6.shape[1:]).permute(1, 2, 3, 0)  # (B, S, S, 6)
+
+
+class TrainStep(nn.Module):
+    """The training-time forward: both Siamese branches in one ``forward`` so DistributedDataParallel
+    sees every parameter use. Returns ``{"ioc", "V", "u"[, "V_perturbed"]}``."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: torch.Tensor, q: torch.Tensor, delta: float | None = None) -> dict:
+        emb = self.model.embed(self.model.features(image))  # (B, H, S, S)
+        ioc, V, u = self.model.head_embedded(emb, q)
+        out = {"ioc": ioc, "V": V, "u": u}
+        if delta is not None:
+            out["V_perturbed"] = siamese_values(self.model, emb, q, delta)
+        return out
+
+
+def differential_residuals(u_hat, V_hat, V_perturbed, JtQJ, delta: float) -> torch.Tensor:
+    """Eq. 6 residuals (B, S, S, 6): ``(JtQJ u^)_i + (V^(q + d e_i) - V^(q)) / d``."""
+    Ju = torch.einsum("bij,bxyj->bxyi", JtQJ, u_hat)  # (B, S, S, 6)
+    return Ju + (V_perturbed - V_hat[..., None]) / delta
+
+
+def reg_terms(out: dict, batch: dict) -> dict:
+    """Unweighted per-term means of eq. 4 (tensors)."""
+    obj = (batch["ioc"] > 0).to(out["V"].dtype)  # (B, S, S)
+    noobj = 1.0 - obj
+    n_obj, n_noobj = obj.sum().clamp(min=1.0), noobj.sum().clamp(min=1.0)
+    c_err = (batch["ioc"] - out["ioc"]).abs()
+    return {
+        "V": (obj * (batch["V_cell"] - out["V"]).abs()).sum() / n_obj,
+        "u": (obj[..., None] * (batch["u_cell"] - out["u"]).abs()).sum() / (6.0 * n_obj),
+        "obj": (obj * c_err).sum() / n_obj,
+        "noobj": (noobj * c_err).sum() / n_noobj,
+    }
+
+
+def diff_term(out: dict, batch: dict, delta: float) -> torch.Tensor:
+    """Mean |eq. 6 residual| over object cells and the 6 joints (without lambda_diff)."""
+    obj = (batch["ioc"] > 0).to(out["V"].dtype)
+    r = differential_residuals(out["u"], out["V"], out["V_perturbed"], batch["JtQJ"], delta)
+    return (obj[..., None] * r.abs()).sum() / (6.0 * obj.sum().clamp(min=1.0))
+
+
+def lyrn_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig(), delta: float | None = None):
+    """(total, terms): ``terms`` holds the unweighted ``V, u, obj, noobj, diff`` means and the weighted
+    ``reg`` and ``total`` (all detached). ``out`` comes from ``TrainStep``; ``V_perturbed`` (and
+    ``delta``) are needed only when ``cfg.lambda_diff > 0``."""
+    t = reg_terms(out, batch)
+    reg = (
+        cfg.lambda_V * t["V"]
+        + cfg.lambda_u * t["u"]
+        + cfg.lambda_obj * t["obj"]
+        + cfg.lambda_noobj * t["noobj"]
+    )
+    total = reg
+    if cfg.lambda_diff > 0:
+        if delta is None or "V_perturbed" not in out:
+            raise ValueError(
+                "lambda_diff > 0 needs the Siamese outputs: call TrainStep(model)(image, q, delta)"
+            )
+        t["diff"] = diff_term(out, batch, delta)
+        total = reg + cfg.lambda_diff * t["diff"]
+    t["reg"], t["total"] = reg, total
+    return total, {k: v.detach() for k, v in t.items()}

@@ -1,0 +1,231 @@
+"""The LyRN grid network (paper Fig. 1): ResNet18 -> FPN over conv3..conv5 -> joint angles tiled over
+the grid -> two 1x1 branches (IoC score; cLf value V and control u).
+
+Shapes use B = batch, S = output grid (``preset.grid``), C = ``preset.fpn_channels``,
+H = ``preset.head_hidden``.
+
+- Input image (B, 3, S_in, S_in) float32 RGB in [0, 1]; ImageNet mean/std normalisation is inside.
+- Backbone parameter names and (at full width) shapes are those of torchvision's ``resnet18``
+  (``backbone.conv1``, ``backbone.bn1``, ``backbone.layer1..4`` of BasicBlocks), so a local ImageNet
+  state dict loads with ``load_pretrained_backbone``. Nothing is ever downloaded.
+- FPN: lateral 1x1 convs to C, top-down nearest x2 upsample-and-add, each level brought to the S x S
+  grid by an integer average pool (down) or integer nearest upsample (up), summed and fused by a 3x3 conv.
+- Joint encoding: ``[sin q, cos q]`` (12 values, continuous over the joint's full turn).
+- Tiling q over the grid and concatenating it with the features before a 1x1 conv equals adding
+  ``W_q enc(q)`` to the 1x1 conv of the features, because q is constant over the grid. The head does
+  the latter (``embed`` + ``head_embedded``), so the Siamese pass of the loss re-evaluates only the
+  small head at the perturbed joint angles on the same features and the same embedding.
+  CoordConv (normalised x, y of each cell centre in [-1, 1]) is handled the same way.
+- Only ONNX-friendly ops: conv, batch norm, relu, max/avg pool, nearest resize, add, sigmoid.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lyrn_train.presets import Preset
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+Q_ENCODING_DIM = 12  # [sin q, cos q]
+CHECKPOINT_FORMAT = 1
+
+
+# ----------------------------------------------------------------------------- backbone (ResNet18)
+class BasicBlock(nn.Module):
+    """torchvision's ResNet BasicBlock (same parameter names)."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x):
+        identity = x if self.downsample is None else self.downsample(x)
+        y = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(y)) + identity)
+
+
+def _layer(c_in: int, c_out: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(BasicBlock(c_in, c_out, stride), BasicBlock(c_out, c_out, 1))
+
+
+class ResNet18(nn.Module):
+    """ResNet18 without its classifier; ``widths`` = channels of conv2..conv5 (64, 128, 256, 512 full)."""
+
+    def __init__(self, widths: tuple):
+        super().__init__()
+        w = tuple(int(v) for v in widths)
+        self.conv1 = nn.Conv2d(3, w[0], 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(w[0])
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        self.layer1 = _layer(w[0], w[0], 1)
+        self.layer2 = _layer(w[0], w[1], 2)
+        self.layer3 = _layer(w[1], w[2], 2)
+        self.layer4 = _layer(w[2], w[3], 2)
+
+    def forward(self, x):  # (B, 3, S_in, S_in) normalised
+        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
+        c3 = self.layer2(self.layer1(x))  # (B, w1, S_in/8, S_in/8)
+        c4 = self.layer3(c3)  # (B, w2, S_in/16, S_in/16)
+        c5 = self.layer4(c4)  # (B, w3, S_in/32, S_in/32)
+        return c3, c4, c5
+
+
+# ----------------------------------------------------------------------------- FPN
+def _to_grid(x: torch.Tensor, level_stride: int, out_stride: int) -> torch.Tensor:
+    """Bring a level of stride ``level_stride`` to the output stride by an integer pool or upsample."""
+    if level_stride < out_stride:
+        k = out_stride // level_stride
+        return F.avg_pool2d(x, kernel_size=k, stride=k)
+    if level_stride > out_stride:
+        return F.interpolate(x, scale_factor=level_stride // out_stride, mode="nearest")
+    return x
+
+
+class FPN(nn.Module):
+    """Lateral 1x1 to C, top-down nearest x2 upsample-and-add, levels to the grid, summed, 3x3 fuse."""
+
+    def __init__(self, in_widths: tuple, channels: int, out_stride: int):
+        super().__init__()
+        self.out_stride = out_stride
+        self.lateral = nn.ModuleList(nn.Conv2d(c, channels, 1) for c in in_widths)
+        self.fuse = nn.Sequential(
+            nn.Conv2d(channels, channels, 3, 1, 1, bias=False),
+            nn.BatchNorm2d(channels),
+            nn.ReLU(inplace=True),
+        )
+
+    def forward(self, c3, c4, c5):
+        p5 = self.lateral[2](c5)  # (B, C, S_in/32, S_in/32)
+        p4 = self.lateral[1](c4) + F.interpolate(p5, scale_factor=2, mode="nearest")
+        p3 = self.lateral[0](c3) + F.interpolate(p4, scale_factor=2, mode="nearest")
+        s = self.out_stride
+        x = _to_grid(p3, 8, s) + _to_grid(p4, 16, s) + _to_grid(p5, 32, s)  # (B, C, S, S)
+        return self.fuse(x)
+
+
+# ----------------------------------------------------------------------------- the network
+def encode_q(q: torch.Tensor) -> torch.Tensor:
+    """(B, 6) rad -> (B, 12) ``[sin q, cos q]``."""
+    return torch.cat([torch.sin(q), torch.cos(q)], dim=1)
+
+
+def cell_coords(S: int) -> torch.Tensor:
+    """(1, 2, S, S): normalised x (columns) and y (rows) of each cell centre, in [-1, 1]."""
+    t = (torch.arange(S, dtype=torch.float32) + 0.5) / S * 2.0 - 1.0
+    y, x = torch.meshgrid(t, t, indexing="ij")
+    return torch.stack([x, y])[None]
+
+
+class LyrnNet(nn.Module):
+    def __init__(self, preset: Preset):
+        super().__init__()
+        self.preset = preset
+        C, H, S = preset.fpn_channels, preset.head_hidden, preset.grid
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.backbone = ResNet18(preset.widths)
+        self.fpn = FPN(tuple(preset.widths[1:]), C, preset.stride)
+        # first head layer, split: features part, joint part (tiled q), CoordConv part
+        self.embed_feat = nn.Conv2d(C, H, 1)
+        self.embed_q = nn.Linear(Q_ENCODING_DIM, H, bias=False)
+        if preset.coordconv:
+            self.register_buffer("coords", cell_coords(S), persistent=False)
+            self.embed_coord = nn.Conv2d(2, H, 1, bias=False)
+        self.trunk = nn.Sequential(nn.Conv2d(H, H, 1), nn.ReLU(inplace=True))
+        self.ioc_branch = nn.Conv2d(H, 1, 1)
+        self.reg_branch = nn.Sequential(nn.Conv2d(H, H, 1), nn.ReLU(inplace=True), nn.Conv2d(H, 7, 1))
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S_in, S_in) RGB in [0, 1] -> fused pyramid features (B, C, S, S)."""
+        x = (image - self.mean) / self.std
+        return self.fpn(*self.backbone(x))
+
+    def embed(self, feats: torch.Tensor) -> torch.Tensor:
+        """The joint-independent part of the first head layer: (B, C, S, S) -> (B, H, S, S)."""
+        e = self.embed_feat(feats)
+        if self.preset.coordconv:
+            e = e + self.embed_coord(self.coords)  # (1, H, S, S) broadcast over the batch
+        return e
+
+    def head_embedded(self, emb: torch.Tensor, q: torch.Tensor):
+        """(B, H, S, S), (B, 6) rad -> ioc (B, S, S) in (0, 1), V (B, S, S), u (B, S, S, 6)."""
+        x = F.relu(emb + self.embed_q(encode_q(q))[:, :, None, None])  # tiled q: (B, H, 1, 1) broadcast
+        x = self.trunk(x)  # (B, H, S, S)
+        ioc = torch.sigmoid(self.ioc_branch(x))[:, 0]  # (B, S, S)
+        reg = self.reg_branch(x).permute(0, 2, 3, 1)  # (B, S, S, 7)
+        return ioc, reg[..., 0], reg[..., 1:]
+
+    def head(self, feats: torch.Tensor, q: torch.Tensor):
+        """(B, C, S, S), (B, 6) -> (ioc, V, u), see ``head_embedded``."""
+        return self.head_embedded(self.embed(feats), q)
+
+    def forward(self, image: torch.Tensor, q: torch.Tensor):
+        return self.head(self.features(image), q)
+
+
+# ----------------------------------------------------------------------------- weights and checkpoints
+def load_pretrained_backbone(model: LyrnNet, path: str | os.PathLike) -> dict:
+    """Load a local torchvision resnet18 state dict into ``model.backbone`` (``strict=False``).
+
+    Keys whose shapes differ (a narrower preset) are skipped. Returns ``{"loaded", "missing",
+    "unexpected", "shape_mismatch"}`` key lists so the caller can report them.
+    """
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    for wrapper in ("state_dict", "model"):
+        if isinstance(sd, dict) and wrapper in sd and isinstance(sd[wrapper], dict):
+            sd = sd[wrapper]
+    own = model.backbone.state_dict()
+    mismatch = [k for k, v in sd.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
+    usable = {k: v for k, v in sd.items() if k not in mismatch}
+    res = model.backbone.load_state_dict(usable, strict=False)
+    loaded = [k for k in usable if k in own]
+    return {
+        "loaded": loaded,
+        "missing": sorted(set(res.missing_keys) | set(mismatch)),
+        "unexpected": list(res.unexpected_keys),
+        "shape_mismatch": mismatch,
+    }
+
+
+def preset_from_dict(d: dict) -> Preset:
+    d = dict(d)
+    d["widths"] = tuple(d["widths"])
+    return Preset(**d)
+
+
+def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
+    """``torch.save`` to a temporary file in the same folder, then ``os.replace`` (atomic)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple[LyrnNet, dict]:
+    """(model in eval mode, checkpoint dict); the preset is rebuilt from ``ckpt["config"]["preset"]``."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    model = LyrnNet(preset_from_dict(ckpt["config"]["preset"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt

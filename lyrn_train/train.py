@@ -1,0 +1,400 @@
+"""Training loop of paper IV-C: Adam, lr 1e-3 x 0.1 every 15 epochs, batch 64, L_reg + Siamese L_diff.
+
+Outputs in ``OUT``: ``log.jsonl`` (one JSON line per epoch: mean train loss terms, validation metrics of
+``lyrn_train.evaluate.offline_metrics``, lr, perturbation, seconds), ``last.pt`` and ``best.pt``
+(lowest validation ``score``), each written atomically every epoch and loadable with
+``torch.load(weights_only=True)`` / ``lyrn_train.network.load_checkpoint``.
+
+Exact resume: all randomness of epoch e (sample order, augmentation) comes from
+``np.random.default_rng([seed, e])`` and the model initialisation from ``torch.manual_seed(seed)``, so
+``--resume`` restarts after the last finished epoch with the saved model, optimiser, step count and
+best score and reproduces the uninterrupted run (same threads, same device). The lr and the perturbation
+are functions of the epoch only.
+
+Multi-GPU: launched with ``torchrun`` (``WORLD_SIZE`` set), each rank trains on its slice of every
+epoch's order under DistributedDataParallel (NCCL on CUDA, gloo on CPU); rank 0 evaluates, logs and saves.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import click
+import numpy as np
+import torch
+
+from lyrn_train.dataset import Augment, LyrnDataset
+from lyrn_train.evaluate import offline_metrics
+from lyrn_train.loss import LossConfig, TrainStep, delta_schedule, lyrn_loss
+from lyrn_train.network import LyrnNet, load_pretrained_backbone, save_checkpoint
+from lyrn_train.presets import get_preset
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "edge"
+    data: str = ""  # dataset folder
+    out: str = ""  # output folder
+    epochs: int = 30
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_step_epochs: int = 15  # lr *= lr_gamma every this many epochs
+    lr_gamma: float = 0.1
+    lambda_diff: float = LossConfig.lambda_diff  # 0: vanilla regression baseline
+    seed: int = 0
+    threads: int = 2  # torch CPU threads
+    device: str = "cpu"  # "cpu" or "cuda" / "cuda:N"
+    augment: bool = True
+    max_minutes: float | None = None  # stop after the epoch that crosses this wall time
+    max_samples_per_epoch: int | None = None
+    val_max_samples: int | None = None  # evaluate on the first N validation samples only
+    pretrained: str | None = None  # local torchvision resnet18 state dict
+
+    def __post_init__(self):
+        get_preset(self.preset)
+        positive = {
+            "epochs": self.epochs,
+            "batch_size": self.batch_size,
+            "lr": self.lr,
+            "lr_step_epochs": self.lr_step_epochs,
+            "lr_gamma": self.lr_gamma,
+            "threads": self.threads,
+        }
+        for name, v in positive.items():
+            if not v > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {v}")
+        for name in ("max_minutes", "max_samples_per_epoch", "val_max_samples"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0 or None, got {v}")
+        if self.batch_size < 2:
+            raise ValueError(f"TrainConfig.batch_size must be >= 2 (batch norm), got {self.batch_size}")
+        if not self.device.startswith(("cpu", "cuda")):
+            raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        self.loss_config()  # validates lambda_diff
+
+    def loss_config(self) -> LossConfig:
+        return LossConfig(lambda_diff=self.lambda_diff)
+
+    def lr_at(self, epoch: int) -> float:
+        return self.lr * self.lr_gamma ** (epoch // self.lr_step_epochs)
+
+
+# ----------------------------------------------------------------------------- helpers
+def versions() -> dict:
+    from lyrn_runtime import __version__
+
+    return {
+        "lyrn": __version__,
+        "torch": str(torch.__version__),
+        "numpy": str(np.__version__),
+        "python": platform.python_version(),
+    }
+
+
+class _Dist:
+    """Rank / world size and the wrapped training step (DDP when launched by torchrun)."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.device = torch.device(cfg.device)
+        if self.world > 1:
+            import torch.distributed as dist
+
+            if self.device.type == "cuda":
+                self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+                torch.cuda.set_device(self.device)
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def wrap(self, step: TrainStep):
+        if self.world == 1:
+            return step
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        return DDP(step, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+
+    def agree(self, flag: bool) -> bool:
+        """Rank 0's decision, on every rank."""
+        if self.world == 1:
+            return flag
+        import torch.distributed as dist
+
+        t = torch.tensor([int(flag)], device=self.device)
+        dist.broadcast(t, 0)
+        return bool(t.item())
+
+
+def build_model(cfg: TrainConfig) -> LyrnNet:
+    torch.manual_seed(cfg.seed)
+    model = LyrnNet(get_preset(cfg.preset))
+    if cfg.pretrained:
+        rep = load_pretrained_backbone(model, cfg.pretrained)
+        click.echo(
+            f"pretrained {cfg.pretrained}: loaded {len(rep['loaded'])} tensors, missing "
+            f"{len(rep['missing'])} (shape mismatch {len(rep['shape_mismatch'])}), unexpected "
+            f"{rep['unexpected']}",
+            err=True,
+        )
+    return model
+
+
+def make_checkpoint(
+    model, opt, cfg: TrainConfig, epoch: int, step: int, metrics: dict, best: float, manifest
+):
+    keep = ("version", "preset", "input_size", "grid", "seed", "n_scenes", "counts", "crop", "full_size")
+    config = {
+        "preset": model.preset.to_dict(),
+        "train": asdict(cfg),
+        "loss": asdict(cfg.loss_config()),
+        "dataset": {k: manifest[k] for k in keep if k in manifest},
+    }
+    return {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "epoch": epoch,
+        "step": step,
+        "config": config,
+        "version": versions()["lyrn"],
+        "versions": versions(),
+        "metrics": metrics,
+        "best_score": best,
+    }
+
+
+def _rewrite_log(path: Path, last_epoch: int) -> None:
+    """Keep only the log lines of epochs <= ``last_epoch`` (after a resume)."""
+    if not path.exists():
+        return
+    rows = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    path.write_text("".join(ln + "\n" for ln in rows if json.loads(ln)["epoch"] <= last_epoch))
+
+
+# ----------------------------------------------------------------------------- one epoch
+def epoch_order(cfg: TrainConfig, n: int, epoch: int, rank: int = 0, world: int = 1):
+    """(order of sample indices for this rank, the epoch's Generator)."""
+    rng = np.random.default_rng([cfg.seed, epoch])
+    order = rng.permutation(n)
+    if cfg.max_samples_per_epoch:
+        order = order[: cfg.max_samples_per_epoch]
+    return order[rank::world], rng
+
+
+def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dist: _Dist, show: bool):
+    """One pass; returns (mean loss terms, optimiser steps done, samples seen)."""
+    order, rng = epoch_order(cfg, len(ds), epoch, dist.rank, dist.world)
+    loss_cfg, delta = cfg.loss_config(), delta_schedule(epoch)
+    aug = Augment() if cfg.augment else None
+    batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
+    batches = [b for b in batches if len(b) >= 2]  # batch norm needs two samples
+    sums, status = {}, [""]
+    bar = click.progressbar(batches, label=f"epoch {epoch}", item_show_func=lambda _: status[0])
+    with bar if show else contextlib.nullcontext(batches) as it:
+        for idx in it:
+            batch = ds.batch(np.sort(idx), augment=aug, rng=rng, device=dist.device)
+            out = step_fn(batch["image"], batch["q"], delta if loss_cfg.lambda_diff > 0 else None)
+            total, terms = lyrn_loss(out, batch, loss_cfg, delta)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v)
+            status[0] = " ".join(f"{k} {float(v):.4f}" for k, v in terms.items())
+    n = max(len(batches), 1)
+    return {k: v / n for k, v in sums.items()}, len(batches), int(sum(len(b) for b in batches))
+
+
+# ----------------------------------------------------------------------------- the run
+def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) -> list[dict]:
+    """Train (or resume) to ``cfg.epochs`` or the time limit; returns this invocation's log rows."""
+    t_start = time.monotonic()
+    torch.set_num_threads(cfg.threads)
+    dist = _Dist(cfg)
+    out = Path(cfg.out)
+    model = build_model(cfg).to(dist.device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start_epoch, step, best = 0, 0, float("inf")
+    if resume:
+        ck = torch.load(out / "last.pt", map_location=dist.device, weights_only=True)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, step, best = ck["epoch"] + 1, ck["step"], ck["best_score"]
+        if dist.main:
+            _rewrite_log(out / "log.jsonl", ck["epoch"])
+    train_ds = LyrnDataset(cfg.data, "train", preset=model.preset)
+    val_ds = LyrnDataset(cfg.data, "val", preset=model.preset, max_samples=cfg.val_max_samples)
+    step_fn = dist.wrap(TrainStep(model))
+    rows = []
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.monotonic()
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr_at(epoch)
+        model.train()
+        terms, n_steps, n_samples = train_epoch(
+            step_fn, opt, train_ds, cfg, epoch, dist, show_progress and dist.main
+        )
+        step += n_steps
+        t_train = time.monotonic() - t0
+        if dist.main:
+            metrics = offline_metrics(model, val_ds, batch_size=cfg.batch_size, device=dist.device)
+            best_now = metrics["score"] < best
+            best = min(best, metrics["score"])
+            ck = make_checkpoint(model, opt, cfg, epoch, step, metrics, best, train_ds.manifest)
+            save_checkpoint(out / "last.pt", ck)
+            if best_now:
+                save_checkpoint(out / "best.pt", ck)
+            row = {
+                "epoch": epoch,
+                "step": step,
+                "lr": cfg.lr_at(epoch),
+                "delta": delta_schedule(epoch),
+                "lambda_diff": cfg.lambda_diff,
+                "train": terms,
+                "val": metrics,
+                "best": best_now,
+                "samples": n_samples * dist.world,
+                "seconds_train": t_train,
+                "seconds": time.monotonic() - t0,
+                "samples_per_s": n_samples * dist.world / max(t_train, 1e-9),
+            }
+            with open(out / "log.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+            rows.append(row)
+            click.echo(
+                f"epoch {epoch}: loss {terms.get('total', float('nan')):.4f}  val V_mae "
+                f"{metrics['V_mae']:.4f} u_mae {metrics['u_mae']:.4f} diff {metrics['diff_error']:.4f} "
+                f"ioc P/R {metrics['ioc_precision']:.3f}/{metrics['ioc_recall']:.3f}  "
+                f"{row['seconds']:.0f} s",
+                err=True,
+            )
+        over = cfg.max_minutes is not None and (time.monotonic() - t_start) / 60.0 >= cfg.max_minutes
+        if dist.agree(over):
+            if dist.main:
+                click.echo(f"stopping after epoch {epoch}: {cfg.max_minutes} min budget reached", err=True)
+            break
+    return rows
+
+
+# ----------------------------------------------------------------------------- CLI
+def _default(name: str):
+    return {f.name: f.default for f in fields(TrainConfig)}[name]
+
+
+@click.command("train")
+@click.option(
+    "--preset",
+    type=click.Choice(["tiny", "edge", "paper"]),
+    default=None,
+    help=f"Model preset (input size, grid, widths) [default: {_default('preset')}].",
+)
+@click.option(
+    "--data",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Dataset folder written by 'lyrn datagen' (required unless --resume).",
+)
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Output folder: log.jsonl, last.pt, best.pt.",
+)
+@click.option(
+    "--epochs",
+    type=click.IntRange(1),
+    default=None,
+    help=f"Total epochs (passes over the training split) [default: {_default('epochs')}].",
+)
+@click.option(
+    "--lambda-diff",
+    type=click.FloatRange(0),
+    default=None,
+    help=f"Weight of the differential loss L_diff (dimensionless); 0 = vanilla regression "
+    f"[default: {_default('lambda_diff')}].",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue OUT/last.pt exactly (its config; the options given here override).",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=None,
+    help=f"Seed of init, order and augmentation [default: {_default('seed')}].",
+)
+@click.option(
+    "--batch-size",
+    type=click.IntRange(2),
+    default=None,
+    help=f"Samples per optimiser step [default: {_default('batch_size')}].",
+)
+@click.option(
+    "--lr",
+    type=click.FloatRange(0, min_open=True),
+    default=None,
+    help=f"Initial Adam learning rate [default: {_default('lr')}].",
+)
+@click.option(
+    "--lr-step",
+    "lr_step_epochs",
+    type=click.IntRange(1),
+    default=None,
+    help=f"Epochs between lr x0.1 decays [default: {_default('lr_step_epochs')}].",
+)
+@click.option(
+    "--threads",
+    type=click.IntRange(1),
+    default=None,
+    help=f"torch CPU threads [default: {_default('threads')}].",
+)
+@click.option("--device", default=None, help=f"'cpu' or 'cuda[:N]' [default: {_default('device')}].")
+@click.option(
+    "--pretrained",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="Local torchvision resnet18 state dict (.pth) for the backbone; nothing is downloaded.",
+)
+@click.option("--no-augment", is_flag=True, default=False, help="Disable the paper IV-C augmentation.")
+@click.option(
+    "--max-minutes",
+    type=click.FloatRange(0, min_open=True),
+    default=None,
+    help="Wall-time budget, minutes: stop after the epoch that crosses it.",
+)
+@click.option(
+    "--max-samples-per-epoch",
+    type=click.IntRange(1),
+    default=None,
+    help="Train on at most N samples per epoch (a fresh random subset each epoch).",
+)
+@click.option(
+    "--val-max-samples",
+    type=click.IntRange(1),
+    default=None,
+    help="Evaluate each epoch on the first N validation samples only.",
+)
+def train_cmd(out, resume, no_augment, **opts):
+    """Train a LyRN network (paper IV-C) on a dataset; writes OUT/log.jsonl, OUT/last.pt, OUT/best.pt."""
+    given = {k: v for k, v in opts.items() if v is not None}
+    if no_augment:
+        given["augment"] = False
+    if resume:
+        ck = torch.load(Path(out) / "last.pt", map_location="cpu", weights_only=True)
+        cfg = TrainConfig(**{**ck["config"]["train"], **given, "out": out})
+    else:
+        if "data" not in given:
+            raise click.UsageError("--data is required (unless --resume)")
+        cfg = TrainConfig(**given, out=out)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    train(cfg, resume=resume)

@@ -1,0 +1,119 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from lyrn_train.dataset import Augment, LyrnDataset
+from lyrn_train.evaluate import offline_cmd, offline_metrics
+from lyrn_train.loss import LossConfig, TrainStep, lyrn_loss
+from lyrn_train.network import LyrnNet, load_checkpoint
+from lyrn_train.presets import get_preset
+from lyrn_train.train import TrainConfig, train, train_cmd
+
+
+def test_tiny_model_lowers_its_loss(tiny_data):
+    ds = LyrnDataset(tiny_data, "train")
+    torch.manual_seed(0)
+    model = LyrnNet(get_preset("tiny"))
+    step = TrainStep(model)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    rng, aug, losses = np.random.default_rng(0), Augment(), []
+    for _ in range(40):
+        batch = ds.batch(np.sort(rng.choice(len(ds), 16, replace=False)), augment=aug, rng=rng)
+        total, _ = lyrn_loss(step(batch["image"], batch["q"], 0.05), batch, LossConfig(), 0.05)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        losses.append(float(total.detach()))
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
+
+
+def _cfg(data, out, **kw):
+    base = dict(preset="tiny", data=str(data), out=str(out), epochs=2, batch_size=8, threads=1)
+    return TrainConfig(**{**base, **kw})
+
+
+def test_resume_continues_step_count_schedule_and_weights(tiny_data, tmp_path):
+    rows_a = train(_cfg(tiny_data, tmp_path / "a"), show_progress=False)
+    train(_cfg(tiny_data, tmp_path / "b", epochs=1), show_progress=False)
+    rows_b = train(_cfg(tiny_data, tmp_path / "b"), resume=True, show_progress=False)
+    assert [r["epoch"] for r in rows_b] == [1]
+    log_b = [json.loads(ln) for ln in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log_b] == [0, 1] and [r["step"] for r in log_b] == [4, 8]
+    assert [r["delta"] for r in log_b] == pytest.approx([0.05, 0.048])
+    assert rows_a[-1]["step"] == rows_b[-1]["step"] == 8
+    ca = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
+    cb = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
+    assert ca["epoch"] == cb["epoch"] == 1
+    for k, v in ca["model"].items():
+        assert torch.equal(v, cb["model"][k]), k
+    assert rows_a[-1]["val"]["u_mae"] == pytest.approx(rows_b[-1]["val"]["u_mae"])
+
+
+def test_checkpoint_contents_and_best(tiny_data, tmp_path):
+    train(_cfg(tiny_data, tmp_path, epochs=1, lambda_diff=0.0), show_progress=False)
+    model, ck = load_checkpoint(tmp_path / "best.pt")
+    assert ck["config"]["preset"]["name"] == "tiny" and ck["config"]["train"]["lambda_diff"] == 0.0
+    assert ck["config"]["loss"]["lambda_diff"] == 0.0 and ck["step"] == 4 and "torch" in ck["versions"]
+    assert set(ck["optimizer"]) == {"state", "param_groups"}
+    m = offline_metrics(model, LyrnDataset(tmp_path.parent / tiny_data.name, "val"))
+    assert m["n_samples"] == 8 and 0 <= m["ioc_precision"] <= 1 and np.isfinite(m["diff_error"])
+
+
+def test_time_budget_stops_after_one_epoch(tiny_data, tmp_path):
+    rows = train(
+        _cfg(tiny_data, tmp_path, epochs=5, max_minutes=1e-6, max_samples_per_epoch=8), show_progress=False
+    )
+    assert len(rows) == 1 and rows[0]["samples"] == 8
+
+
+def test_config_validation_names_bound_and_value():
+    with pytest.raises(ValueError, match="batch_size must be >= 2.*got 1"):
+        TrainConfig(batch_size=1)
+    with pytest.raises(ValueError, match="lr must be > 0, got -1"):
+        TrainConfig(lr=-1)
+
+
+def test_cli_train_then_evaluate(tiny_data, tmp_path):
+    r = CliRunner().invoke(
+        train_cmd,
+        [
+            "--preset",
+            "tiny",
+            "--data",
+            str(tiny_data),
+            "--out",
+            str(tmp_path / "o"),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "8",
+            "--threads",
+            "1",
+            "--seed",
+            "3",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(
+        offline_cmd,
+        [
+            str(tmp_path / "o" / "last.pt"),
+            "--data",
+            str(tiny_data),
+            "--json",
+            str(tmp_path / "m.json"),
+            "--threads",
+            "1",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert {"V_mae", "V_mre", "u_mae", "u_mre", "diff_error", "ioc_precision", "ioc_recall"} <= set(m)
+    r = CliRunner().invoke(
+        train_cmd, ["--out", str(tmp_path / "o"), "--resume", "--epochs", "2", "--threads", "1"]
+    )
+    assert r.exit_code == 0, r.output
+    assert torch.load(tmp_path / "o" / "last.pt", weights_only=True)["config"]["train"]["seed"] == 3
