@@ -80,36 +80,32 @@ class LyrnDataset:
         self.arrays = self._load(max_samples)
 
     def _load(self, max_samples: int | None) -> dict:
+        """Two passes: count this split's samples per shard (reads only ``split``), then fill
+        preallocated arrays shard by shard (peak memory = final size + one shard)."""
         code = SPLITS[self.split]
-        n_total = (self.manifest.get("counts") or {}).get(self.split)
-        if max_samples is not None:
-            n_total = max_samples if n_total is None else min(n_total, max_samples)
-        parts, filled = {k: [] for k in _ARRAYS}, 0
-        out = None
-        for shard in self.manifest["shards"]:
-            with np.load(self.folder / shard["name"], allow_pickle=False) as z:
+        shards = [self.folder / sh["name"] for sh in self.manifest["shards"]]
+        keeps, total = [], 0
+        for path in shards:
+            with np.load(path, allow_pickle=False) as z:
                 keep = np.flatnonzero(z["split"] == code)
-                if n_total is not None:
-                    keep = keep[: max(0, n_total - filled)]
-                if keep.size == 0:
-                    continue
-                chunk = {k: z[k][keep] for k in _ARRAYS}
-            if n_total is not None:  # preallocate once: peak memory = final size + one shard
-                if out is None:
-                    out = {k: np.empty((n_total,) + v.shape[1:], v.dtype) for k, v in chunk.items()}
-                for k, v in chunk.items():
-                    out[k][filled : filled + len(keep)] = v
-            else:
-                for k, v in chunk.items():
-                    parts[k].append(v)
-            filled += len(keep)
-            if n_total is not None and filled >= n_total:
-                break
-        if filled == 0:
+            if max_samples is not None:
+                keep = keep[: max(0, max_samples - total)]
+            keeps.append(keep)
+            total += keep.size
+        if total == 0:
             raise DatasetError(f"dataset {self.folder} has no {self.split!r} samples")
-        if out is None:
-            out = {k: np.concatenate(v) for k, v in parts.items()}
-        return {k: v[:filled] for k, v in out.items()}
+        out, filled = None, 0
+        for path, keep in zip(shards, keeps, strict=True):
+            if keep.size == 0:
+                continue
+            with np.load(path, allow_pickle=False) as z:
+                chunk = {k: z[k][keep] for k in _ARRAYS}
+            if out is None:
+                out = {k: np.empty((total,) + v.shape[1:], v.dtype) for k, v in chunk.items()}
+            for k, v in chunk.items():
+                out[k][filled : filled + keep.size] = v
+            filled += keep.size
+        return out
 
     def __len__(self) -> int:
         return len(self.arrays["q"])
