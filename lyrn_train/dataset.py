@@ -215,25 +215,28 @@ class Augment:
         return img, io, ow
 
     def colour(self, x: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
-        """(B, 3, H, W) float RGB in [0, 1] -> jittered, clamped to [0, 1]."""
+        """(B, 3, H, W) float RGB in [0, 1] -> jittered, clamped to [0, 1].
+
+        Brightness ``x f_b``, contrast ``(x - m) f_c + m`` (m = the image's mean luma), saturation
+        ``(x - luma) f_s + luma`` and the hue rotation are all linear, so they are applied as one per-image
+        3x3 matrix and offset: ``A = f_c f_b Hue Sat``, ``b = (1 - f_c) m`` (Sat and Hue keep grey)."""
         B, j = x.shape[0], self.jitter
-        f = torch.from_numpy(rng.uniform(1 - j, 1 + j, size=(3, B, 1, 1, 1)).astype(np.float32))
+        f_b, f_c, f_s = torch.from_numpy(rng.uniform(1 - j, 1 + j, size=(3, B)).astype(np.float32))
         theta = torch.from_numpy(rng.uniform(-1, 1, size=B).astype(np.float32)) * (2 * np.pi * self.hue_turn)
-        x = x * f[0]  # brightness
-        gray = (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])[:, None]  # (B, 1, H, W)
-        x = (x - gray.mean(dim=(2, 3), keepdim=True)) * f[1] + gray.mean(dim=(2, 3), keepdim=True)  # contrast
-        gray = (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])[:, None]
-        x = (x - gray) * f[2] + gray  # saturation
-        return hue_rotate(x, theta).clamp_(0.0, 1.0)
+        luma = _RGB2YIQ[0]  # (3,)
+        sat = f_s[:, None, None] * torch.eye(3) + (1 - f_s)[:, None, None] * luma[None, None, :]  # (B, 3, 3)
+        A = (f_c * f_b)[:, None, None] * hue_matrix(theta) @ sat  # (B, 3, 3)
+        m = f_b * torch.einsum("c,bc->b", luma, x.mean(dim=(2, 3)))  # (B,) mean luma after brightness
+        y = torch.bmm(A, x.reshape(B, 3, -1)) + ((1 - f_c) * m)[:, None, None]
+        return y.reshape(x.shape).clamp_(0.0, 1.0)
 
 
 _RGB2YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
 
 
-def hue_rotate(x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-    """Rotate the chroma (I, Q) plane of (B, 3, H, W) RGB by ``theta`` (B,) rad, luma kept."""
+def hue_matrix(theta: torch.Tensor) -> torch.Tensor:
+    """(B,) rad -> (B, 3, 3) RGB matrices rotating the chroma (I, Q) plane of YIQ by ``theta``, luma kept."""
     c, s = torch.cos(theta), torch.sin(theta)
     R = torch.zeros(len(theta), 3, 3)
     R[:, 0, 0], R[:, 1, 1], R[:, 1, 2], R[:, 2, 1], R[:, 2, 2] = 1.0, c, -s, s, c
-    M = torch.linalg.inv(_RGB2YIQ) @ R @ _RGB2YIQ  # (B, 3, 3)
-    return torch.einsum("bij,bjhw->bihw", M, x)
+    return torch.linalg.inv(_RGB2YIQ) @ R @ _RGB2YIQ

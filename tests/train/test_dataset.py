@@ -85,3 +85,22 @@ def test_colour_jitter_bounds():
     x = torch.full((4, 3, 8, 8), 0.5)
     y = aug.colour(x, np.random.default_rng(0))
     assert float((y - x).abs().max()) < 0.1  # grey stays near grey under 10 % jitter
+
+
+def test_fused_colour_jitter_equals_step_by_step():
+    x = torch.rand(3, 3, 5, 5)
+    y = Augment().colour(x, np.random.default_rng(4))
+    r = np.random.default_rng(4)  # same draws, applied one operation at a time
+    f = r.uniform(0.9, 1.1, size=(3, 3)).astype(np.float32)
+    theta = r.uniform(-1, 1, size=3) * 2 * np.pi * 0.05
+    yiq = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+    for b in range(3):
+        z = x[b].numpy().astype(float) * f[0, b]
+        luma = np.tensordot(yiq[0], z, 1)
+        z = (z - luma.mean()) * f[1, b] + luma.mean()
+        luma = np.tensordot(yiq[0], z, 1)
+        z = (z - luma) * f[2, b] + luma
+        c, s = np.cos(theta[b]), np.sin(theta[b])
+        R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+        z = np.tensordot(np.linalg.inv(yiq) @ R @ yiq, z, 1)
+        np.testing.assert_allclose(y[b].numpy(), np.clip(z, 0, 1), atol=1e-5)

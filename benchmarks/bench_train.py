@@ -1,0 +1,113 @@
+"""Training throughput (samples/s, with and without the Siamese L_diff) and torch inference latency
+(batch 1, ms) of the LyRN presets on this CPU. Random inputs and labels; a few seconds per preset.
+
+    .venv/bin/python benchmarks/bench_train.py [--presets edge,paper] [--threads 2] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+import click
+import torch
+
+from lyrn_train.loss import LossConfig, TrainStep, lyrn_loss
+from lyrn_train.network import LyrnNet
+from lyrn_train.presets import get_preset
+
+
+def random_batch(p, B: int) -> dict:
+    S = p.grid
+    ioc = (torch.rand(B, S, S) > 0.8).float() * torch.rand(B, S, S)
+    return {
+        "image": torch.rand(B, 3, p.input_size, p.input_size),
+        "q": torch.rand(B, 6) - 0.5,
+        "ioc": ioc,
+        "V_cell": torch.rand(B, S, S) * 0.1,
+        "u_cell": torch.rand(B, S, S, 6) - 0.5,
+        "JtQJ": torch.eye(6).repeat(B, 1, 1),
+    }
+
+
+def train_rate(model, batch: dict, lambda_diff: float, steps: int) -> float:
+    """Samples per second of full optimiser steps (forward, Siamese pass, backward, Adam)."""
+    step, cfg = TrainStep(model.train()), LossConfig(lambda_diff=lambda_diff)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    delta = 0.05 if lambda_diff > 0 else None
+    times = []
+    for i in range(steps + 1):  # first step: warm-up (oneDNN primitive creation)
+        t0 = time.perf_counter()
+        total, _ = lyrn_loss(step(batch["image"], batch["q"], delta), batch, cfg, 0.05)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        if i:
+            times.append(time.perf_counter() - t0)
+    return len(batch["q"]) / statistics.median(times)
+
+
+@torch.inference_mode()
+def infer_ms(model, p, n: int) -> float:
+    model.eval()
+    x, q = torch.rand(1, 3, p.input_size, p.input_size), torch.rand(1, 6)
+    for _ in range(5):
+        model(x, q)
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        model(x, q)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+@click.command()
+@click.option("--presets", default="edge,paper", show_default=True, help="Comma-separated preset names.")
+@click.option("--threads", type=click.IntRange(1), default=2, show_default=True, help="torch CPU threads.")
+@click.option(
+    "--batch",
+    "batch_sizes",
+    default="edge=32,paper=4",
+    show_default=True,
+    help="Training batch per preset (samples), e.g. edge=64.",
+)
+@click.option("--steps", type=click.IntRange(1), default=3, show_default=True, help="Timed optimiser steps.")
+@click.option(
+    "--infer-runs", type=click.IntRange(1), default=30, show_default=True, help="Timed batch-1 forwards."
+)
+@click.option("--json", "json_path", default=None, help="Write the table here (JSON).")
+def main(presets, threads, batch_sizes, steps, infer_runs, json_path):
+    torch.set_num_threads(threads)
+    bs = dict(kv.split("=") for kv in batch_sizes.split(","))
+    rows = []
+    click.echo(
+        f"{'preset':8s} {'batch':>5s} {'train/s L_diff':>15s} {'train/s vanilla':>16s} {'infer ms (b=1)':>15s}"
+    )
+    for name in presets.split(","):
+        p = get_preset(name)
+        torch.manual_seed(0)
+        model = LyrnNet(p)
+        B = int(bs.get(name, 16))
+        batch = random_batch(p, B)
+        row = {
+            "preset": name,
+            "batch": B,
+            "threads": threads,
+            "train_samples_per_s_diff": train_rate(model, batch, 0.1, steps),
+            "train_samples_per_s_vanilla": train_rate(model, batch, 0.0, steps),
+            "infer_ms_batch1_torch": infer_ms(model, p, infer_runs),
+        }
+        rows.append(row)
+        click.echo(
+            f"{name:8s} {B:5d} {row['train_samples_per_s_diff']:15.1f} {row['train_samples_per_s_vanilla']:16.1f} "
+            f"{row['infer_ms_batch1_torch']:15.2f}"
+        )
+    if json_path:
+        from calibration.io import atomic_write_text
+
+        atomic_write_text(json_path, json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
