@@ -29,7 +29,7 @@ PAD_COLOR = "0.05 0.05 0.05 1"
 class GripperConfig:
     """Finger drive: ``force`` N per finger, ``speed`` m/s."""
 
-    force: float = 40.0
+    force: float = 15.0
     speed: float = 0.1
 
     def __post_init__(self):
@@ -45,8 +45,21 @@ def _box(size, xyz, color) -> str:
     return f'<visual>{o}{g}<material name="g{color}"><color rgba="{color}"/></material></visual><collision>{o}{g}</collision>'
 
 
-def gripper_urdf_links(parent: str = "flange") -> str:
-    """URDF links and joints of the gripper, attached to ``parent`` (the flange)."""
+def box_obj(size) -> str:
+    """Wavefront OBJ text of a box centred at the origin (used as a convex-hull collision mesh)."""
+    hx, hy, hz = (s / 2 for s in size)
+    v = [(x, y, z) for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)]
+    faces = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
+    return "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in v) + "".join(
+        f"f {a} {b} {c}\nf {a} {c} {d}\n" for a, b, c, d in faces)
+
+
+def gripper_urdf_links(parent: str = "flange", finger_mesh: str | None = None) -> str:
+    """URDF links and joints of the gripper, attached to ``parent`` (the flange).
+
+    ``finger_mesh``: path of ``box_obj(finger size)``; the fingers then collide as a convex hull
+    (GJK/EPA), which Bullet handles robustly against the mug's thin wall boxes; its box-box detector
+    misses some finger-wall contacts at oblique angles and lets the finger pass through the wall."""
     palm_h = PALM_BOTTOM - 0.03
     coupling = ('<visual><origin xyz="0 0 0.015"/><geometry><cylinder radius="0.032" length="0.03"/></geometry>'
                 f'<material name="g{GRIPPER_COLOR}"><color rgba="{GRIPPER_COLOR}"/></material></visual>'
@@ -68,13 +81,23 @@ def gripper_urdf_links(parent: str = "flange") -> str:
             '<spinning_friction value="0.01"/></contact>'
             '<inertial><origin xyz="0 0 0"/><mass value="0.05"/>'
             '<inertia ixx="2e-5" ixy="0" ixz="0" iyy="2e-5" iyz="0" izz="3e-6"/></inertial>',
-            _box((FINGER_THICK, FINGER_WIDTH, FINGER_LEN), (0, 0, 0), PAD_COLOR),
+            _finger_geometry(finger_mesh),
             "</link>",
             f'<joint name="{name}_joint" type="prismatic"><parent link="gripper_palm"/><child link="{name}"/>'
             f'<origin xyz="{x0} 0 {PALM_BOTTOM + FINGER_LEN / 2}" rpy="0 0 0"/><axis xyz="{sign} 0 0"/>'
             f'<limit lower="0" upper="{STROKE}" effort="100" velocity="0.5"/></joint>',
         ]
     return "\n".join(parts)
+
+
+def _finger_geometry(finger_mesh: str | None) -> str:
+    size = (FINGER_THICK, FINGER_WIDTH, FINGER_LEN)
+    if finger_mesh is None:
+        return _box(size, (0, 0, 0), PAD_COLOR)
+    g = f'<geometry><box size="{size[0]} {size[1]} {size[2]}"/></geometry>'
+    return (f'<visual><origin xyz="0 0 0"/>{g}<material name="g{PAD_COLOR}"><color rgba="{PAD_COLOR}"/></material>'
+            f'</visual><collision><origin xyz="0 0 0"/><geometry><mesh filename="{finger_mesh}" scale="1 1 1"/>'
+            "</geometry></collision>")
 
 
 class FingerDrive:
@@ -84,6 +107,10 @@ class FingerDrive:
         self.p, self.client, self.body, self.joints = p, client, body, joints
         self.cfg = cfg or GripperConfig()
         self.target = 0.0
+        # a parallel gripper's linkage moves both fingers together: gear the right finger to the left one
+        c = p.createConstraint(body, joints[0], body, joints[1], p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0],
+                               physicsClientId=client)
+        p.changeConstraint(c, gearRatio=-1, maxForce=200, erp=0.2, physicsClientId=client)
 
     def command(self, opening: float) -> None:
         """Drive both fingers towards ``opening`` (m per finger, 0 closed .. STROKE open)."""

@@ -62,38 +62,64 @@ def com_height(mug: MugGeometry = MUG) -> float:
     return float((floor * mug.bottom / 2 + walls * (mug.bottom + wall_h / 2)) / (floor + walls))
 
 
+#: PyBullet holds at most 16 shapes in one compound; the mug is split over a base and fixed links.
+MAX_COMPOUND = 16
+
+
 class MugModel:
-    """Collision and visual shapes of the mug in one client, shared by all instances."""
+    """Collision and visual shapes of the mug in one client, shared by all instances.
+
+    The parts (floor, walls, handle) are split in groups of at most ``MAX_COMPOUND`` shapes: the first
+    group is the base, the others are links fixed to it at the same frame."""
 
     def __init__(self, p, client: int, mug: MugGeometry = MUG, cfg: MugShapeConfig = MugShapeConfig()):
         self.p, self.client, self.mug = p, client, mug
         self.zc = com_height(mug)
         parts = mug_parts(mug, cfg)
+        groups = [parts[i:i + MAX_COMPOUND] for i in range(0, len(parts), MAX_COMPOUND)]
+        self.shapes = [self._compound(g) for g in groups]  # [(collision, visual)]
+        self.masses = [mug.mass * len(g) / len(parts) for g in groups]
+        self.T_com_mug = np.eye(4)
+        self.T_com_mug[2, 3] = -self.zc
+
+    def _compound(self, parts: list[tuple]) -> tuple[int, int]:
+        p = self.p
         kw = dict(
             shapeTypes=[p.GEOM_CYLINDER if k == "cyl" else p.GEOM_BOX for k, *_ in parts],
             radii=[d[0] if k == "cyl" else 0.0 for k, d, *_ in parts],
             lengths=[d[1] if k == "cyl" else 0.0 for k, d, *_ in parts],
             halfExtents=[list(d) if k == "box" else [0.0, 0.0, 0.0] for k, d, *_ in parts],
-            physicsClientId=client,
+            physicsClientId=self.client,
         )
         # positions are relative to the centre of mass (the base frame PyBullet uses)
         pos = [[x, y, z - self.zc] for _, _, (x, y, z), _ in parts]
         quat = [list(q) for *_, q in parts]
-        self.collision = p.createCollisionShapeArray(collisionFramePositions=pos, collisionFrameOrientations=quat, **kw)
-        self.visual = p.createVisualShapeArray(visualFramePositions=pos, visualFrameOrientations=quat, **kw)
-        self.T_com_mug = np.eye(4)
-        self.T_com_mug[2, 3] = -self.zc
+        col = p.createCollisionShapeArray(collisionFramePositions=pos, collisionFrameOrientations=quat, **kw)
+        vis = p.createVisualShapeArray(visualFramePositions=pos, visualFrameOrientations=quat, **kw)
+        return col, vis
 
     def create(self, T_base_mug: np.ndarray, rgba=(0.9, 0.9, 0.9, 1.0)) -> int:
-        p = self.p
+        p, c = self.p, self.client
         pos, quat = self.com_pose(T_base_mug)
-        body = p.createMultiBody(baseMass=self.mug.mass, baseCollisionShapeIndex=self.collision,
-                                 baseVisualShapeIndex=self.visual, basePosition=pos, baseOrientation=quat,
-                                 physicsClientId=self.client)
-        p.changeDynamics(body, -1, lateralFriction=MUG_FRICTION, spinningFriction=0.001, rollingFriction=0.0,
-                         physicsClientId=self.client)
-        p.changeVisualShape(body, -1, rgbaColor=list(rgba), physicsClientId=self.client)
+        links = self.shapes[1:]
+        n = len(links)
+        body = p.createMultiBody(
+            baseMass=self.masses[0], baseCollisionShapeIndex=self.shapes[0][0],
+            baseVisualShapeIndex=self.shapes[0][1], basePosition=pos, baseOrientation=quat,
+            linkMasses=self.masses[1:], linkCollisionShapeIndices=[s[0] for s in links],
+            linkVisualShapeIndices=[s[1] for s in links], linkPositions=[[0, 0, 0]] * n,
+            linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
+            linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n, physicsClientId=c)
+        for link in range(-1, n):
+            p.changeDynamics(body, link, lateralFriction=MUG_FRICTION, spinningFriction=0.001, rollingFriction=0.0,
+                             physicsClientId=c)
+        self.set_color(body, rgba)
         return body
+
+    def set_color(self, body: int, rgba) -> None:
+        for link in range(-1, len(self.shapes) - 1):
+            self.p.changeVisualShape(body, link, rgbaColor=list(rgba), physicsClientId=self.client)
 
     def com_pose(self, T_base_mug: np.ndarray) -> tuple[list, list]:
         """PyBullet base (centre of mass) position and quaternion of a mug at ``T_base_mug``."""

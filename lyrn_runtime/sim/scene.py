@@ -35,7 +35,15 @@ from calibration.io import load as load_calibration
 from lyrn_runtime.kinematics import Q_HOME
 from lyrn_runtime.objects import MUG, mug_goal
 from lyrn_runtime.sim.camera import Lighting, SimCamera
-from lyrn_runtime.sim.gripper import FINGER_NAMES, FingerDrive, gripper_urdf_links
+from lyrn_runtime.sim.gripper import (
+    FINGER_LEN,
+    FINGER_NAMES,
+    FINGER_THICK,
+    FINGER_WIDTH,
+    FingerDrive,
+    box_obj,
+    gripper_urdf_links,
+)
 from lyrn_runtime.sim.mug import MugModel
 from lyrn_runtime.sim.ur5 import ARM_JOINTS, robot_urdf
 from lyrn_runtime.sim.util import pose_to_pq, pq_to_pose
@@ -112,9 +120,9 @@ def _cache_dir() -> Path:
     return d
 
 
-def _write_once(name: str, text: str) -> Path:
+def _write_once(name: str, text: str, suffix: str = ".urdf") -> Path:
     """Write ``text`` to a content-addressed file in the cache folder (atomic) and return its path."""
-    path = _cache_dir() / f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:12]}.urdf"
+    path = _cache_dir() / f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:12]}{suffix}"
     if not path.exists():
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(text)
@@ -189,7 +197,8 @@ class SimScene:
 
     def _build_robot(self) -> None:
         c = self.client
-        urdf = _write_once("lyrn_ur5", robot_urdf(gripper_urdf_links("flange")))
+        finger = _write_once("finger", box_obj((FINGER_THICK, FINGER_WIDTH, FINGER_LEN)), ".obj")
+        urdf = _write_once("lyrn_ur5", robot_urdf(gripper_urdf_links("flange", str(finger))))
         flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_INERTIA_FROM_FILE
         self.robot_id = pb.loadURDF(str(urdf), [0, 0, self.calib.table_height], useFixedBase=True, flags=flags,
                                     physicsClientId=c)
@@ -342,7 +351,7 @@ class SimScene:
         pb_, c = self.p, self.client
         mug = d["mug"] if d else (0.85, 0.85, 0.85, 1.0)
         for body in self.mug_pool:
-            pb_.changeVisualShape(body, -1, rgbaColor=mug, physicsClientId=c)
+            self.mug_model.set_color(body, mug)
         tex = d["tex"] if d else -1
         pb_.changeVisualShape(self.table_id, -1, rgbaColor=d["table"] if d else (0.8, 0.7, 0.55, 1.0),
                               textureUniqueId=self.textures[tex] if tex >= 0 else -1, physicsClientId=c)
