@@ -1,0 +1,141 @@
+"""Data generation: labels re-derived independently, IoC properties, determinism, resume after a kill."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from lyrn_runtime import kinematics as kin  # noqa: E402
+from lyrn_runtime.se3 import vee  # noqa: E402
+from lyrn_train.datagen import DatagenConfig, generate  # noqa: E402
+
+CFG = DatagenConfig(preset="tiny", scenes=6, samples_per_scene=2, scenes_per_shard=2, seed=7)
+
+
+def _load_all(d):
+    m = json.loads((Path(d) / "manifest.json").read_text())
+    shards = [np.load(Path(d) / s["name"], allow_pickle=False) for s in m["shards"]]
+    return m, {k: np.concatenate([z[k] for z in shards]) for k in shards[0].files}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    generate(CFG, out, workers=1, progress=False)
+    return out
+
+
+def test_manifest_and_shapes(dataset):
+    m, a = _load_all(dataset)
+    assert m["complete"] and m["counts"]["samples"] == 12 and m["grid"] == 8 and m["input_size"] == 64
+    N, S, K = 12, 8, CFG.k_max
+    assert a["image"].shape == (N, 64, 64, 3) and a["image"].dtype == np.uint8
+    assert a["V"].shape == (N, K) and a["u"].shape == (N, K, 6) and a["T_base_goal"].shape == (N, K, 4, 4)
+    assert a["ioc"].shape == (N, S, S) and a["owner"].dtype == np.int8 and a["JtQJ"].shape == (N, 6, 6)
+    for n in range(N):  # NaN padding exactly beyond n_instances
+        k = a["n_instances"][n]
+        assert np.all(np.isfinite(a["V"][n, :k])) and np.all(np.isnan(a["V"][n, k:]))
+
+
+def _independent_clf(q, T_goal):
+    """V and u from first principles: brute-force symmetric goal, finite-difference Jacobian."""
+    T_H = kin.forward_kinematics(q, kin.T_FLANGE_TCP)
+    best = None
+    for a in np.linspace(-np.pi, np.pi, 7201):
+        c, s = np.cos(a), np.sin(a)
+        G = T_goal.copy()
+        G[:3, :3] = T_goal[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        v = 0.5 * np.sum((T_H - G) ** 2)
+        if best is None or v < best[0]:
+            best = (v, G)
+    V, G = best
+    h = 1e-6
+    J = np.zeros((6, 6))
+    Tinv = np.linalg.inv(T_H)
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = h
+        J[:, i] = vee(Tinv @ (kin.forward_kinematics(q + e, kin.T_FLANGE_TCP) - kin.forward_kinematics(q - e, kin.T_FLANGE_TCP)) / (2 * h))
+    M = T_H.T @ (T_H - G)
+    grad = np.array([0.5 * (M[2, 1] - M[1, 2]), 0.5 * (M[0, 2] - M[2, 0]), 0.5 * (M[1, 0] - M[0, 1]), *M[:3, 3]])
+    return V, -np.linalg.solve(J, grad), J
+
+
+def test_labels_match_independent_derivation(dataset):
+    _, a = _load_all(dataset)
+    Q = np.diag([2.0, 2, 2, 1, 1, 1])
+    for n in range(len(a["q"])):
+        q = a["q"][n].astype(float)
+        for k in range(a["n_instances"][n]):
+            V, u, J = _independent_clf(q, a["T_base_goal"][n, k].astype(float))
+            assert abs(V - a["V"][n, k]) < 1e-4 + 1e-3 * V
+            if np.linalg.svd(J, compute_uv=False)[-1] > 0.05 and np.abs(u).max() < 3.0:
+                np.testing.assert_allclose(a["u"][n, k], u, atol=2e-3, rtol=1e-3)
+        np.testing.assert_allclose(a["JtQJ"][n], J.T @ Q @ J, atol=1e-4)
+
+
+def test_ioc_positive_exactly_over_projected_boxes(dataset):
+    from calibration import load
+    from lyrn_runtime.preprocess import CropResize
+    from lyrn_runtime.sim.scene import SimScene
+    from lyrn_train.labels import mug_box_input
+    from lyrn_train.sampling import scene_seed
+
+    _, a = _load_all(dataset)
+    assert a["ioc"].min() >= 0 and a["ioc"].max() <= 1 + 1e-6
+    scene = SimScene()
+    try:
+        for n in (0, 5):
+            idx = int(a["scene_id"][n])
+            scene.reset(scene_seed(CFG.seed, idx), n_mugs=int(a["n_instances"][n]))
+            cal = scene.camera.calib
+            cr = CropResize(cal.crop, cal.image_size, 64)
+            boxes = [mug_box_input(cal.K, cal.T_base_cam, T, cr) for T in scene.mug_poses()]
+            cs = 8.0
+            for r in range(8):
+                for c in range(8):
+                    touched = any(b[0] < (c + 1) * cs and b[2] > c * cs and b[1] < (r + 1) * cs and b[3] > r * cs for b in boxes)
+                    assert (a["ioc"][n, r, c] > 0) == touched
+    finally:
+        scene.close()
+
+
+def test_same_seed_same_dataset(dataset, tmp_path):
+    generate(CFG, tmp_path, workers=1, progress=False)
+    _, a = _load_all(dataset)
+    _, b = _load_all(tmp_path)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_resume_after_kill_matches_uninterrupted(dataset, tmp_path):
+    cmd = [sys.executable, "-m", "lyrn_runtime.cli", "datagen", "--preset", "tiny", "--scenes", "6",
+           "--samples-per-scene", "2", "--scenes-per-shard", "2", "--seed", "7", "--out", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    while not (tmp_path / "shard-00000.npz").exists() and time.monotonic() - t0 < 60:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert not m["complete"]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, a = _load_all(dataset)
+    m2, b = _load_all(tmp_path)
+    assert m2["complete"]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_other_config_in_same_folder_is_refused(dataset):
+    import click
+
+    with pytest.raises(click.ClickException, match="another config"):
+        generate(DatagenConfig(preset="tiny", scenes=7, samples_per_scene=2, seed=7), dataset, progress=False)
