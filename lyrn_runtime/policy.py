@@ -141,8 +141,15 @@ class Selection:
     chosen: int | None  # argmin cluster_V, None when n = 0
 
 
+#: Affinity-propagation damping used by the policy. scikit-learn's default 0.5 oscillates on the tight
+#: groups of >= 40 near-identical cells a mug produces (200 iterations, 16 clusters for 3 groups,
+#: measured); 0.6 converges in ~25 iterations to the 3 groups. ``max_iter`` bounds the latency.
+AP_DAMPING = 0.6
+AP_MAX_ITER = 100
+
+
 def select_target(ioc: np.ndarray, V: np.ndarray, u: np.ndarray, threshold: float,
-                  damping: float = 0.5) -> Selection:
+                  damping: float = AP_DAMPING, max_iter: int = AP_MAX_ITER) -> Selection:
     """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
     average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
     If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster."""
@@ -153,7 +160,7 @@ def select_target(ioc: np.ndarray, V: np.ndarray, u: np.ndarray, threshold: floa
     X = np.empty((n, 7))
     X[:, 0] = V[rows, cols]
     X[:, 1:] = u[rows, cols]
-    labels, _ = affinity_propagation(X, damping=damping)
+    labels, _ = affinity_propagation(X, damping=damping, max_iter=max_iter)
     if labels.size and labels[0] < 0:
         labels = np.arange(n)
     M = int(labels.max()) + 1
@@ -337,22 +344,39 @@ class Policy:
 
 
 class OraclePolicy:
-    """Follows the ground-truth cLf control of the goal with the smallest V (the ``--oracle`` mode), with
-    the same momentum, gain, clamps and statuses as ``Policy``. ``goals()`` returns the current goal
-    frames ``T_base_goal`` (4, 4); the image is only checked, not used."""
+    """Follows the ground-truth cLf control (the ``--oracle`` mode) with the same momentum, gain, clamps and
+    statuses as ``Policy``. ``goals()`` returns the current goal frames ``T_base_goal`` (4, 4); the image is
+    only checked, not used.
+
+    Pre-grasp: the oracle first follows the *approach* goal ``approach`` m above each goal (along the goal's
+    -z, i.e. straight up out of the cavity), choosing the mug whose approach goal has the smallest V; once
+    that V drops below ``approach_V`` it follows the mug's real goal down into the cavity (a direct cLf path
+    lets the fingers hit the rim). ``approach=0`` follows the real goals directly (min V, as the network).
+    ``Command.clf`` is always V of the real goal of the followed mug.
+    """
 
     def __init__(self, goals: Callable[[], Sequence[np.ndarray]], tcp: np.ndarray | None = None,
-                 control: ControlConfig | None = None):
+                 control: ControlConfig | None = None, approach: float = 0.08, approach_V: float = 2e-4):
         from lyrn_runtime.kinematics import T_FLANGE_TCP
 
+        if not 0.0 <= approach <= 0.3:
+            raise ValueError(f"approach must be in [0, 0.3] m, got {approach}")
         self.goals = goals
         self.tcp = T_FLANGE_TCP if tcp is None else np.asarray(tcp, float)
         self.control = control if control is not None else ControlConfig()
+        self.approach, self.approach_V = float(approach), float(approach_V)
         self._state = _ControlState(self.control)
         self.T_flange_tcp = self.tcp
+        self.reset()
 
     def reset(self) -> None:
         self._state.reset()
+        self._descending: int | None = None  # mug index once the approach point was reached
+
+    def _lifted(self, T: np.ndarray) -> np.ndarray:
+        A = np.array(T, float)
+        A[:3, 3] -= self.approach * A[:3, 2]
+        return A
 
     def step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float | None = None) -> Command:
         from lyrn_runtime.lyapunov import clf_control
@@ -362,14 +386,26 @@ class OraclePolicy:
         if why is None and image_bgr is not None:
             why = check_frame(image_bgr)
         if why is not None:
+            self._descending = None
             return self._state.stop(why)
-        goals = list(self.goals())
+        goals = [np.asarray(T, float) for T in self.goals()]
         if not goals:
             return self._state.advance(None, None, dt)
-        Vu = [clf_control(q_ok, T, tcp=self.tcp) for T in goals]
-        Vs = np.array([v for v, _ in Vu])
-        k = int(np.argmin(Vs))
-        cmd = self._state.advance(np.asarray(Vu[k][1], float), float(Vs[k]), dt, n_cells=len(goals),
+        real = [clf_control(q_ok, T, tcp=self.tcp) for T in goals]
+        Vs = np.array([v for v, _ in real])
+        if self.approach <= 0:
+            k, u = int(np.argmin(Vs)), real[int(np.argmin(Vs))][1]
+        elif self._descending is not None and self._descending < len(goals):
+            k = self._descending
+            u = real[k][1]
+        else:
+            pre = [clf_control(q_ok, self._lifted(T), tcp=self.tcp) for T in goals]
+            Va = np.array([v for v, _ in pre])
+            k = int(np.argmin(Va))
+            u = pre[k][1]
+            if Va[k] < self.approach_V:
+                self._descending = k
+        cmd = self._state.advance(np.asarray(u, float), float(Vs[k]), dt, n_cells=len(goals),
                                   clusters=len(goals), chosen=k, cluster_V=Vs)
         cmd.timings["total"] = time.perf_counter() - t0
         return cmd

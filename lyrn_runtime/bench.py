@@ -1,0 +1,163 @@
+"""``lyrn bench``: latency of every runtime stage and of our affinity propagation against scikit-learn's.
+
+Stages (per ``Policy.step``): ``preprocess`` (crop + resize + RGB of a full camera frame), ``inference``
+(onnxruntime), ``postprocess`` (IoC threshold + affinity propagation + min-V selection), ``control``
+(momentum, gain, clamps) and ``end_to_end`` (the whole step). A random-weight network rarely keeps
+cells, so ``postprocess`` and ``control`` are also timed on synthetic output grids with a given number
+of kept cells in 3 clusters (``postprocess@N``). Times in ms (p50, p99). JSON keys mirror the table.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import click
+import numpy as np
+
+from lyrn_runtime.cluster import affinity_propagation
+
+
+def _pct(ts: list[float]) -> dict:
+    a = 1e3 * np.asarray(ts)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def synthetic_grid(S: int, n_cells: int, n_clusters: int = 3, seed: int = 0):
+    """Output grids (ioc (S,S), V (S,S), u (S,S,6)) with ``n_cells`` cells above 0.6 in ``n_clusters`` groups."""
+    rng = np.random.default_rng(seed)
+    ioc = np.full((S, S), 0.05, np.float32)
+    V = rng.uniform(0.5, 1.0, (S, S)).astype(np.float32)
+    u = rng.normal(0, 1, (S, S, 6)).astype(np.float32)
+    idx = rng.choice(S * S, size=min(n_cells, S * S), replace=False)
+    centres = rng.normal(0, 1, (n_clusters, 7))
+    centres[:, 0] = np.abs(centres[:, 0]) * 0.3
+    for j, k in enumerate(idx):
+        r, c = divmod(int(k), S)
+        x = centres[j % n_clusters] + rng.normal(0, 0.02, 7)
+        ioc[r, c], V[r, c], u[r, c] = 0.9, x[0], x[1:]
+    return ioc, V, u
+
+
+def cluster_inputs(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 7) points in 3 well-separated groups (the typical kept cells of 3 mugs)."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(0, 1, (3, 7))
+    return centres[np.arange(n) % 3] + rng.normal(0, 0.05, (n, 7))
+
+
+def _time(fn, reps: int) -> list[float]:
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return ts
+
+
+def bench_clustering(sizes=(5, 20, 50), reps: int = 100) -> dict:
+    try:
+        from sklearn.cluster import AffinityPropagation
+    except ImportError:
+        AffinityPropagation = None
+    out = {}
+    for n in sizes:
+        X = cluster_inputs(n)
+        ours = _pct(_time(lambda X=X: affinity_propagation(X), reps))
+        row = {"ours_ms": ours}
+        if AffinityPropagation is not None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sk = _pct(_time(lambda X=X: AffinityPropagation(random_state=0).fit(X), max(reps // 4, 5)))
+                ap = AffinityPropagation(random_state=0).fit(X)
+            row.update(sklearn_ms=sk, speedup_p50=sk["p50"] / ours["p50"],
+                       same_labels=bool(np.array_equal(affinity_propagation(X)[0], ap.labels_)),
+                       sklearn_n_iter=int(ap.n_iter_))
+        out[str(n)] = row
+    return out
+
+
+def _load_policy(model: str | None, threads: int, tmpdir: str):
+    from lyrn_runtime.policy import Policy
+
+    if model is not None:
+        return Policy.load(model, threads=threads), model
+    try:
+        from lyrn_train.export import random_model_onnx
+    except ImportError as e:
+        raise click.UsageError(f"no --model given and a random edge graph needs torch ({e}); pass --model PATH") from e
+    path = Path(tmpdir) / "random-edge.onnx"
+    random_model_onnx("edge", path)
+    return Policy.load(path, threads=threads), "random-init edge graph (built on the fly)"
+
+
+def run_bench(model: str | None = None, frames: int = 1000, threads: int = 2, frame_scale: float = 1.0,
+              cells: tuple = (10, 40), seed: int = 0) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        policy, label = _load_policy(model, threads, d)
+        m = policy.meta
+        W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
+        rng = np.random.default_rng(seed)
+        imgs = [rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(4)]
+        qs = rng.uniform(-np.pi, np.pi, (8, 6))
+        for i in range(20):  # warm-up
+            policy.step(imgs[i % 4], qs[i % 8])
+        stages = {k: [] for k in ("preprocess", "inference", "postprocess", "control", "end_to_end")}
+        for i in range(frames):
+            t = time.perf_counter()
+            cmd = policy.step(imgs[i % 4], qs[i % 8])
+            stages["end_to_end"].append(time.perf_counter() - t)
+            for k in ("preprocess", "inference", "postprocess", "control"):
+                stages[k].append(cmd.timings.get(k, 0.0))
+        res = {"model": label, "threads": threads, "frames": frames, "frame_size": [W, H],
+               "input_size": m.input_size, "grid": m.grid, "stages_ms": {k: _pct(v) for k, v in stages.items()}}
+        for n in cells:
+            ioc, V, u = synthetic_grid(m.grid, n, seed=seed)
+            post, ctrl = [], []
+            policy.reset()
+            for _ in range(max(frames // 2, 50)):
+                cmd = policy.postprocess(ioc, V, u)
+                post.append(cmd.timings["postprocess"])
+                ctrl.append(cmd.timings["control"])
+            res["stages_ms"][f"postprocess@{n}cells"] = _pct(post)
+            res["stages_ms"][f"control@{n}cells"] = _pct(ctrl)
+    res["clustering"] = bench_clustering()
+    return res
+
+
+def format_table(res: dict) -> str:
+    lines = [f"model: {res['model']}  threads {res['threads']}  frames {res['frames']}  frame {res['frame_size']}"
+             f"  input {res['input_size']} grid {res['grid']}", f"{'stage':24s} {'p50 ms':>9s} {'p99 ms':>9s}"]
+    for k, v in res["stages_ms"].items():
+        lines.append(f"{k:24s} {v['p50']:9.3f} {v['p99']:9.3f}")
+    lines.append(f"{'affinity propagation':24s} {'ours p50':>9s} {'sk p50':>9s} {'speedup':>8s} {'same':>5s}")
+    for n, r in res["clustering"].items():
+        if "sklearn_ms" in r:
+            lines.append(f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {r['sklearn_ms']['p50']:9.3f} "
+                         f"{r['speedup_p50']:7.1f}x {str(r['same_labels']):>5s}")
+        else:
+            lines.append(f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {'(no sklearn)':>9s}")
+    return "\n".join(lines)
+
+
+@click.command("bench")
+@click.option("--model", type=click.Path(exists=True, dir_okay=False),
+              help="ONNX model; default: a random-weight edge graph built on the fly (needs torch).")
+@click.option("--frames", default=1000, show_default=True, type=click.IntRange(10, 10**6),
+              help="Policy steps to time (>= 1000 for the reported numbers).")
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 64),
+              help="onnxruntime intra-op threads.")
+@click.option("--frame-scale", default=1.0, show_default=True, type=click.FloatRange(0.1, 2.0),
+              help="Camera frame size as a fraction of the model's full_size (1.0 = the real 1280x768 camera).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the results here (JSON, ms).")
+def bench_cmd(model, frames, threads, frame_scale, json_path):
+    """Time every runtime stage (p50/p99 ms) and compare our affinity propagation with scikit-learn's."""
+    res = run_bench(model, frames, threads, frame_scale)
+    click.echo(format_table(res))
+    if json_path:
+        from calibration.io import atomic_write_text
+
+        atomic_write_text(json_path, json.dumps(res, indent=2) + "\n")

@@ -1,0 +1,252 @@
+"""``lyrn run``: the closed loop in the simulator (``--sim``) or on a real UR5 (``--robot ur-rtde://HOST``).
+
+Simulator: a scene of 1-4 mugs from ``--seed``, a random start near home, the ONNX policy (``--model``)
+or the ground-truth cLf of the mug with the smallest V (``--oracle``), the ``LoopRunner`` at 500 Hz with
+the camera at 50 Hz, then a judge: success = the reach converged, the gripper opened in the cavity and
+the mug was lifted (its bottom >= 5 cm above the table after the hold). ``--video`` overlays the kept
+cells coloured by cluster (paper Fig. 1e), the followed cluster (thick outline) and the V trace.
+JSON keys: ``LoopResult.to_dict()`` plus ``judge`` (``pos_error_m``, ``axis_error_deg``, ``mug``,
+``mug_height_m``, ``success``), ``mode``, ``seed``, ``mugs``, ``model``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import click
+import numpy as np
+
+from lyrn_runtime.control import ControlConfig
+from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
+
+PALETTE = [(60, 180, 75), (230, 25, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+           (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]  # BGR-ish distinct colours
+ORACLE_CONTROL = dict(gain=2.0, v_converged=2e-5, k_converged=3)
+NETWORK_CONTROL = dict(gain=2.0)
+
+
+class VideoOverlay:
+    """Collects annotated frames: kept cells by cluster, the followed cluster, a V trace; writes an mp4."""
+
+    def __init__(self, crop, full_size, grid: int, fps: float = 50.0, trace_h: int = 80):
+        self.crop, self.full_size, self.grid, self.fps, self.trace_h = crop, full_size, grid, fps, trace_h
+        self.frames: list[np.ndarray] = []
+        self.V: list[float] = []
+
+    def __call__(self, frame, cmd, q, t) -> None:
+        import cv2
+
+        img = frame.copy()
+        H, W = img.shape[:2]
+        sx, sy = W / self.full_size[0], H / self.full_size[1]
+        x0, y0, w, h = self.crop
+        cw, ch = w * sx / self.grid, h * sy / self.grid
+        cv2.rectangle(img, (int(x0 * sx), int(y0 * sy)), (int((x0 + w) * sx), int((y0 + h) * sy)), (200, 200, 200), 1)
+        for (r, c), lab in zip(cmd.cells, cmd.labels):
+            p0 = (int(x0 * sx + c * cw), int(y0 * sy + r * ch))
+            p1 = (int(x0 * sx + (c + 1) * cw), int(y0 * sy + (r + 1) * ch))
+            col = PALETTE[int(lab) % len(PALETTE)]
+            thick = 2 if cmd.chosen is not None and lab == cmd.chosen else 1
+            cv2.rectangle(img, p0, p1, col, thick)
+            if thick == 2:
+                cv2.line(img, p0, p1, col, 1)
+        self.V.append(np.nan if cmd.clf is None else float(cmd.clf))
+        trace = np.zeros((self.trace_h, W, 3), np.uint8)
+        v = np.log10(np.clip(np.asarray(self.V, float), 1e-6, 10.0))
+        n = len(v)
+        xs = np.linspace(0, W - 1, max(n, 2))[:n] if n > 1 else np.zeros(1)
+        ys = (self.trace_h - 1) * (1.0 - (v + 6.0) / 7.0)
+        pts = [(int(x), int(y)) for x, y in zip(xs, ys) if np.isfinite(y)]
+        for a, b in zip(pts[:-1], pts[1:]):
+            cv2.line(trace, a, b, (0, 255, 255), 1)
+        label = f"t {t:5.2f}s {cmd.status} V {cmd.clf if cmd.clf is not None else float('nan'):.2e} cells {cmd.n_cells}"
+        cv2.putText(trace, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        cv2.putText(trace, "log10 V (1e-6..10)", (4, self.trace_h - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (150, 150, 150), 1)
+        self.frames.append(np.vstack([img, trace]))
+
+    def write(self, path: str | os.PathLike) -> None:
+        """Write the mp4 atomically (temporary file in the same folder, then rename)."""
+        import cv2
+
+        if not self.frames:
+            return
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".mp4")
+        os.close(fd)
+        try:
+            H, W = self.frames[0].shape[:2]
+            vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (W, H))
+            if not vw.isOpened():
+                raise click.ClickException(f"OpenCV cannot write video {path}")
+            for f in self.frames:
+                vw.write(f)
+            vw.release()
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def sim_reach_probe(scene, tcp: np.ndarray):
+    """``on_reach_end``: the nearest mug and the tcp's position / axis error to its goal at the end of the reach."""
+    from lyrn_runtime.kinematics import forward_kinematics
+
+    def probe(res: LoopResult) -> dict:
+        goals = scene.mug_goals()
+        if not res.q_final or not goals:
+            return {}
+        T = forward_kinematics(np.asarray(res.q_final), tcp)
+        d = [float(np.linalg.norm(T[:3, 3] - G[:3, 3])) for G in goals]
+        i = int(np.argmin(d))
+        ang = float(np.degrees(np.arccos(np.clip(T[:3, 2] @ goals[i][:3, 2], -1.0, 1.0))))
+        return {"mug": i, "pos_error_m": d[i], "axis_error_deg": ang}
+
+    return probe
+
+
+def sim_judge(scene, table_height: float, min_lift: float = 0.05):
+    """``judge(result)``: success = converged, grasped, and the followed mug's bottom >= ``min_lift`` m above
+    the table after the lift and hold; the reach errors come from ``sim_reach_probe``."""
+
+    def judge(res: LoopResult) -> dict:
+        out = {"success": False, **(res.reach or {})}
+        if "mug" not in out:
+            return out
+        h = float(scene.mug_poses()[out["mug"]][2, 3] - table_height)
+        out.update(mug_height_m=h, success=bool(res.status == "converged" and res.grasped and h >= min_lift))
+        return out
+
+    return judge
+
+
+def run_sim(model: str | None = None, mugs: int = 1, seed: int = 0, oracle: bool = False, video: str | None = None,
+            gui: bool = False, calibration: str | None = None, threads: int = 2, max_time: float = 20.0,
+            render_scale: float | None = None, control: ControlConfig | None = None, scene=None) -> dict:
+    """One simulated episode; returns the JSON-able summary. ``scene``: reuse a ``SimScene``."""
+    from calibration.io import load as load_calibration
+    from lyrn_runtime.policy import OraclePolicy, Policy
+    from lyrn_runtime.sim.oracle import random_start
+    from lyrn_runtime.sim.rtde import connect_sim
+    from lyrn_runtime.sim.scene import SimScene
+
+    if not oracle and model is None:
+        raise click.UsageError("give --model PATH (an ONNX file from 'lyrn export') or --oracle")
+    calib = load_calibration(calibration)
+    own = scene is None
+    scene = SimScene(calib=calib, gui=gui) if own else scene
+    try:
+        scene.reset(seed, n_mugs=mugs)
+        random_start(scene, np.random.default_rng([seed, 7]), 0.35)
+        ctrl, recv, grip = connect_sim(scene)
+        if oracle:
+            policy = OraclePolicy(scene.mug_goals, control=control or ControlConfig(**ORACLE_CONTROL))
+            crop, grid, input_size = calib.crop, 1, 128
+        else:
+            policy = Policy.load(model, threads=threads, control=control or ControlConfig(**NETWORK_CONTROL))
+            crop, grid, input_size = policy.meta.crop, policy.meta.grid, policy.meta.input_size
+        # render just large enough for the network input (TinyRenderer cost grows with the pixel count)
+        scale = render_scale or min(1.0, max(0.1, 1.05 * input_size / crop[2]))
+        if video and render_scale is None:
+            scale = max(scale, 0.3)
+        scene.camera.scale = scale
+        scene.camera._last = None
+        overlay = VideoOverlay(crop, calib.image_size, grid) if video else None
+        cfg = LoopConfig(period=ctrl.robot.period, max_time=max_time)
+        tcp = policy.T_flange_tcp
+        with LoopRunner(ctrl, recv, scene.camera, policy, gripper=grip, config=cfg, clock=lambda: scene.time,
+                        on_frame=overlay, judge=sim_judge(scene, calib.table_height), tcp=tcp,
+                        on_reach_end=sim_reach_probe(scene, tcp)) as runner:
+            res = runner.run()
+        if overlay is not None:
+            overlay.write(video)
+        out = {"mode": "oracle" if oracle else "network", "model": None if oracle else str(model), "seed": seed,
+               "mugs": mugs, "render_scale": scale, **res.to_dict()}
+        return out
+    finally:
+        if own:
+            scene.close()
+
+
+def summary_line(d: dict) -> str:
+    j = d.get("judge") or {}
+    pe, ang, v = j.get("pos_error_m"), j.get("axis_error_deg"), d.get("final_V")
+    err = "n/a" if pe is None else f"{1e3 * pe:.1f} mm"
+    if ang is not None:
+        err += f" / {ang:.1f} deg"
+    why = f": {d['reason']}" if d.get("reason") else ""
+    v_txt = "n/a" if v is None else f"{v:.2e}"
+    return (f"{'SUCCESS' if d.get('success') else 'FAIL'} ({d['status']}{why})  time {d['time_s']:.2f} s"
+            f"  final error {err}  final V {v_txt}  loop {d['loop_hz']:.0f} Hz  policy {d['policy_hz']:.0f} Hz"
+            f"  frames {d['frames']}")
+
+
+def run_robot(robot: str, camera: str, calibration: str, model: str, threads: int = 2, max_time: float = 30.0) -> dict:
+    from calibration.io import load as load_calibration
+    from lyrn_runtime.camera import OpenCVCamera
+    from lyrn_runtime.policy import Policy
+    from lyrn_runtime.preprocess import CropResize
+
+    if not robot.startswith("ur-rtde://") or len(robot) <= len("ur-rtde://"):
+        raise click.BadParameter(f"expected ur-rtde://HOST, got {robot!r}", param_hint="--robot")
+    calib = load_calibration(calibration)
+    policy = Policy.load(model, threads=threads, control=ControlConfig(**NETWORK_CONTROL))
+    policy.crop_resize = CropResize(calib.crop, calib.image_size, policy.meta.input_size)
+    try:
+        from lyrn_runtime.robot import connect
+    except ImportError as e:
+        raise click.ClickException(f"real-robot support is unavailable ({e}); pip install 'lyrn[rtde]'") from e
+    try:
+        conn = connect(robot)
+    except Exception as e:
+        raise click.ClickException(f"cannot connect to {robot}: {e}") from e
+    ctrl, recv, grip = (tuple(conn) + (None, None, None))[:3] if isinstance(conn, tuple) else (conn.control,
+                                                                                              conn.receive,
+                                                                                              getattr(conn, "gripper", None))
+    cam = OpenCVCamera(camera)
+    try:
+        cfg = LoopConfig(period=1.0 / 500.0, max_time=max_time)
+        with LoopRunner(ctrl, recv, cam, policy, gripper=grip, config=cfg) as runner:
+            res = runner.run()
+    finally:
+        cam.close()
+    return {"mode": "robot", "robot": robot, "model": model, **res.to_dict()}
+
+
+@click.command("run")
+@click.option("--sim", is_flag=True, help="Run in the PyBullet simulator (headless unless --gui).")
+@click.option("--robot", help="A real UR5: ur-rtde://HOST (needs --camera, --calibration and --model).")
+@click.option("--camera", help="OpenCV device index or video file (real robot).")
+@click.option("--model", type=click.Path(exists=True, dir_okay=False), help="ONNX model from 'lyrn export'.")
+@click.option("--mugs", default=1, show_default=True, type=click.IntRange(1, 4), help="Mugs in the scene (sim).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Scene and start-pose seed (sim).")
+@click.option("--oracle", is_flag=True, help="Follow the ground-truth cLf of the min-V mug instead of the network.")
+@click.option("--video", type=click.Path(dir_okay=False), help="Write an annotated mp4 here (sim).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the summary here (JSON, SI units).")
+@click.option("--gui", is_flag=True, help="Show the PyBullet GUI (sim).")
+@click.option("--calibration", type=click.Path(exists=True, dir_okay=False),
+              help="Calibration JSON [default: the shipped simulated camera].")
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 64), help="onnxruntime threads.")
+@click.option("--max-time", default=20.0, show_default=True, type=click.FloatRange(0.1, 3600),
+              help="Give up after this many seconds of robot time.")
+def run_cmd(sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui, calibration, threads, max_time):
+    """Run the closed loop: reach the mug the policy follows, open the gripper inside it and lift."""
+    from calibration.io import atomic_write_text
+
+    if sim == bool(robot):
+        raise click.UsageError("choose exactly one of --sim or --robot ur-rtde://HOST")
+    if sim:
+        d = run_sim(model, mugs, seed, oracle, video, gui, calibration, threads, max_time)
+    else:
+        missing = [n for n, v in (("--camera", camera), ("--calibration", calibration), ("--model", model)) if not v]
+        if missing:
+            raise click.UsageError(f"--robot needs {', '.join(missing)}")
+        if oracle:
+            raise click.UsageError("--oracle needs the simulator's ground truth (use --sim)")
+        d = run_robot(robot, camera, calibration, model, threads, max_time)
+    click.echo(summary_line(d))
+    if json_path:
+        atomic_write_text(json_path, json.dumps(d, indent=2, default=float) + "\n")

@@ -1,0 +1,313 @@
+"""``lyrn export``: a checkpoint's single-branch network (``LyrnNet.forward``) to ONNX for the runtime.
+
+- Inputs ``image`` (B, 3, S_in, S_in) float32 RGB in [0, 1] and ``q`` (B, 6) float32 rad; outputs ``ioc``
+  (B, S, S), ``V`` (B, S, S), ``u`` (B, S, S, 6); the batch axis is dynamic. ImageNet normalisation is
+  inside the graph. Default opset 17 (TorchScript exporter; constant folding on).
+- ``onnx.checker`` must pass and onnxruntime must match torch on random inputs (batch 2): the max abs
+  difference of every output is printed and must be below 1e-4, else nothing is written.
+- ``metadata_props``: the keys of docs/DESIGN.md (``lyrn_runtime.policy.REQUIRED_KEYS``); crop and full
+  size come from the checkpoint's dataset config, else from the default calibration file.
+- ``--int8``: onnxruntime static quantisation (QDQ, per-channel, s8 weights / u8 activations) calibrated on
+  dataset images; the accuracy (Table I style, on those samples) and latency of fp32 and int8 are printed.
+Files are written atomically (temporary file in the same folder, then rename).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import click
+import numpy as np
+
+from lyrn_runtime.policy import ModelMeta, Policy
+
+PARITY_TOL = 1e-4
+DEFAULT_OPSET = 17
+OUTPUTS = ("ioc", "V", "u")
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def config_digest(config: dict) -> str:
+    """sha256 of the training config as canonical JSON (sorted keys)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def make_meta(preset, config: dict | None = None, version: str = "0", opset: int = DEFAULT_OPSET) -> ModelMeta:
+    """The metadata of a model of ``preset`` trained with ``config`` (a checkpoint's ``config``)."""
+    from calibration.io import load as load_calibration
+    from lyrn_runtime.kinematics import T_FLANGE_TCP
+
+    config = config or {}
+    ds = config.get("dataset", {}) or {}
+    if "crop" in ds and "full_size" in ds:
+        crop, full_size = tuple(ds["crop"]), tuple(ds["full_size"])
+    else:
+        cal = load_calibration()
+        crop, full_size = cal.crop, cal.image_size
+    lam = (config.get("loss") or {}).get("lambda_diff", (config.get("train") or {}).get("lambda_diff", 0.0))
+    return ModelMeta(
+        version=str(version), preset=preset.name, input_size=preset.input_size, grid=preset.grid,
+        crop=tuple(int(v) for v in crop), full_size=tuple(int(v) for v in full_size), resize="INTER_AREA",
+        channel_order="RGB", normalisation="imagenet mean/std inside graph; input /255",
+        ioc_threshold=0.6, momentum_eta=0.6, config_digest=config_digest(config), lambda_diff=float(lam),
+        T_flange_tcp=np.asarray(T_FLANGE_TCP, float), opset=int(opset),
+    )
+
+
+@dataclass
+class ExportReport:
+    path: str
+    opset: int
+    max_abs_diff: dict = field(default_factory=dict)  # output -> max |onnxruntime - torch|
+    bytes: int = 0
+
+
+def _torch_to_onnx_bytes(model, preset, opset: int) -> bytes:
+    import torch
+
+    S = preset.input_size
+    args = (torch.rand(1, 3, S, S), torch.zeros(1, 6))
+    dyn = {n: {0: "batch"} for n in ("image", "q", *OUTPUTS)}
+    f = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model, args, f, dynamo=False, input_names=["image", "q"], output_names=list(OUTPUTS),
+                          opset_version=opset, dynamic_axes=dyn, do_constant_folding=True)
+    return f.getvalue()
+
+
+def _attach_metadata(onnx_bytes: bytes, meta: ModelMeta) -> bytes:
+    import onnx
+
+    m = onnx.load_from_string(onnx_bytes)
+    del m.metadata_props[:]
+    for k, v in meta.to_props().items():
+        m.metadata_props.add(key=k, value=v)
+    m.producer_name = "lyrn"
+    onnx.checker.check_model(m, full_check=True)
+    return m.SerializeToString()
+
+
+def parity(model, onnx_bytes: bytes, preset, n: int = 2, seed: int = 0) -> dict:
+    """Max abs difference of each output between torch and onnxruntime on random inputs (batch ``n``)."""
+    import onnxruntime as ort
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    S = preset.input_size
+    image = torch.rand(n, 3, S, S, generator=g)
+    q = (torch.rand(n, 6, generator=g) * 2 - 1) * np.pi
+    with torch.no_grad():
+        ref = [t.numpy() for t in model(image, q)]
+    sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    got = sess.run(list(OUTPUTS), {"image": image.numpy(), "q": q.numpy()})
+    return {k: float(np.max(np.abs(a - b))) for k, a, b in zip(OUTPUTS, got, ref)}
+
+
+def export_model(model, out: str | os.PathLike, meta: ModelMeta, opset: int = DEFAULT_OPSET) -> ExportReport:
+    """Export ``model`` (a ``LyrnNet``) with ``meta``; raises ``click.ClickException`` on failed parity."""
+    model = model.eval()
+    data = _attach_metadata(_torch_to_onnx_bytes(model, model.preset, opset), meta)
+    diffs = parity(model, data, model.preset)
+    worst = max(diffs.values())
+    if not np.isfinite(worst) or worst >= PARITY_TOL:
+        raise click.ClickException(f"onnxruntime/torch parity failed: max abs diff {diffs} (limit {PARITY_TOL})")
+    atomic_write_bytes(out, data)
+    return ExportReport(path=str(out), opset=opset, max_abs_diff=diffs, bytes=len(data))
+
+
+def export_checkpoint(ckpt_path: str | os.PathLike, out: str | os.PathLike, opset: int = DEFAULT_OPSET):
+    from lyrn_train.network import load_checkpoint
+
+    model, ckpt = load_checkpoint(ckpt_path)
+    meta = make_meta(model.preset, ckpt.get("config"), ckpt.get("version", "0"), opset)
+    return export_model(model, out, meta, opset), model, ckpt
+
+
+def random_model_onnx(preset_name: str = "edge", out: str | os.PathLike | None = None, seed: int = 0) -> bytes:
+    """A randomly initialised ``LyrnNet`` of ``preset_name`` as ONNX bytes with metadata (benchmarks, tests);
+    written to ``out`` when given."""
+    import torch
+
+    from lyrn_train.network import LyrnNet
+    from lyrn_train.presets import get_preset
+
+    torch.manual_seed(seed)
+    preset = get_preset(preset_name)
+    model = LyrnNet(preset).eval()
+    data = _attach_metadata(_torch_to_onnx_bytes(model, preset, DEFAULT_OPSET),
+                            make_meta(preset, {"random_init": True, "seed": seed}, "random"))
+    if out is not None:
+        atomic_write_bytes(out, data)
+    return data
+
+
+# --- int8 -----------------------------------------------------------------------------------------
+def load_calibration_samples(folder: str | os.PathLike, n: int = 64) -> dict:
+    """Up to ``n`` samples (image uint8 RGB, q, ioc, V, u, owner) from a dataset's first shards."""
+    from lyrn_train.dataset import read_manifest
+
+    folder = Path(folder)
+    man = read_manifest(folder)
+    keys = ("image", "q", "ioc", "V", "u", "owner")
+    parts: dict = {k: [] for k in keys}
+    have = 0
+    for shard in man["shards"]:
+        with np.load(folder / shard["name"], allow_pickle=False) as z:
+            take = min(n - have, z["image"].shape[0])
+            for k in keys:
+                parts[k].append(z[k][:take])
+        have += take
+        if have >= n:
+            break
+    if have == 0:
+        raise click.ClickException(f"dataset {folder} has no samples")
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _run_all(sess, samples: dict) -> dict:
+    from lyrn_runtime.preprocess import to_network_input
+
+    outs = {k: [] for k in OUTPUTS}
+    for i in range(samples["image"].shape[0]):
+        r = sess.run(list(OUTPUTS), {"image": to_network_input(samples["image"][i]),
+                                     "q": samples["q"][i : i + 1].astype(np.float32)})
+        for k, v in zip(OUTPUTS, r):
+            outs[k].append(v[0])
+    return {k: np.stack(v) for k, v in outs.items()}
+
+
+def table1_metrics(pred: dict, samples: dict) -> dict:
+    """MAE of V and u on object cells (``ioc > 0``, targets of the cell's owner) and IoC accuracy at 0.6."""
+    from lyrn_train.dataset import cell_targets
+
+    V_cell, u_cell = cell_targets(samples["V"], samples["u"], samples["owner"])
+    obj = samples["ioc"] > 0
+    return {
+        "mae_V": float(np.mean(np.abs(pred["V"][obj] - V_cell[obj]))) if obj.any() else float("nan"),
+        "mae_u": float(np.mean(np.abs(pred["u"][obj] - u_cell[obj]))) if obj.any() else float("nan"),
+        "ioc_acc@0.6": float(np.mean((pred["ioc"] > 0.6) == (samples["ioc"] > 0.6))),
+    }
+
+
+def latency_ms(sess, samples: dict, n: int = 200) -> dict:
+    from lyrn_runtime.preprocess import to_network_input
+
+    feeds = {"image": to_network_input(samples["image"][0]), "q": samples["q"][:1].astype(np.float32)}
+    for _ in range(10):
+        sess.run(None, feeds)
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        sess.run(None, feeds)
+        ts.append(time.perf_counter() - t)
+    return {"p50": 1e3 * float(np.percentile(ts, 50)), "p99": 1e3 * float(np.percentile(ts, 99))}
+
+
+def quantize_int8(fp32_path: str | os.PathLike, out: str | os.PathLike, samples: dict, meta: ModelMeta) -> None:
+    """Static QDQ int8 quantisation (per-channel weights) calibrated on ``samples``; metadata re-attached."""
+    import onnx
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    from lyrn_runtime.preprocess import to_network_input
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.i = 0
+
+        def get_next(self):
+            if self.i >= samples["image"].shape[0]:
+                return None
+            i, self.i = self.i, self.i + 1
+            return {"image": to_network_input(samples["image"][i]), "q": samples["q"][i : i + 1].astype(np.float32)}
+
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d) / "int8.onnx"
+        quantize_static(str(fp32_path), str(tmp), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+        m = onnx.load(str(tmp))
+    del m.metadata_props[:]
+    props = meta.to_props()
+    props["lyrn.quantization"] = "int8 static QDQ per-channel (onnxruntime)"
+    for k, v in props.items():
+        m.metadata_props.add(key=k, value=v)
+    atomic_write_bytes(out, m.SerializeToString())
+
+
+def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 2) -> dict:
+    fp = Policy.load(fp32_path, threads=threads).session
+    q8 = Policy.load(int8_path, threads=threads).session
+    p_fp, p_q8 = _run_all(fp, samples), _run_all(q8, samples)
+    return {
+        "n_samples": int(samples["image"].shape[0]),
+        "fp32": {**table1_metrics(p_fp, samples), "latency_ms": latency_ms(fp, samples)},
+        "int8": {**table1_metrics(p_q8, samples), "latency_ms": latency_ms(q8, samples)},
+        "max_abs_diff_vs_fp32": {k: float(np.max(np.abs(p_fp[k] - p_q8[k]))) for k in OUTPUTS},
+    }
+
+
+@click.command("export")
+@click.argument("ckpt", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False),
+              help="Output ONNX file, e.g. exports/lyrn-edge.onnx.")
+@click.option("--opset", default=DEFAULT_OPSET, show_default=True, type=click.IntRange(13, 21),
+              help="ONNX opset version.")
+@click.option("--int8", "int8", is_flag=True, help="Also write <out stem>-int8.onnx (static QDQ quantisation).")
+@click.option("--calib-data", type=click.Path(exists=True, file_okay=False),
+              help="Dataset folder (lyrn datagen) whose images calibrate --int8.")
+@click.option("--calib-samples", default=64, show_default=True, type=click.IntRange(1, 10000),
+              help="Number of calibration samples for --int8.")
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 64),
+              help="onnxruntime intra-op threads for the int8 latency comparison.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the export report here (JSON).")
+def export_cmd(ckpt, out, opset, int8, calib_data, calib_samples, threads, json_path):
+    """Export CKPT's single-branch network to ONNX with the runtime's metadata (parity-checked vs torch)."""
+    from calibration.io import atomic_write_text
+
+    if int8 and not calib_data:
+        raise click.UsageError("--int8 needs --calib-data DIR (a dataset folder written by 'lyrn datagen')")
+    rep, model, ck = export_checkpoint(ckpt, out, opset)
+    diffs = ", ".join(f"{k} {v:.2e}" for k, v in rep.max_abs_diff.items())
+    click.echo(f"wrote {out} ({rep.bytes / 1e6:.1f} MB, opset {opset}, preset {model.preset.name}); "
+               f"parity vs torch max abs diff: {diffs} (limit {PARITY_TOL:g})")
+    report = {"path": rep.path, "opset": opset, "preset": model.preset.name, "bytes": rep.bytes,
+              "parity_max_abs_diff": rep.max_abs_diff}
+    if int8:
+        out8 = Path(out).with_name(Path(out).stem + "-int8.onnx")
+        samples = load_calibration_samples(calib_data, calib_samples)
+        meta = make_meta(model.preset, ck.get("config"), ck.get("version", "0"), opset)
+        quantize_int8(out, out8, samples, meta)
+        r8 = int8_report(Path(out), out8, samples, threads)
+        report["int8"] = {"path": str(out8), **r8}
+        click.echo(f"wrote {out8}; on {r8['n_samples']} calibration samples:")
+        click.echo(f"  {'':6s} {'mae_V':>8s} {'mae_u':>8s} {'ioc_acc':>8s} {'p50 ms':>8s} {'p99 ms':>8s}")
+        for k in ("fp32", "int8"):
+            m = r8[k]
+            click.echo(f"  {k:6s} {m['mae_V']:8.4f} {m['mae_u']:8.4f} {m['ioc_acc@0.6']:8.4f} "
+                       f"{m['latency_ms']['p50']:8.2f} {m['latency_ms']['p99']:8.2f}")
+        click.echo(f"  int8 vs fp32 max abs diff: {r8['max_abs_diff_vs_fp32']}")
+    if json_path:
+        atomic_write_text(json_path, json.dumps(report, indent=2) + "\n")
