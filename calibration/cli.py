@@ -311,8 +311,6 @@ def _run_sim(board, nom, guess, cfg, seed, n_views, n_table, plan_seed, q_list, 
 
 
 def _run_robot(board, nom, guess, cfg, url, device, n_views, n_table, plan_seed, q_list, folder):
-    from lyrn_runtime.robot import connect
-
     from calibration.capture import (
         TABLE,
         CaptureMeta,
@@ -323,6 +321,7 @@ def _run_robot(board, nom, guess, cfg, url, device, n_views, n_table, plan_seed,
         plan_views,
     )
     from lyrn_runtime.camera import OpenCVCamera  # written by the runtime lane; imported lazily
+    from lyrn_runtime.robot import connect
 
     qs = (
         load_q_list(q_list)
@@ -463,5 +462,6 @@ def board_cmd(output, dpi, squares, square_size, marker_size, dictionary):
     w, h = board.size
     click.echo(
         f"wrote {output}: {img.shape[1]}x{img.shape[0]} px at {dpi:g} dpi; chessboard {w * 1e3:.0f} x "
-        f"{h * 1e3:.0f} mm, squares {board.square_size * 1e3:.1f} mm, markers {board.marker_size * 1e3:.1f} mm"
+        f"{h * 1e3:.0f} mm, squares {board.square_size * 1e3:.1f} mm, "
+        f"markers {board.marker_size * 1e3:.1f} mm"
     )

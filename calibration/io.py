@@ -85,7 +85,8 @@ def validate(c: Calibration) -> None:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         _fail("T_base_cam", f"must be a finite 4x4 matrix, got shape {T.shape}")
     R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
+    bottom_ok = np.abs(T[3] - [0, 0, 0, 1]).max() <= 1e-9
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0 or not bottom_ok:
         _fail("T_base_cam", "is not a rigid transform (rotation not orthonormal or bottom row not 0 0 0 1)")
     if not np.isfinite(c.table_height) or abs(c.table_height) > 3.0:
         _fail("table_height", f"must be a finite height within 3 m of the base, got {c.table_height}")
