@@ -39,7 +39,7 @@ def train_rate(model, batch: dict, lambda_diff: float, steps: int) -> float:
     times = []
     for i in range(steps + 1):  # first step: warm-up (oneDNN primitive creation)
         t0 = time.perf_counter()
-        total, _ = lyrn_loss(step(batch["image"], batch["q"], delta), batch, cfg, 0.05)
+        total, _ = lyrn_loss(step(batch["image"], batch["q"], delta, batch["ioc"] > 0), batch, cfg, 0.05)
         opt.zero_grad()
         total.backward()
         opt.step()
@@ -82,7 +82,7 @@ def main(presets, threads, batch_sizes, steps, infer_runs, json_path):
     bs = dict(kv.split("=") for kv in batch_sizes.split(","))
     rows = []
     click.echo(
-        f"{'preset':8s} {'batch':>5s} {'train/s L_diff':>15s} {'train/s vanilla':>16s} {'infer ms (b=1)':>15s}"
+        f"{'preset':8s} {'batch':>5s} {'train/s L_diff':>15s} {'train/s vanilla':>16s} {'infer ms b=1':>13s}"
     )
     for name in presets.split(","):
         p = get_preset(name)
@@ -100,8 +100,8 @@ def main(presets, threads, batch_sizes, steps, infer_runs, json_path):
         }
         rows.append(row)
         click.echo(
-            f"{name:8s} {B:5d} {row['train_samples_per_s_diff']:15.1f} {row['train_samples_per_s_vanilla']:16.1f} "
-            f"{row['infer_ms_batch1_torch']:15.2f}"
+            f"{name:8s} {B:5d} {row['train_samples_per_s_diff']:15.1f} "
+            f"{row['train_samples_per_s_vanilla']:16.1f} {row['infer_ms_batch1_torch']:13.2f}"
         )
     if json_path:
         from calibration.io import atomic_write_text

@@ -64,7 +64,9 @@ def offline_metrics(
     acc: dict = {}
     for i in range(0, n, batch_size):
         batch = dataset.batch(np.arange(i, min(n, i + batch_size)), device=device)
-        for k, v in _batch_sums(step(batch["image"], batch["q"], delta), batch, delta).items():
+        for k, v in _batch_sums(
+            step(batch["image"], batch["q"], delta, batch["ioc"] > 0), batch, delta
+        ).items():
             acc[k] = acc.get(k, 0.0) + float(v)
     model.train(was_training)
     return _finish(acc, n)

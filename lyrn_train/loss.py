@@ -54,28 +54,43 @@ def perturbed_q(q: torch.Tensor, delta: float) -> torch.Tensor:
     return (q[None] + delta * eye[:, None, :]).reshape(-1, 6)
 
 
-def siamese_values(model, emb: torch.Tensor, q: torch.Tensor, delta: float) -> torch.Tensor:
-    """V^ at ``q + delta e_i`` on the same embedding: (B, H, S, S), (B, 6) -> (B, S, S, 6)."""
-    B = q.shape[0]
-    emb6 = emb.repeat(6, 1, 1, 1)  # (6B, H, S, S), block i = perturbation of joint i
-    _, V6, _ = model.head_embedded(emb6, perturbed_q(q, delta))  # (6B, S, S)
-    return V6.reshape(6, B, *V6.shape[1:]).permute(1, 2, 3, 0)  # (B, S, S, 6)
+def siamese_values(
+    model, emb: torch.Tensor, q: torch.Tensor, delta: float, cells: torch.Tensor | None = None
+):
+    """V^ at ``q + delta e_i`` on the same embedding: (B, H, S, S), (B, 6) -> (B, S, S, 6).
+
+    ``cells`` (B, S, S) bool: evaluate only there (zeros elsewhere). The head is pointwise (1x1 convs, q
+    tiled per sample), so running it on the gathered cells equals running it on the whole grid; with the
+    object cells (~15 % of the grid) this makes the Siamese pass several times cheaper.
+    """
+    B, H, S, _ = emb.shape
+    if cells is None:
+        cells = torch.ones(B, S, S, dtype=torch.bool, device=emb.device)
+    b, y, x = cells.nonzero(as_tuple=True)  # N object cells
+    n = b.numel()
+    e = emb.permute(0, 2, 3, 1)[b, y, x][:, :, None, None]  # (N, H, 1, 1)
+    _, V6, _ = model.head_embedded(e.repeat(6, 1, 1, 1), perturbed_q(q[b], delta))  # (6N, 1, 1)
+    out = emb.new_zeros(B, S, S, 6)
+    out[b, y, x] = V6.reshape(6, n).T  # (N, 6)
+    return out
 
 
 class TrainStep(nn.Module):
     """The training-time forward: both Siamese branches in one ``forward`` so DistributedDataParallel
-    sees every parameter use. Returns ``{"ioc", "V", "u"[, "V_perturbed"]}``."""
+    sees every parameter use. Returns ``{"ioc", "V", "u"[, "V_perturbed"]}``; ``V_perturbed`` (B, S, S, 6)
+    is computed where ``cells`` is true (pass the loss's object cells, ``batch["ioc"] > 0``), all cells
+    when ``cells`` is None."""
 
     def __init__(self, model):
         super().__init__()
         self.model = model
 
-    def forward(self, image: torch.Tensor, q: torch.Tensor, delta: float | None = None) -> dict:
+    def forward(self, image, q, delta: float | None = None, cells: torch.Tensor | None = None) -> dict:
         emb = self.model.embed(self.model.features(image))  # (B, H, S, S)
         ioc, V, u = self.model.head_embedded(emb, q)
         out = {"ioc": ioc, "V": V, "u": u}
         if delta is not None:
-            out["V_perturbed"] = siamese_values(self.model, emb, q, delta)
+            out["V_perturbed"] = siamese_values(self.model, emb, q, delta, cells)
         return out
 
 

@@ -134,6 +134,12 @@ class _Dist:
         dist.broadcast(t, 0)
         return bool(t.item())
 
+    def close(self) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
 
 def build_model(cfg: TrainConfig) -> LyrnNet:
     torch.manual_seed(cfg.seed)
@@ -202,7 +208,8 @@ def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dis
     with bar if show else contextlib.nullcontext(batches) as it:
         for idx in it:
             batch = ds.batch(np.sort(idx), augment=aug, rng=rng, device=dist.device)
-            out = step_fn(batch["image"], batch["q"], delta if loss_cfg.lambda_diff > 0 else None)
+            siamese = delta if loss_cfg.lambda_diff > 0 else None
+            out = step_fn(batch["image"], batch["q"], siamese, batch["ioc"] > 0)
             total, terms = lyrn_loss(out, batch, loss_cfg, delta)
             opt.zero_grad(set_to_none=True)
             total.backward()
@@ -282,6 +289,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
             if dist.main:
                 click.echo(f"stopping after epoch {epoch}: {cfg.max_minutes} min budget reached", err=True)
             break
+    dist.close()
     return rows
 
 

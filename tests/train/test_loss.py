@@ -156,3 +156,27 @@ def test_delta_schedule():
 def test_loss_config_validates():
     with pytest.raises(ValueError, match="lambda_diff"):
         LossConfig(lambda_diff=-1)
+
+
+def test_siamese_on_object_cells_only_equals_full_grid():
+    p = get_preset("tiny")
+    torch.manual_seed(1)
+    model = LyrnNet(p).eval()
+    x, q = torch.rand(2, 3, 64, 64), torch.rand(2, 6)
+    ioc = torch.zeros(2, 8, 8)
+    ioc[0, 1:3, 2:5], ioc[1, 6, 0] = 0.7, 0.2
+    batch = {
+        "ioc": ioc,
+        "V_cell": torch.zeros(2, 8, 8),
+        "u_cell": torch.zeros(2, 8, 8, 6),
+        "JtQJ": torch.rand(2, 6, 6),
+    }
+    with torch.no_grad():
+        full = TrainStep(model)(x, q, 0.03)
+        part = TrainStep(model)(x, q, 0.03, ioc > 0)
+    m = ioc > 0
+    assert torch.allclose(full["V_perturbed"][m], part["V_perturbed"][m], atol=1e-6)
+    assert float(part["V_perturbed"][~m].abs().sum()) == 0.0
+    lf = lyrn_loss(full, batch, LossConfig(), 0.03)[1]["diff"]
+    lp = lyrn_loss(part, batch, LossConfig(), 0.03)[1]["diff"]
+    assert float(lf) == pytest.approx(float(lp), rel=1e-6)
