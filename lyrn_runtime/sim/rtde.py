@@ -30,7 +30,7 @@ from lyrn_runtime.sim.ur5 import JOINT_EFFORT
 class RTDEConfig:
     frequency: float = 500.0  # Hz, control period of waitPeriod
     stop_deceleration: float = 10.0  # rad/s^2 used by watchdog stops
-    contact_depth: float = 1e-4  # m, penetration that counts as a contact for the protective stop
+    contact_depth: float = 1e-4  # m: a contact with a normal force, or deeper than this, is a protective stop
 
     def __post_init__(self):
         if self.frequency not in (125.0, 500.0) and not (1.0 <= self.frequency <= 1000.0):
@@ -96,11 +96,11 @@ class SimRobot:
     def _unsafe_contact(self) -> bool:
         s, depth = self.scene, -self.cfg.contact_depth
         for pt in s.p.getContactPoints(s.robot_id, s.table_id, physicsClientId=s.client):
-            if pt[3] != -1 and pt[8] < depth:
+            if pt[3] != -1 and (pt[8] < depth or pt[9] > 1e-6):
                 self._last_contact = f"contact of link {pt[3]} with the table"
                 return True
         for pt in s.p.getContactPoints(s.robot_id, s.robot_id, physicsClientId=s.client):
-            if pt[8] < depth:
+            if pt[8] < depth or pt[9] > 1e-6:
                 self._last_contact = f"self-contact of links {pt[3]} and {pt[4]}"
                 return True
         return False

@@ -1,0 +1,106 @@
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from lyrn_runtime.kinematics import Q_HOME, forward_kinematics  # noqa: E402
+from lyrn_runtime.objects import MUG  # noqa: E402
+from lyrn_runtime.sim.util import pq_to_pose  # noqa: E402
+
+
+def test_flange_pose_matches_forward_kinematics(scene):
+    rng = np.random.default_rng(0)
+    p = scene.p
+    for _ in range(100):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        scene.set_q(q)
+        st = p.getLinkState(scene.robot_id, scene.flange_link, computeForwardKinematics=True,
+                            physicsClientId=scene.client)
+        T_pb, T_fk = pq_to_pose(st[4], st[5]), forward_kinematics(q)
+        assert np.linalg.norm(T_pb[:3, 3] - T_fk[:3, 3]) < 1e-6
+        R_err = T_pb[:3, :3].T @ T_fk[:3, :3]
+        assert np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)) < 1e-6 or np.abs(R_err - np.eye(3)).max() < 1e-7
+        np.testing.assert_allclose(scene.get_q(), q, atol=1e-12)
+
+
+def test_reset_is_deterministic_and_mugs_do_not_overlap(scene):
+    scene.reset(11)
+    poses, img = scene.mug_poses(), scene.render(1 / 8)
+    clutter = [scene.p.getBasePositionAndOrientation(c.body, physicsClientId=scene.client) for c in scene.active_clutter]
+    scene.reset(12)
+    scene.reset(11)
+    assert all(np.allclose(a, b) for a, b in zip(poses, scene.mug_poses()))
+    assert clutter == [scene.p.getBasePositionAndOrientation(c.body, physicsClientId=scene.client)
+                       for c in scene.active_clutter]
+    np.testing.assert_array_equal(img, scene.render(1 / 8))
+    for seed in range(30):
+        scene.reset(seed)
+        P = [T[:2, 3] for T in scene.mug_poses()]
+        assert 1 <= len(P) <= 4 and len(scene.active_clutter) <= 6
+        for i, a in enumerate(P):
+            assert -0.16 <= a[0] <= 0.16 and -0.62 <= a[1] <= -0.38
+            assert all(np.linalg.norm(a - b) >= 2 * MUG.outer_radius for b in P[i + 1:])
+        assert not scene.in_collision()  # Q_HOME is clear
+
+
+def test_mug_goals_and_counts(scene):
+    scene.reset(3, n_mugs=4, n_clutter=6)
+    assert len(scene.mug_goals()) == 4
+    G, T = scene.mug_goals()[0], scene.mug_poses()[0]
+    assert np.isclose(G[2, 3] - T[2, 3], MUG.height - MUG.grasp_depth)
+    assert np.allclose(G[:3, 2], [0, 0, -1])
+    with pytest.raises(ValueError, match="n_mugs"):
+        scene.reset(0, n_mugs=5)
+
+
+def test_in_collision_detects_table_and_mug(scene):
+    scene.reset(5, n_mugs=1, n_clutter=0)
+    scene.set_q(Q_HOME)
+    assert not scene.in_collision()
+    q = Q_HOME.copy()
+    q[1] += 1.2  # shoulder down into the table
+    scene.set_q(q)
+    assert "table" in scene.collisions()
+    from lyrn_runtime.kinematics import T_FLANGE_TCP, inverse_kinematics
+
+    T = scene.mug_poses()[0].copy()
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[2, 3] += MUG.height / 2  # fingertips in the middle of the wall height, on the wall
+    T[0, 3] += MUG.inner_radius + MUG.wall / 2
+    ik = inverse_kinematics(T, tcp=T_FLANGE_TCP, q_seed=Q_HOME)
+    assert ik.success
+    scene.set_q(ik.q)
+    assert "mug0" in scene.collisions()
+
+
+def test_render_size_and_speed(scene):
+    import time
+
+    scene.reset(0)
+    img = scene.render(1 / 6)
+    assert img.shape == (128, 213, 3) and img.dtype == np.uint8
+    t = time.perf_counter()
+    for _ in range(5):
+        scene.render(1 / 6)
+    assert (time.perf_counter() - t) / 5 < 0.2  # generous: shared CI cores
+
+
+def test_mug_has_a_cavity(scene):
+    scene.reset(0, n_mugs=1, n_clutter=0)
+    body = scene.active_mugs[0]
+    p = scene.p
+    n_shapes = sum(len(p.getCollisionShapeData(body, link, physicsClientId=scene.client))
+                   for link in range(-1, p.getNumJoints(body, physicsClientId=scene.client)))
+    assert n_shapes >= 1 + 16
+    # a probe on the axis, inside the cavity, touches nothing; on the wall it does
+    T = scene.mug_poses()[0]
+    probe = p.createCollisionShape(p.GEOM_SPHERE, radius=0.01, physicsClientId=scene.client)
+    sphere = p.createMultiBody(0, probe, basePosition=(T[:3, 3] + [0, 0, 0.05]).tolist(), physicsClientId=scene.client)
+    try:
+        assert not p.getClosestPoints(sphere, body, 0.0, physicsClientId=scene.client)
+        for a in np.linspace(0, 2 * np.pi, 37):
+            pos = T[:3, 3] + [(MUG.inner_radius + 0.003) * np.cos(a), (MUG.inner_radius + 0.003) * np.sin(a), 0.05]
+            p.resetBasePositionAndOrientation(sphere, pos.tolist(), [0, 0, 0, 1], physicsClientId=scene.client)
+            assert p.getClosestPoints(sphere, body, 0.0, physicsClientId=scene.client), f"no wall at {a:.2f} rad"
+    finally:
+        p.removeBody(sphere, physicsClientId=scene.client)
