@@ -15,7 +15,9 @@ from dataclasses import dataclass
 from urllib.parse import parse_qs, urlparse
 
 SCHEME = "ur-rtde"
-_HOSTNAME = re.compile(r"^(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+_HOSTNAME = re.compile(
+    r"^(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$"
+)
 
 
 class RobotURLError(ValueError):
@@ -64,8 +66,11 @@ def connect(url: str, frequency: float | None = None, watchdog: float | None = N
     """``(RTDEControlInterface, RTDEReceiveInterface)`` of the real arm at ``url``, watchdog set."""
     r = parse_url(url)
     if frequency is not None or watchdog is not None:
-        r = RobotURL(r.host, frequency if frequency is not None else r.frequency,
-                     watchdog if watchdog is not None else r.watchdog)
+        r = RobotURL(
+            r.host,
+            frequency if frequency is not None else r.frequency,
+            watchdog if watchdog is not None else r.watchdog,
+        )
     try:
         import rtde_control
         import rtde_receive

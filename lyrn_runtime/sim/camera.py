@@ -3,7 +3,8 @@
 Projection: a pixel ``(u, v)`` of OpenCV (origin at the centre of the top-left pixel) is the OpenGL
 window coordinate ``(u + 0.5, v + 0.5)``; with that, the OpenGL projection matrix reproducing
 ``u = fx x/z + cx``, ``v = fy y/z + cy`` (principal point included) is
-``[[2fx/W, 0, 1 - 2(cx+0.5)/W, 0], [0, 2fy/H, 2(cy+0.5)/H - 1, 0], [0, 0, -(f+n)/(f-n), -2fn/(f-n)], [0, 0, -1, 0]]``.
+``[[2fx/W, 0, 1 - 2(cx+0.5)/W, 0], [0, 2fy/H, 2(cy+0.5)/H - 1, 0],
+[0, 0, -(f+n)/(f-n), -2fn/(f-n)], [0, 0, -1, 0]]``.
 Pose: the OpenGL camera frame is the OpenCV one turned by pi about x (``diag(1, -1, -1)``), so the view
 matrix is ``diag(1, -1, -1, 1) @ inv(T_base_cam)``. Images are rendered with TinyRenderer (CPU) at a
 configurable ``scale`` of the calibrated size; the intrinsics scale with the image (``s_x = W'/W``).
@@ -46,12 +47,14 @@ def gl_projection(K: np.ndarray, image_size: tuple, near: float = 0.02, far: flo
     """OpenGL projection (4,4) reproducing the pinhole ``K`` for an image of ``image_size`` (W, H) px."""
     W, H = image_size
     fx, fy, s, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
-    return np.array([
-        [2 * fx / W, -2 * s / W, 1 - 2 * (cx + 0.5) / W, 0.0],
-        [0.0, 2 * fy / H, 2 * (cy + 0.5) / H - 1, 0.0],
-        [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
-        [0.0, 0.0, -1.0, 0.0],
-    ])
+    return np.array(
+        [
+            [2 * fx / W, -2 * s / W, 1 - 2 * (cx + 0.5) / W, 0.0],
+            [0.0, 2 * fy / H, 2 * (cy + 0.5) / H - 1, 0.0],
+            [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+            [0.0, 0.0, -1.0, 0.0],
+        ]
+    )
 
 
 def scale_intrinsics(K: np.ndarray, image_size: tuple, size: tuple) -> np.ndarray:
@@ -104,10 +107,20 @@ class SimCamera:
         proj = gl_projection(scale_intrinsics(self.calib.K, self.calib.image_size, (W, H)), (W, H))
         L = self.lighting
         _, _, rgba, _, _ = p.getCameraImage(
-            W, H, viewMatrix=gl_view(T).T.reshape(-1).tolist(), projectionMatrix=proj.T.reshape(-1).tolist(),
-            renderer=p.ER_TINY_RENDERER, lightDirection=list(L.direction), lightColor=list(L.color),
-            lightAmbientCoeff=L.ambient, lightDiffuseCoeff=L.diffuse, lightSpecularCoeff=L.specular,
-            shadow=int(L.shadow), flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
+            W,
+            H,
+            viewMatrix=gl_view(T).T.reshape(-1).tolist(),
+            projectionMatrix=proj.T.reshape(-1).tolist(),
+            renderer=p.ER_TINY_RENDERER,
+            lightDirection=list(L.direction),
+            lightColor=list(L.color),
+            lightAmbientCoeff=L.ambient,
+            lightDiffuseCoeff=L.diffuse,
+            lightSpecularCoeff=L.specular,
+            shadow=int(L.shadow),
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.client,
+        )
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)
         return np.ascontiguousarray(rgba[:, :, 2::-1])
 

@@ -42,7 +42,8 @@ class GripperConfig:
 def _box(size, xyz, color) -> str:
     g = f'<geometry><box size="{size[0]} {size[1]} {size[2]}"/></geometry>'
     o = f'<origin xyz="{xyz[0]} {xyz[1]} {xyz[2]}" rpy="0 0 0"/>'
-    return f'<visual>{o}{g}<material name="g{color}"><color rgba="{color}"/></material></visual><collision>{o}{g}</collision>'
+    material = f'<material name="g{color}"><color rgba="{color}"/></material>'
+    return f"<visual>{o}{g}{material}</visual><collision>{o}{g}</collision>"
 
 
 def box_obj(size) -> str:
@@ -51,7 +52,8 @@ def box_obj(size) -> str:
     v = [(x, y, z) for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)]
     faces = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
     return "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in v) + "".join(
-        f"f {a} {b} {c}\nf {a} {c} {d}\n" for a, b, c, d in faces)
+        f"f {a} {b} {c}\nf {a} {c} {d}\n" for a, b, c, d in faces
+    )
 
 
 def gripper_urdf_links(parent: str = "flange", finger_mesh: str | None = None) -> str:
@@ -61,10 +63,12 @@ def gripper_urdf_links(parent: str = "flange", finger_mesh: str | None = None) -
     (GJK/EPA), which Bullet handles robustly against the mug's thin wall boxes; its box-box detector
     misses some finger-wall contacts at oblique angles and lets the finger pass through the wall."""
     palm_h = PALM_BOTTOM - 0.03
-    coupling = ('<visual><origin xyz="0 0 0.015"/><geometry><cylinder radius="0.032" length="0.03"/></geometry>'
-                f'<material name="g{GRIPPER_COLOR}"><color rgba="{GRIPPER_COLOR}"/></material></visual>'
-                '<collision><origin xyz="0 0 0.015"/><geometry><cylinder radius="0.032" length="0.03"/></geometry>'
-                "</collision>")
+    coupling = (
+        '<visual><origin xyz="0 0 0.015"/><geometry><cylinder radius="0.032" length="0.03"/></geometry>'
+        f'<material name="g{GRIPPER_COLOR}"><color rgba="{GRIPPER_COLOR}"/></material></visual>'
+        '<collision><origin xyz="0 0 0.015"/><geometry><cylinder radius="0.032" length="0.03"/></geometry>'
+        "</collision>"
+    )
     parts = [
         '<link name="gripper_palm"><inertial><origin xyz="0 0 0.06"/><mass value="0.6"/>'
         '<inertia ixx="6e-4" ixy="0" ixz="0" iyy="6e-4" iyz="0" izz="4e-4"/></inertial>',
@@ -74,7 +78,7 @@ def gripper_urdf_links(parent: str = "flange", finger_mesh: str | None = None) -
         f'<joint name="gripper_mount" type="fixed"><parent link="{parent}"/><child link="gripper_palm"/>'
         '<origin xyz="0 0 0" rpy="0 0 0"/></joint>',
     ]
-    for name, sign in zip(FINGER_NAMES, (1, -1)):
+    for name, sign in zip(FINGER_NAMES, (1, -1), strict=True):
         x0 = sign * (FINGER_GAP_CLOSED + FINGER_THICK / 2)
         parts += [
             f'<link name="{name}"><contact><lateral_friction value="{PAD_FRICTION}"/>'
@@ -95,9 +99,12 @@ def _finger_geometry(finger_mesh: str | None) -> str:
     if finger_mesh is None:
         return _box(size, (0, 0, 0), PAD_COLOR)
     g = f'<geometry><box size="{size[0]} {size[1]} {size[2]}"/></geometry>'
-    return (f'<visual><origin xyz="0 0 0"/>{g}<material name="g{PAD_COLOR}"><color rgba="{PAD_COLOR}"/></material>'
-            f'</visual><collision><origin xyz="0 0 0"/><geometry><mesh filename="{finger_mesh}" scale="1 1 1"/>'
-            "</geometry></collision>")
+    return (
+        f'<visual><origin xyz="0 0 0"/>{g}<material name="g{PAD_COLOR}">'
+        f'<color rgba="{PAD_COLOR}"/></material>'
+        f'</visual><collision><origin xyz="0 0 0"/><geometry><mesh filename="{finger_mesh}" scale="1 1 1"/>'
+        "</geometry></collision>"
+    )
 
 
 class FingerDrive:
@@ -108,17 +115,32 @@ class FingerDrive:
         self.cfg = cfg or GripperConfig()
         self.target = 0.0
         # a parallel gripper's linkage moves both fingers together: gear the right finger to the left one
-        c = p.createConstraint(body, joints[0], body, joints[1], p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0],
-                               physicsClientId=client)
+        c = p.createConstraint(
+            body,
+            joints[0],
+            body,
+            joints[1],
+            p.JOINT_GEAR,
+            [1, 0, 0],
+            [0, 0, 0],
+            [0, 0, 0],
+            physicsClientId=client,
+        )
         p.changeConstraint(c, gearRatio=-1, maxForce=200, erp=0.2, physicsClientId=client)
 
     def command(self, opening: float) -> None:
         """Drive both fingers towards ``opening`` (m per finger, 0 closed .. STROKE open)."""
         self.target = min(max(float(opening), 0.0), STROKE)
         for j in self.joints:
-            self.p.setJointMotorControl2(self.body, j, self.p.POSITION_CONTROL, targetPosition=self.target,
-                                         force=self.cfg.force, maxVelocity=self.cfg.speed,
-                                         physicsClientId=self.client)
+            self.p.setJointMotorControl2(
+                self.body,
+                j,
+                self.p.POSITION_CONTROL,
+                targetPosition=self.target,
+                force=self.cfg.force,
+                maxVelocity=self.cfg.speed,
+                physicsClientId=self.client,
+            )
 
     def open(self) -> None:
         self.command(STROKE)
@@ -134,4 +156,6 @@ class FingerDrive:
 
     def opening(self) -> float:
         """Mean finger travel from closed, m."""
-        return sum(self.p.getJointState(self.body, j, physicsClientId=self.client)[0] for j in self.joints) / 2
+        return (
+            sum(self.p.getJointState(self.body, j, physicsClientId=self.client)[0] for j in self.joints) / 2
+        )

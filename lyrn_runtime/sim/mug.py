@@ -38,7 +38,9 @@ def _yaw_quat(a: float) -> tuple:
 def mug_parts(mug: MugGeometry = MUG, cfg: MugShapeConfig = MugShapeConfig()) -> list[tuple]:
     """Boxes/cylinders of the mug in its frame: (kind, dims, position (3,), quaternion (4,))."""
     r_mid = mug.inner_radius + mug.wall / 2
-    seg = 2.0 * (mug.inner_radius + mug.wall) * np.tan(np.pi / cfg.n_walls)  # outer chord, walls overlap slightly
+    seg = (
+        2.0 * (mug.inner_radius + mug.wall) * np.tan(np.pi / cfg.n_walls)
+    )  # outer chord, walls overlap slightly
     parts = [("cyl", (mug.outer_radius, mug.bottom), (0.0, 0.0, mug.bottom / 2), (0, 0, 0, 1))]
     wall_h = mug.height - mug.bottom
     for i in range(cfg.n_walls):
@@ -48,9 +50,15 @@ def mug_parts(mug: MugGeometry = MUG, cfg: MugShapeConfig = MugShapeConfig()) ->
     if cfg.handle:
         w, (z0, z1) = mug.handle_width, mug.handle_z
         ro, reach = mug.outer_radius, mug.handle_reach
-        parts.append(("box", (reach / 2 + 0.002, w / 2, w / 2), (ro + reach / 2 - 0.002, 0, z1 - w / 2), (0, 0, 0, 1)))
-        parts.append(("box", (reach / 2 + 0.002, w / 2, w / 2), (ro + reach / 2 - 0.002, 0, z0 + w / 2), (0, 0, 0, 1)))
-        parts.append(("box", (w / 2, w / 2, (z1 - z0) / 2), (ro + reach - w / 2, 0, (z0 + z1) / 2), (0, 0, 0, 1)))
+        parts.append(
+            ("box", (reach / 2 + 0.002, w / 2, w / 2), (ro + reach / 2 - 0.002, 0, z1 - w / 2), (0, 0, 0, 1))
+        )
+        parts.append(
+            ("box", (reach / 2 + 0.002, w / 2, w / 2), (ro + reach / 2 - 0.002, 0, z0 + w / 2), (0, 0, 0, 1))
+        )
+        parts.append(
+            ("box", (w / 2, w / 2, (z1 - z0) / 2), (ro + reach - w / 2, 0, (z0 + z1) / 2), (0, 0, 0, 1))
+        )
     return parts
 
 
@@ -76,7 +84,7 @@ class MugModel:
         self.p, self.client, self.mug = p, client, mug
         self.zc = com_height(mug)
         parts = mug_parts(mug, cfg)
-        groups = [parts[i:i + MAX_COMPOUND] for i in range(0, len(parts), MAX_COMPOUND)]
+        groups = [parts[i : i + MAX_COMPOUND] for i in range(0, len(parts), MAX_COMPOUND)]
         self.shapes = [self._compound(g) for g in groups]  # [(collision, visual)]
         self.masses = [mug.mass * len(g) / len(parts) for g in groups]
         self.T_com_mug = np.eye(4)
@@ -104,16 +112,32 @@ class MugModel:
         links = self.shapes[1:]
         n = len(links)
         body = p.createMultiBody(
-            baseMass=self.masses[0], baseCollisionShapeIndex=self.shapes[0][0],
-            baseVisualShapeIndex=self.shapes[0][1], basePosition=pos, baseOrientation=quat,
-            linkMasses=self.masses[1:], linkCollisionShapeIndices=[s[0] for s in links],
-            linkVisualShapeIndices=[s[1] for s in links], linkPositions=[[0, 0, 0]] * n,
-            linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
-            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
-            linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n, physicsClientId=c)
+            baseMass=self.masses[0],
+            baseCollisionShapeIndex=self.shapes[0][0],
+            baseVisualShapeIndex=self.shapes[0][1],
+            basePosition=pos,
+            baseOrientation=quat,
+            linkMasses=self.masses[1:],
+            linkCollisionShapeIndices=[s[0] for s in links],
+            linkVisualShapeIndices=[s[1] for s in links],
+            linkPositions=[[0, 0, 0]] * n,
+            linkOrientations=[[0, 0, 0, 1]] * n,
+            linkInertialFramePositions=[[0, 0, 0]] * n,
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+            linkParentIndices=[0] * n,
+            linkJointTypes=[p.JOINT_FIXED] * n,
+            linkJointAxis=[[0, 0, 1]] * n,
+            physicsClientId=c,
+        )
         for link in range(-1, n):
-            p.changeDynamics(body, link, lateralFriction=MUG_FRICTION, spinningFriction=0.001, rollingFriction=0.0,
-                             physicsClientId=c)
+            p.changeDynamics(
+                body,
+                link,
+                lateralFriction=MUG_FRICTION,
+                spinningFriction=0.001,
+                rollingFriction=0.0,
+                physicsClientId=c,
+            )
         self.set_color(body, rgba)
         return body
 

@@ -57,7 +57,9 @@ class GraspResult:
     final_pos_error: float  # m at the goal
 
     def to_dict(self) -> dict:
-        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in asdict(self).items()}
+        return {
+            k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in asdict(self).items()
+        }
 
 
 def random_start(scene: SimScene, rng: np.random.Generator, noise: float) -> np.ndarray:
@@ -65,7 +67,10 @@ def random_start(scene: SimScene, rng: np.random.Generator, noise: float) -> np.
     for _ in range(200):
         q = Q_HOME + rng.uniform(-noise, noise, 6)
         scene.set_q(q)
-        if forward_kinematics(q, T_FLANGE_TCP)[2, 3] > scene.calib.table_height + 0.15 and not scene.in_collision():
+        if (
+            forward_kinematics(q, T_FLANGE_TCP)[2, 3] > scene.calib.table_height + 0.15
+            and not scene.in_collision()
+        ):
             return q
     scene.set_q(Q_HOME)
     return Q_HOME.copy()
@@ -114,6 +119,7 @@ def grasp_trial(scene: SimScene, seed: int, cfg: GraspConfig | None = None) -> G
             G = scene.mug_goals()[i]
             G[:3, 3] += -offset_z_goal * G[:3, 2] + [0.0, 0.0, lift]
             return G
+
         return fn
 
     t_start = recv.getTimestamp()
@@ -138,8 +144,16 @@ def grasp_trial(scene: SimScene, seed: int, cfg: GraspConfig | None = None) -> G
             heights.append(scene.mug_poses()[i][2, 3] - scene.calib.table_height)
         min_h = float(min(heights))
         success = min_h >= cfg.min_height and not ctrl.isProtectiveStopped()
-    return GraspResult(seed, bool(success), bool(ok), float(t_conv), ctrl.robot.n_protective_stops,
-                       ctrl.robot.stop_reason, min_h, pos_err)
+    return GraspResult(
+        seed,
+        bool(success),
+        bool(ok),
+        float(t_conv),
+        ctrl.robot.n_protective_stops,
+        ctrl.robot.stop_reason,
+        min_h,
+        pos_err,
+    )
 
 
 def _settle(ctrl: SimRTDEControl, recv: SimRTDEReceive, duration: float) -> None:

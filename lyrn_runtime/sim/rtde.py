@@ -34,7 +34,9 @@ class RTDEConfig:
 
     def __post_init__(self):
         if self.frequency not in (125.0, 500.0) and not (1.0 <= self.frequency <= 1000.0):
-            raise ValueError(f"frequency must be in [1, 1000] Hz (125 or 500 like a UR), got {self.frequency}")
+            raise ValueError(
+                f"frequency must be in [1, 1000] Hz (125 or 500 like a UR), got {self.frequency}"
+            )
         if not (0.0 < self.stop_deceleration <= 40.0):
             raise ValueError(f"stop_deceleration must be in (0, 40] rad/s^2, got {self.stop_deceleration}")
 
@@ -68,9 +70,14 @@ class SimRobot:
 
     def _drive(self) -> None:
         s = self.scene
-        s.p.setJointMotorControlArray(s.robot_id, s.arm_joints, s.p.VELOCITY_CONTROL,
-                                      targetVelocities=self.qd_cmd.tolist(), forces=list(JOINT_EFFORT),
-                                      physicsClientId=s.client)
+        s.p.setJointMotorControlArray(
+            s.robot_id,
+            s.arm_joints,
+            s.p.VELOCITY_CONTROL,
+            targetVelocities=self.qd_cmd.tolist(),
+            forces=list(JOINT_EFFORT),
+            physicsClientId=s.client,
+        )
 
     def advance(self, n_periods: int = 1) -> None:
         """Advance simulated time by ``n_periods`` control periods (velocity ramp, physics, safety)."""
@@ -170,7 +177,9 @@ class SimRTDEControl:
     # safety
     def setWatchdog(self, min_frequency: float = 10.0) -> bool:
         if not (0.0 < min_frequency <= self.robot.cfg.frequency):
-            raise ValueError(f"min_frequency must be in (0, {self.robot.cfg.frequency}] Hz, got {min_frequency}")
+            raise ValueError(
+                f"min_frequency must be in (0, {self.robot.cfg.frequency}] Hz, got {min_frequency}"
+            )
         self.robot.watchdog_period = 1.0 / min_frequency
         self.robot.last_kick = self.scene.time
         return True
@@ -272,7 +281,9 @@ class SimGripper:
         return self.scene.gripper.opening()
 
 
-def connect_sim(scene: SimScene, frequency: float = 500.0) -> tuple[SimRTDEControl, SimRTDEReceive, SimGripper]:
+def connect_sim(
+    scene: SimScene, frequency: float = 500.0
+) -> tuple[SimRTDEControl, SimRTDEReceive, SimGripper]:
     """A control/receive/gripper triple sharing one simulated controller."""
     robot = SimRobot(scene, RTDEConfig(frequency=frequency))
     return SimRTDEControl(scene, robot=robot), SimRTDEReceive(scene, robot), SimGripper(scene, robot)

@@ -100,8 +100,10 @@ class SceneConfig:
         if not (0.0 < self.time_step <= 0.01):
             raise ValueError(f"time_step must be in (0, 0.01] s, got {self.time_step}")
         if not (0.0 <= self.camera_jitter_pos <= 0.05 and 0.0 <= self.camera_jitter_rot <= 0.05):
-            raise ValueError("camera jitter must be in [0, 0.05] (m, rad), got "
-                             f"{self.camera_jitter_pos}, {self.camera_jitter_rot}")
+            raise ValueError(
+                "camera jitter must be in [0, 0.05] (m, rad), got "
+                f"{self.camera_jitter_pos}, {self.camera_jitter_rot}"
+            )
         if self.solver_iterations < 1:
             raise ValueError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
 
@@ -161,7 +163,9 @@ def _make_textures(n: int = 8) -> list[Path]:
 class SimScene:
     """One PyBullet client holding the lab; ``reset`` re-samples it deterministically from a seed."""
 
-    def __init__(self, calib: Calibration | None = None, gui: bool = False, config: SceneConfig | None = None):
+    def __init__(
+        self, calib: Calibration | None = None, gui: bool = False, config: SceneConfig | None = None
+    ):
         self.p = pb
         self.config = config or SceneConfig()
         self.calib = calib if calib is not None else load_calibration()
@@ -179,13 +183,16 @@ class SimScene:
         c, cfg = self.client, self.config
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
-        pb.setPhysicsEngineParameter(fixedTimeStep=cfg.time_step, numSolverIterations=cfg.solver_iterations,
-                                     physicsClientId=c)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.time_step, numSolverIterations=cfg.solver_iterations, physicsClientId=c
+        )
         zt = self.calib.table_height
         half = [0.8, 0.75, 0.03]
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
-        self.table_id = pb.createMultiBody(0, col, vis, basePosition=[0, -0.35, zt - half[2]], physicsClientId=c)
+        self.table_id = pb.createMultiBody(
+            0, col, vis, basePosition=[0, -0.35, zt - half[2]], physicsClientId=c
+        )
         pb.changeDynamics(self.table_id, -1, lateralFriction=0.8, physicsClientId=c)
         fvis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[4, 4, 0.01], physicsClientId=c)
         self.floor_id = pb.createMultiBody(0, -1, fvis, basePosition=[0, 0, zt - 0.75], physicsClientId=c)
@@ -200,12 +207,17 @@ class SimScene:
         finger = _write_once("finger", box_obj((FINGER_THICK, FINGER_WIDTH, FINGER_LEN)), ".obj")
         urdf = _write_once("lyrn_ur5", robot_urdf(gripper_urdf_links("flange", str(finger))))
         flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_INERTIA_FROM_FILE
-        self.robot_id = pb.loadURDF(str(urdf), [0, 0, self.calib.table_height], useFixedBase=True, flags=flags,
-                                    physicsClientId=c)
-        names = {pb.getJointInfo(self.robot_id, j, physicsClientId=c)[1].decode(): j
-                 for j in range(pb.getNumJoints(self.robot_id, physicsClientId=c))}
-        self.links = {pb.getJointInfo(self.robot_id, j, physicsClientId=c)[12].decode(): j
-                      for j in range(pb.getNumJoints(self.robot_id, physicsClientId=c))}
+        self.robot_id = pb.loadURDF(
+            str(urdf), [0, 0, self.calib.table_height], useFixedBase=True, flags=flags, physicsClientId=c
+        )
+        names = {
+            pb.getJointInfo(self.robot_id, j, physicsClientId=c)[1].decode(): j
+            for j in range(pb.getNumJoints(self.robot_id, physicsClientId=c))
+        }
+        self.links = {
+            pb.getJointInfo(self.robot_id, j, physicsClientId=c)[12].decode(): j
+            for j in range(pb.getNumJoints(self.robot_id, physicsClientId=c))
+        }
         self.arm_joints = [names[n] for n in ARM_JOINTS]
         self.finger_joints = tuple(names[f"{n}_joint"] for n in FINGER_NAMES)
         self.flange_link = self.links["flange"]
@@ -219,7 +231,11 @@ class SimScene:
             for b in chain:
                 if order[a] >= order[b]:
                     continue
-                skip = order[b] - order[a] < 2 or (a in tool and b in tool) or (a == self.arm_joints[5] and b in tool)
+                skip = (
+                    order[b] - order[a] < 2
+                    or (a in tool and b in tool)
+                    or (a == self.arm_joints[5] and b in tool)
+                )
                 if skip:
                     pb.setCollisionFilterPair(self.robot_id, self.robot_id, a, b, 0, physicsClientId=c)
                 else:
@@ -255,10 +271,12 @@ class SimScene:
     # --- sampling ------------------------------------------------------------------------------
     def reset(self, seed: int, n_mugs: int | None = None, n_clutter: int | None = None) -> None:
         """Rebuild the scene deterministically from ``seed``; the arm goes to ``Q_HOME``, gripper closed."""
-        cfg, c = self.config, self.client
+        cfg = self.config
         rng = np.random.default_rng(seed)
         n_mugs = int(rng.integers(cfg.n_mugs[0], cfg.n_mugs[1] + 1)) if n_mugs is None else int(n_mugs)
-        n_clutter = int(rng.integers(cfg.n_clutter[0], cfg.n_clutter[1] + 1)) if n_clutter is None else int(n_clutter)
+        n_clutter = (
+            int(rng.integers(cfg.n_clutter[0], cfg.n_clutter[1] + 1)) if n_clutter is None else int(n_clutter)
+        )
         if not (1 <= n_mugs <= MAX_MUGS):
             raise ValueError(f"n_mugs must be in [1, {MAX_MUGS}], got {n_mugs}")
         if not (0 <= n_clutter <= 6):
@@ -274,8 +292,12 @@ class SimScene:
                 clutter_T.append((self.clutter_pool[k], T))
         self.active_mugs = self.mug_pool[:n_mugs]
         for i, body in enumerate(self.mug_pool):
-            self._place(body, mug_T[i] @ np.linalg.inv(self.mug_model.T_com_mug) if i < n_mugs
-                        else self._park_pose(i) @ np.linalg.inv(self.mug_model.T_com_mug))
+            self._place(
+                body,
+                mug_T[i] @ np.linalg.inv(self.mug_model.T_com_mug)
+                if i < n_mugs
+                else self._park_pose(i) @ np.linalg.inv(self.mug_model.T_com_mug),
+            )
         self.active_clutter = [cl for cl, _ in clutter_T]
         active = {cl.body for cl in self.active_clutter}
         for k, cl in enumerate(self.clutter_pool):
@@ -319,7 +341,7 @@ class SimScene:
 
     def _randomize(self, rng: np.random.Generator) -> None:
         """Colours, table texture, lighting and camera pose jitter (drawn even when off, for stable seeds)."""
-        pb_, c, cfg = self.p, self.client, self.config
+        cfg = self.config
         draws = {
             "mug": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.0, 0.9), rng.uniform(0.35, 1.0)),
             "table": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.0, 0.4), rng.uniform(0.55, 1.0)),
@@ -327,19 +349,30 @@ class SimScene:
             "floor": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0, 0.5), rng.uniform(0.2, 0.8)),
             "wall": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0, 0.3), rng.uniform(0.4, 0.95)),
             "arm": rng.uniform(0.55, 0.85),
-            "clutter": [_hsv_rgba(rng.uniform(0, 1), rng.uniform(0.3, 1), rng.uniform(0.3, 1)) for _ in range(6)],
+            "clutter": [
+                _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.3, 1), rng.uniform(0.3, 1)) for _ in range(6)
+            ],
             "light_dir": (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.6, 1.5)),
             "light_col": tuple(rng.uniform(0.85, 1.0, 3)),
-            "ambient": rng.uniform(0.35, 0.7), "diffuse": rng.uniform(0.3, 0.7), "specular": rng.uniform(0.0, 0.3),
-            "cam_dp": rng.normal(0, cfg.camera_jitter_pos, 3), "cam_dr": rng.normal(0, cfg.camera_jitter_rot, 3),
+            "ambient": rng.uniform(0.35, 0.7),
+            "diffuse": rng.uniform(0.3, 0.7),
+            "specular": rng.uniform(0.0, 0.3),
+            "cam_dp": rng.normal(0, cfg.camera_jitter_pos, 3),
+            "cam_dr": rng.normal(0, cfg.camera_jitter_rot, 3),
         }
         if not cfg.randomize:
             self.camera.T_base_cam, self.camera.lighting = None, Lighting(shadow=cfg.shadows)
             self._apply_colors(None)
             return
         self._apply_colors(draws)
-        self.camera.lighting = Lighting(draws["light_dir"], draws["light_col"], draws["ambient"], draws["diffuse"],
-                                        draws["specular"], cfg.shadows)
+        self.camera.lighting = Lighting(
+            draws["light_dir"],
+            draws["light_col"],
+            draws["ambient"],
+            draws["diffuse"],
+            draws["specular"],
+            cfg.shadows,
+        )
         T = np.array(self.calib.T_base_cam)
         from scipy.spatial.transform import Rotation
 
@@ -353,10 +386,19 @@ class SimScene:
         for body in self.mug_pool:
             self.mug_model.set_color(body, mug)
         tex = d["tex"] if d else -1
-        pb_.changeVisualShape(self.table_id, -1, rgbaColor=d["table"] if d else (0.8, 0.7, 0.55, 1.0),
-                              textureUniqueId=self.textures[tex] if tex >= 0 else -1, physicsClientId=c)
-        pb_.changeVisualShape(self.floor_id, -1, rgbaColor=d["floor"] if d else (0.4, 0.4, 0.4, 1), physicsClientId=c)
-        pb_.changeVisualShape(self.wall_id, -1, rgbaColor=d["wall"] if d else (0.8, 0.8, 0.8, 1), physicsClientId=c)
+        pb_.changeVisualShape(
+            self.table_id,
+            -1,
+            rgbaColor=d["table"] if d else (0.8, 0.7, 0.55, 1.0),
+            textureUniqueId=self.textures[tex] if tex >= 0 else -1,
+            physicsClientId=c,
+        )
+        pb_.changeVisualShape(
+            self.floor_id, -1, rgbaColor=d["floor"] if d else (0.4, 0.4, 0.4, 1), physicsClientId=c
+        )
+        pb_.changeVisualShape(
+            self.wall_id, -1, rgbaColor=d["wall"] if d else (0.8, 0.8, 0.8, 1), physicsClientId=c
+        )
         g = d["arm"] if d else 0.7
         for j in self.arm_joints:
             pb_.changeVisualShape(self.robot_id, j, rgbaColor=(g, g + 0.01, g + 0.03, 1.0), physicsClientId=c)
@@ -381,14 +423,16 @@ class SimScene:
         """Teleport active mug ``i`` to ``T_base_mug`` (velocity zeroed)."""
         if not (0 <= i < len(self.active_mugs)):
             raise IndexError(f"mug index {i} out of range [0, {len(self.active_mugs)})")
-        self._place(self.active_mugs[i], np.asarray(T_base_mug, float) @ np.linalg.inv(self.mug_model.T_com_mug))
+        self._place(
+            self.active_mugs[i], np.asarray(T_base_mug, float) @ np.linalg.inv(self.mug_model.T_com_mug)
+        )
 
     def set_q(self, q: np.ndarray) -> None:
         """Kinematic reset of the six arm joints to ``q`` (6,) rad, zero velocity."""
         q = np.asarray(q, float)
         if q.shape != (6,):
             raise ValueError(f"q must have shape (6,), got {q.shape}")
-        for j, qi in zip(self.arm_joints, q):
+        for j, qi in zip(self.arm_joints, q, strict=True):
             self.p.resetJointState(self.robot_id, j, float(qi), 0.0, physicsClientId=self.client)
 
     def get_q(self) -> np.ndarray:

@@ -15,7 +15,9 @@ import numpy as np
 from lyrn_runtime.kinematics import DH_A, DH_ALPHA, DH_D, QD_MAX, joint_frames
 
 ARM_LINKS = ("shoulder", "upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
-ARM_JOINTS = tuple(f"{n}_joint" for n in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"))
+ARM_JOINTS = tuple(
+    f"{n}_joint" for n in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+)
 LINK_MASS = (3.7, 8.393, 2.275, 1.219, 1.219, 0.1879)  # kg (UR5 URDF values)
 JOINT_EFFORT = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)  # N m
 BASE_RADIUS, BASE_HEIGHT = 0.075, 0.080  # m, base cylinder standing on the table (z = 0)
@@ -56,16 +58,20 @@ def cylinder_xml(T: np.ndarray, radius: float, length: float, color=ARM_COLOR, c
     geom = "capsule" if capsule else "cylinder"
     g = f'<geometry><{geom} radius="{radius:.6g}" length="{length:.6g}"/></geometry>'
     rgba = _fmt(color)
-    return (f'<visual>{origin_xml(T)}{g}<material name="m{abs(hash(rgba)) % 997}"><color rgba="{rgba}"/>'
-            f'</material></visual><collision>{origin_xml(T)}{g}</collision>')
+    return (
+        f'<visual>{origin_xml(T)}{g}<material name="m{abs(hash(rgba)) % 997}"><color rgba="{rgba}"/>'
+        f"</material></visual><collision>{origin_xml(T)}{g}</collision>"
+    )
 
 
 def inertial_xml(mass: float, com: np.ndarray, radius: float, length: float) -> str:
     """Solid cylinder inertia about its own axes (axis along link z is a fair approximation)."""
     i_ax = 0.5 * mass * radius**2
     i_tr = mass * (3 * radius**2 + length**2) / 12
-    return (f'<inertial><origin xyz="{_fmt(com)}" rpy="0 0 0"/><mass value="{mass:.6g}"/>'
-            f'<inertia ixx="{i_tr:.6g}" ixy="0" ixz="0" iyy="{i_tr:.6g}" iyz="0" izz="{i_ax:.6g}"/></inertial>')
+    return (
+        f'<inertial><origin xyz="{_fmt(com)}" rpy="0 0 0"/><mass value="{mass:.6g}"/>'
+        f'<inertia ixx="{i_tr:.6g}" ixy="0" ixz="0" iyy="{i_tr:.6g}" iyz="0" izz="{i_ax:.6g}"/></inertial>'
+    )
 
 
 def _link_geometry() -> list[list[tuple[np.ndarray, np.ndarray, float]]]:
@@ -79,8 +85,10 @@ def _link_geometry() -> list[list[tuple[np.ndarray, np.ndarray, float]]]:
         # upper arm: tube from shoulder to elbow (ends kept clear of the joint housings)
         [(P[1] + 0.09 * (P[2] - P[1]) / 0.425, P[2] - 0.05 * (P[2] - P[1]) / 0.425, 0.043)],
         # forearm: elbow housing along the joint-3 axis, then the tube to the wrist
-        [(P[2] - 0.055 * Z[2], P[2] + 0.055 * Z[2], 0.046),
-         (P[2] + 0.06 * (P[3] - P[2]) / 0.39225, P[3], 0.033)],
+        [
+            (P[2] - 0.055 * Z[2], P[2] + 0.055 * Z[2], 0.046),
+            (P[2] + 0.06 * (P[3] - P[2]) / 0.39225, P[3], 0.033),
+        ],
         # wrist 1 (along its own axis to the wrist-2 axis), wrist 2, wrist 3 (to the flange face)
         [(P[3] - 0.04 * Z[3], P[4], 0.0375)],
         [(P[4], P[5], 0.0375)],
@@ -89,8 +97,16 @@ def _link_geometry() -> list[list[tuple[np.ndarray, np.ndarray, float]]]:
     out = []
     for k, segs in enumerate(world):
         T_link_world = np.linalg.inv(F[k])
-        out.append([(T_link_world[:3, :3] @ a + T_link_world[:3, 3], T_link_world[:3, :3] @ b + T_link_world[:3, 3], r)
-                    for a, b, r in segs])
+        out.append(
+            [
+                (
+                    T_link_world[:3, :3] @ a + T_link_world[:3, 3],
+                    T_link_world[:3, :3] @ b + T_link_world[:3, 3],
+                    r,
+                )
+                for a, b, r in segs
+            ]
+        )
     return out
 
 
@@ -99,8 +115,12 @@ def arm_urdf_links() -> str:
     parts = [
         '<link name="base_link">',
         inertial_xml(4.0, np.array([0, 0, BASE_HEIGHT / 2]), BASE_RADIUS, BASE_HEIGHT),
-        cylinder_xml(np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.005 + BASE_HEIGHT / 2], [0, 0, 0, 1.0]]),
-                     BASE_RADIUS, BASE_HEIGHT, JOINT_COLOR),
+        cylinder_xml(
+            np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.005 + BASE_HEIGHT / 2], [0, 0, 0, 1.0]]),
+            BASE_RADIUS,
+            BASE_HEIGHT,
+            JOINT_COLOR,
+        ),
         "</link>",
     ]
     geometry = _link_geometry()
@@ -115,10 +135,15 @@ def arm_urdf_links() -> str:
             visuals.append(cylinder_xml(T, r, L, JOINT_COLOR if (j == 0 and k != 1) else ARM_COLOR, capsule))
         com = np.mean([(a + b) / 2 for a, b, _ in segs], axis=0)
         length = max(np.linalg.norm(b - a) for a, b, _ in segs)
-        parts += [f'<link name="{ARM_LINKS[k]}">', inertial_xml(LINK_MASS[k], com, segs[0][2], length), *visuals,
-                  "</link>"]
+        parts += [
+            f'<link name="{ARM_LINKS[k]}">',
+            inertial_xml(LINK_MASS[k], com, segs[0][2], length),
+            *visuals,
+            "</link>",
+        ]
         parts.append(
-            f'<joint name="{ARM_JOINTS[k]}" type="revolute"><parent link="{parent}"/><child link="{ARM_LINKS[k]}"/>'
+            f'<joint name="{ARM_JOINTS[k]}" type="revolute"><parent link="{parent}"/>'
+            f'<child link="{ARM_LINKS[k]}"/>'
             f'{origin_xml(T_fixed)}<axis xyz="0 0 1"/>'
             f'<limit lower="{-2 * np.pi:.9f}" upper="{2 * np.pi:.9f}" effort="{JOINT_EFFORT[k]}" '
             f'velocity="{QD_MAX[k]}"/><dynamics damping="0.0" friction="0.0"/></joint>'
@@ -128,7 +153,8 @@ def arm_urdf_links() -> str:
     parts += [
         '<link name="flange"><inertial><origin xyz="0 0 0"/><mass value="0.01"/>'
         '<inertia ixx="1e-6" ixy="0" ixz="0" iyy="1e-6" iyz="0" izz="1e-6"/></inertial></link>',
-        f'<joint name="flange_joint" type="fixed"><parent link="wrist_3"/><child link="flange"/>{origin_xml(T_fixed)}'
+        '<joint name="flange_joint" type="fixed"><parent link="wrist_3"/><child link="flange"/>'
+        f"{origin_xml(T_fixed)}"
         "</joint>",
     ]
     return "\n".join(parts)

@@ -9,8 +9,13 @@ def test_parse_url():
     r = parse_url("ur-rtde://192.168.1.10?frequency=125&watchdog=20")
     assert (r.host, r.frequency, r.watchdog) == ("192.168.1.10", 125.0, 20.0)
     assert parse_url("ur-rtde://ur5.lab").host == "ur5.lab"
-    for bad in ("http://1.2.3.4", "ur-rtde://", "ur-rtde://1.2.3.4:30004", "ur-rtde://h?speed=1",
-                "ur-rtde://bad_host!"):
+    for bad in (
+        "http://1.2.3.4",
+        "ur-rtde://",
+        "ur-rtde://1.2.3.4:30004",
+        "ur-rtde://h?speed=1",
+        "ur-rtde://bad_host!",
+    ):
         with pytest.raises(RobotURLError, match="ur-rtde://HOST"):
             parse_url(bad)
     with pytest.raises(RobotURLError, match="frequency"):

@@ -25,8 +25,9 @@ def test_speedj_clamps_and_moves(scene):
     assert abs(qd[5]) <= 3.15 + 1e-3 and qd[5] > 3.0
     assert np.isclose(recv.getTimestamp(), 0.5)
     assert np.array(recv.getActualQ())[5] > q0[5] + 1.0
-    np.testing.assert_allclose(recv.getActualTCPPose(), pose_to_rtde(forward_kinematics(np.array(recv.getActualQ()),
-                                                                                         T_FLANGE_TCP)))
+    np.testing.assert_allclose(
+        recv.getActualTCPPose(), pose_to_rtde(forward_kinematics(np.array(recv.getActualQ()), T_FLANGE_TCP))
+    )
 
 
 def test_watchdog_stops_the_arm(scene):

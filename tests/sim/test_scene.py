@@ -14,24 +14,33 @@ def test_flange_pose_matches_forward_kinematics(scene):
     for _ in range(100):
         q = rng.uniform(-np.pi, np.pi, 6)
         scene.set_q(q)
-        st = p.getLinkState(scene.robot_id, scene.flange_link, computeForwardKinematics=True,
-                            physicsClientId=scene.client)
+        st = p.getLinkState(
+            scene.robot_id, scene.flange_link, computeForwardKinematics=True, physicsClientId=scene.client
+        )
         T_pb, T_fk = pq_to_pose(st[4], st[5]), forward_kinematics(q)
         assert np.linalg.norm(T_pb[:3, 3] - T_fk[:3, 3]) < 1e-6
         R_err = T_pb[:3, :3].T @ T_fk[:3, :3]
-        assert np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)) < 1e-6 or np.abs(R_err - np.eye(3)).max() < 1e-7
+        assert (
+            np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)) < 1e-6
+            or np.abs(R_err - np.eye(3)).max() < 1e-7
+        )
         np.testing.assert_allclose(scene.get_q(), q, atol=1e-12)
 
 
 def test_reset_is_deterministic_and_mugs_do_not_overlap(scene):
     scene.reset(11)
     poses, img = scene.mug_poses(), scene.render(1 / 8)
-    clutter = [scene.p.getBasePositionAndOrientation(c.body, physicsClientId=scene.client) for c in scene.active_clutter]
+    clutter = [
+        scene.p.getBasePositionAndOrientation(c.body, physicsClientId=scene.client)
+        for c in scene.active_clutter
+    ]
     scene.reset(12)
     scene.reset(11)
-    assert all(np.allclose(a, b) for a, b in zip(poses, scene.mug_poses()))
-    assert clutter == [scene.p.getBasePositionAndOrientation(c.body, physicsClientId=scene.client)
-                       for c in scene.active_clutter]
+    assert all(np.allclose(a, b) for a, b in zip(poses, scene.mug_poses(), strict=True))
+    assert clutter == [
+        scene.p.getBasePositionAndOrientation(c.body, physicsClientId=scene.client)
+        for c in scene.active_clutter
+    ]
     np.testing.assert_array_equal(img, scene.render(1 / 8))
     for seed in range(30):
         scene.reset(seed)
@@ -39,7 +48,7 @@ def test_reset_is_deterministic_and_mugs_do_not_overlap(scene):
         assert 1 <= len(P) <= 4 and len(scene.active_clutter) <= 6
         for i, a in enumerate(P):
             assert -0.16 <= a[0] <= 0.16 and -0.62 <= a[1] <= -0.38
-            assert all(np.linalg.norm(a - b) >= 2 * MUG.outer_radius for b in P[i + 1:])
+            assert all(np.linalg.norm(a - b) >= 2 * MUG.outer_radius for b in P[i + 1 :])
         assert not scene.in_collision()  # Q_HOME is clear
 
 
@@ -89,18 +98,30 @@ def test_mug_has_a_cavity(scene):
     scene.reset(0, n_mugs=1, n_clutter=0)
     body = scene.active_mugs[0]
     p = scene.p
-    n_shapes = sum(len(p.getCollisionShapeData(body, link, physicsClientId=scene.client))
-                   for link in range(-1, p.getNumJoints(body, physicsClientId=scene.client)))
+    n_shapes = sum(
+        len(p.getCollisionShapeData(body, link, physicsClientId=scene.client))
+        for link in range(-1, p.getNumJoints(body, physicsClientId=scene.client))
+    )
     assert n_shapes >= 1 + 16
     # a probe on the axis, inside the cavity, touches nothing; on the wall it does
     T = scene.mug_poses()[0]
     probe = p.createCollisionShape(p.GEOM_SPHERE, radius=0.01, physicsClientId=scene.client)
-    sphere = p.createMultiBody(0, probe, basePosition=(T[:3, 3] + [0, 0, 0.05]).tolist(), physicsClientId=scene.client)
+    sphere = p.createMultiBody(
+        0, probe, basePosition=(T[:3, 3] + [0, 0, 0.05]).tolist(), physicsClientId=scene.client
+    )
     try:
         assert not p.getClosestPoints(sphere, body, 0.0, physicsClientId=scene.client)
         for a in np.linspace(0, 2 * np.pi, 37):
-            pos = T[:3, 3] + [(MUG.inner_radius + 0.003) * np.cos(a), (MUG.inner_radius + 0.003) * np.sin(a), 0.05]
-            p.resetBasePositionAndOrientation(sphere, pos.tolist(), [0, 0, 0, 1], physicsClientId=scene.client)
-            assert p.getClosestPoints(sphere, body, 0.0, physicsClientId=scene.client), f"no wall at {a:.2f} rad"
+            pos = T[:3, 3] + [
+                (MUG.inner_radius + 0.003) * np.cos(a),
+                (MUG.inner_radius + 0.003) * np.sin(a),
+                0.05,
+            ]
+            p.resetBasePositionAndOrientation(
+                sphere, pos.tolist(), [0, 0, 0, 1], physicsClientId=scene.client
+            )
+            assert p.getClosestPoints(sphere, body, 0.0, physicsClientId=scene.client), (
+                f"no wall at {a:.2f} rad"
+            )
     finally:
         p.removeBody(sphere, physicsClientId=scene.client)
