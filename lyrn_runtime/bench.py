@@ -27,7 +27,7 @@ def _pct(ts: list[float]) -> dict:
 
 
 def synthetic_grid(S: int, n_cells: int, n_clusters: int = 3, seed: int = 0):
-    """Output grids (ioc (S,S), V (S,S), u (S,S,6)) with ``n_cells`` cells above 0.6 in ``n_clusters`` groups."""
+    """Grids ioc (S,S), V (S,S), u (S,S,6) with ``n_cells`` cells above 0.6 in ``n_clusters`` groups."""
     rng = np.random.default_rng(seed)
     ioc = np.full((S, S), 0.05, np.float32)
     V = rng.uniform(0.5, 1.0, (S, S)).astype(np.float32)
@@ -73,9 +73,12 @@ def bench_clustering(sizes=(5, 20, 50), reps: int = 100) -> dict:
                 warnings.simplefilter("ignore")
                 sk = _pct(_time(lambda X=X: AffinityPropagation(random_state=0).fit(X), max(reps // 4, 5)))
                 ap = AffinityPropagation(random_state=0).fit(X)
-            row.update(sklearn_ms=sk, speedup_p50=sk["p50"] / ours["p50"],
-                       same_labels=bool(np.array_equal(affinity_propagation(X)[0], ap.labels_)),
-                       sklearn_n_iter=int(ap.n_iter_))
+            row.update(
+                sklearn_ms=sk,
+                speedup_p50=sk["p50"] / ours["p50"],
+                same_labels=bool(np.array_equal(affinity_propagation(X)[0], ap.labels_)),
+                sklearn_n_iter=int(ap.n_iter_),
+            )
         out[str(n)] = row
     return out
 
@@ -88,14 +91,22 @@ def _load_policy(model: str | None, threads: int, tmpdir: str):
     try:
         from lyrn_train.export import random_model_onnx
     except ImportError as e:
-        raise click.UsageError(f"no --model given and a random edge graph needs torch ({e}); pass --model PATH") from e
+        raise click.UsageError(
+            f"no --model given and a random edge graph needs torch ({e}); pass --model PATH"
+        ) from e
     path = Path(tmpdir) / "random-edge.onnx"
     random_model_onnx("edge", path)
     return Policy.load(path, threads=threads), "random-init edge graph (built on the fly)"
 
 
-def run_bench(model: str | None = None, frames: int = 1000, threads: int = 2, frame_scale: float = 1.0,
-              cells: tuple = (10, 40), seed: int = 0) -> dict:
+def run_bench(
+    model: str | None = None,
+    frames: int = 1000,
+    threads: int = 2,
+    frame_scale: float = 1.0,
+    cells: tuple = (10, 40),
+    seed: int = 0,
+) -> dict:
     with tempfile.TemporaryDirectory() as d:
         policy, label = _load_policy(model, threads, d)
         m = policy.meta
@@ -112,8 +123,15 @@ def run_bench(model: str | None = None, frames: int = 1000, threads: int = 2, fr
             stages["end_to_end"].append(time.perf_counter() - t)
             for k in ("preprocess", "inference", "postprocess", "control"):
                 stages[k].append(cmd.timings.get(k, 0.0))
-        res = {"model": label, "threads": threads, "frames": frames, "frame_size": [W, H],
-               "input_size": m.input_size, "grid": m.grid, "stages_ms": {k: _pct(v) for k, v in stages.items()}}
+        res = {
+            "model": label,
+            "threads": threads,
+            "frames": frames,
+            "frame_size": [W, H],
+            "input_size": m.input_size,
+            "grid": m.grid,
+            "stages_ms": {k: _pct(v) for k, v in stages.items()},
+        }
         for n in cells:
             ioc, V, u = synthetic_grid(m.grid, n, seed=seed)
             post, ctrl = [], []
@@ -129,30 +147,55 @@ def run_bench(model: str | None = None, frames: int = 1000, threads: int = 2, fr
 
 
 def format_table(res: dict) -> str:
-    lines = [f"model: {res['model']}  threads {res['threads']}  frames {res['frames']}  frame {res['frame_size']}"
-             f"  input {res['input_size']} grid {res['grid']}", f"{'stage':24s} {'p50 ms':>9s} {'p99 ms':>9s}"]
+    lines = [
+        f"model: {res['model']}  threads {res['threads']}  frames {res['frames']}  frame {res['frame_size']}"
+        f"  input {res['input_size']} grid {res['grid']}",
+        f"{'stage':24s} {'p50 ms':>9s} {'p99 ms':>9s}",
+    ]
     for k, v in res["stages_ms"].items():
         lines.append(f"{k:24s} {v['p50']:9.3f} {v['p99']:9.3f}")
     lines.append(f"{'affinity propagation':24s} {'ours p50':>9s} {'sk p50':>9s} {'speedup':>8s} {'same':>5s}")
     for n, r in res["clustering"].items():
         if "sklearn_ms" in r:
-            lines.append(f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {r['sklearn_ms']['p50']:9.3f} "
-                         f"{r['speedup_p50']:7.1f}x {str(r['same_labels']):>5s}")
+            lines.append(
+                f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {r['sklearn_ms']['p50']:9.3f} "
+                f"{r['speedup_p50']:7.1f}x {str(r['same_labels']):>5s}"
+            )
         else:
             lines.append(f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {'(no sklearn)':>9s}")
     return "\n".join(lines)
 
 
 @click.command("bench")
-@click.option("--model", type=click.Path(exists=True, dir_okay=False),
-              help="ONNX model; default: a random-weight edge graph built on the fly (needs torch).")
-@click.option("--frames", default=1000, show_default=True, type=click.IntRange(10, 10**6),
-              help="Policy steps to time (>= 1000 for the reported numbers).")
-@click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 64),
-              help="onnxruntime intra-op threads.")
-@click.option("--frame-scale", default=1.0, show_default=True, type=click.FloatRange(0.1, 2.0),
-              help="Camera frame size as a fraction of the model's full_size (1.0 = the real 1280x768 camera).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the results here (JSON, ms).")
+@click.option(
+    "--model",
+    type=click.Path(exists=True, dir_okay=False),
+    help="ONNX model; default: a random-weight edge graph built on the fly (needs torch).",
+)
+@click.option(
+    "--frames",
+    default=1000,
+    show_default=True,
+    type=click.IntRange(10, 10**6),
+    help="Policy steps to time (>= 1000 for the reported numbers).",
+)
+@click.option(
+    "--threads",
+    default=2,
+    show_default=True,
+    type=click.IntRange(1, 64),
+    help="onnxruntime intra-op threads.",
+)
+@click.option(
+    "--frame-scale",
+    default=1.0,
+    show_default=True,
+    type=click.FloatRange(0.1, 2.0),
+    help="Camera frame size as a fraction of the model's full_size (1.0 = the real 1280x768 camera).",
+)
+@click.option(
+    "--json", "json_path", type=click.Path(dir_okay=False), help="Write the results here (JSON, ms)."
+)
 def bench_cmd(model, frames, threads, frame_scale, json_path):
     """Time every runtime stage (p50/p99 ms) and compare our affinity propagation with scikit-learn's."""
     res = run_bench(model, frames, threads, frame_scale)

@@ -54,8 +54,13 @@ class OpenCVCamera:
     its own frame rate in real time (frames are dropped when the caller is slower, never queued), and
     returns None after its last frame."""
 
-    def __init__(self, device_or_file: int | str, width: int | None = None, height: int | None = None,
-                 clock=time.monotonic):
+    def __init__(
+        self,
+        device_or_file: int | str,
+        width: int | None = None,
+        height: int | None = None,
+        clock=time.monotonic,
+    ):
         import cv2
 
         self.clock = clock
@@ -67,8 +72,10 @@ class OpenCVCamera:
             raise CameraError(f"video file {src} does not exist")
         self.cap = cv2.VideoCapture(src if isinstance(src, int) else str(src))
         if not self.cap.isOpened():
-            raise CameraError(f"cannot open camera {device_or_file!r} with OpenCV "
-                              "(no such device, or a codec OpenCV cannot decode)")
+            raise CameraError(
+                f"cannot open camera {device_or_file!r} with OpenCV "
+                "(no such device, or a codec OpenCV cannot decode)"
+            )
         if width and height and not self.is_file:
             self.cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
             self.cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)

@@ -44,7 +44,9 @@ class ControlConfig:
             raise ValueError(f"gain must be in (0, 10] (dimensionless), got {self.gain}")
         self.qd_max = _vec6("qd_max (rad/s)", self.qd_max)
         if np.any(self.qd_max > QD_MAX + 1e-9):
-            raise ValueError(f"qd_max must not exceed the UR5 limit {QD_MAX.tolist()} rad/s, got {self.qd_max}")
+            raise ValueError(
+                f"qd_max must not exceed the UR5 limit {QD_MAX.tolist()} rad/s, got {self.qd_max}"
+            )
         self.qdd_max = _vec6("qdd_max (rad/s^2)", self.qdd_max)
         if not 1e-4 <= self.dt <= 1.0:
             raise ValueError(f"dt must be in [1e-4, 1] s, got {self.dt}")
@@ -85,8 +87,13 @@ def decay(qd: np.ndarray, factor: float, zero_below: float) -> np.ndarray:
     return np.zeros(6) if float(np.max(np.abs(out))) < zero_below else out
 
 
-def command(u_hat: np.ndarray | None, u_bar_prev: np.ndarray, qd_prev: np.ndarray, cfg: ControlConfig,
-            dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def command(
+    u_hat: np.ndarray | None,
+    u_bar_prev: np.ndarray,
+    qd_prev: np.ndarray,
+    cfg: ControlConfig,
+    dt: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """One control step: ``(qd (6,) rad/s to send, u_bar (6,) new momentum state)``.
 
     ``u_hat = None`` (no target): the momentum state decays (``decay``) and so does the command.

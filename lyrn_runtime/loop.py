@@ -51,13 +51,16 @@ class LoopConfig:
 
     def __post_init__(self):
         checks = [
-            ("period", self.period, 1e-4, 0.1, "s"), ("max_time", self.max_time, 0.01, 3600.0, "s"),
+            ("period", self.period, 1e-4, 0.1, "s"),
+            ("max_time", self.max_time, 0.01, 3600.0, "s"),
             ("watchdog_hz", self.watchdog_hz, 0.1, 1000.0, "Hz"),
             ("frame_max_age", self.frame_max_age, 1e-3, 10.0, "s"),
             ("speedj_acceleration", self.speedj_acceleration, 0.01, 40.0, "rad/s^2"),
             ("stop_deceleration", self.stop_deceleration, 0.01, 40.0, "rad/s^2"),
-            ("gripper_settle", self.gripper_settle, 0.0, 10.0, "s"), ("lift_height", self.lift_height, 0.0, 0.5, "m"),
-            ("lift_speed", self.lift_speed, 1e-3, 0.5, "m/s"), ("hold_time", self.hold_time, 0.0, 10.0, "s"),
+            ("gripper_settle", self.gripper_settle, 0.0, 10.0, "s"),
+            ("lift_height", self.lift_height, 0.0, 0.5, "m"),
+            ("lift_speed", self.lift_speed, 1e-3, 0.5, "m/s"),
+            ("hold_time", self.hold_time, 0.0, 10.0, "s"),
         ]
         for name, v, lo, hi, unit in checks:
             if not (lo <= float(v) <= hi):
@@ -128,14 +131,26 @@ class LoopRunner:
     a ``"success"`` bool, called at the very end.
     """
 
-    def __init__(self, rtde_c, rtde_r, camera, policy, gripper=None, config: LoopConfig | None = None,
-                 clock: Callable[[], float] = time.monotonic, on_frame: Callable | None = None,
-                 judge: Callable[[LoopResult], dict] | None = None, tcp: np.ndarray | None = None,
-                 on_reach_end: Callable[[LoopResult], dict] | None = None):
+    def __init__(
+        self,
+        rtde_c,
+        rtde_r,
+        camera,
+        policy,
+        gripper=None,
+        config: LoopConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        on_frame: Callable | None = None,
+        judge: Callable[[LoopResult], dict] | None = None,
+        tcp: np.ndarray | None = None,
+        on_reach_end: Callable[[LoopResult], dict] | None = None,
+    ):
         self.c, self.r, self.camera, self.policy, self.gripper = rtde_c, rtde_r, camera, policy, gripper
         self.config = config if config is not None else LoopConfig()
         self.clock, self.on_frame, self.judge, self.on_reach_end = clock, on_frame, judge, on_reach_end
-        self.tcp = np.asarray(tcp if tcp is not None else getattr(policy, "T_flange_tcp", T_FLANGE_TCP), float)
+        self.tcp = np.asarray(
+            tcp if tcp is not None else getattr(policy, "T_flange_tcp", T_FLANGE_TCP), float
+        )
         self._stopped = True
 
     def __enter__(self) -> LoopRunner:
@@ -224,8 +239,11 @@ class LoopRunner:
                 qd = np.clip(np.nan_to_num(cmd.qd), -QD_MAX, QD_MAX)
             elif detector.stale(self.clock()):
                 res.status = "stopped"
-                res.reason = (f"stale frame: none newer than {cfg.frame_max_age} s"
-                              if detector.last_t is not None else "no camera frame")
+                res.reason = (
+                    f"stale frame: none newer than {cfg.frame_max_age} s"
+                    if detector.last_t is not None
+                    else "no camera frame"
+                )
                 break
             c.speedJ(qd.tolist(), cfg.speedj_acceleration, cfg.period)
             c.kickWatchdog()
@@ -243,7 +261,7 @@ class LoopRunner:
         res.q_final = [float(v) for v in r.getActualQ()]
 
     def _hold(self, seconds: float, qd_fn: Callable[[], np.ndarray] | None = None) -> None:
-        """Run periods for ``seconds`` of robot time, sending ``qd_fn()`` (or zero) and kicking the watchdog."""
+        """Run periods for ``seconds`` of robot time sending ``qd_fn()`` (or zero), kicking the watchdog."""
         cfg, c, r = self.config, self.c, self.r
         t_end = float(r.getTimestamp()) + seconds
         while float(r.getTimestamp()) < t_end - 1e-9:

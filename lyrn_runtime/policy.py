@@ -28,9 +28,21 @@ STATUSES = ("tracking", "no_target", "converged", "stopped")
 
 #: metadata_props keys the runtime requires (all strings; JSON where structured), see docs/DESIGN.md.
 REQUIRED_KEYS = (
-    "lyrn.version", "lyrn.preset", "lyrn.input_size", "lyrn.grid", "lyrn.crop", "lyrn.full_size",
-    "lyrn.resize", "lyrn.channel_order", "lyrn.normalisation", "lyrn.ioc_threshold", "lyrn.momentum_eta",
-    "lyrn.config_digest", "lyrn.lambda_diff", "lyrn.T_flange_tcp", "lyrn.opset",
+    "lyrn.version",
+    "lyrn.preset",
+    "lyrn.input_size",
+    "lyrn.grid",
+    "lyrn.crop",
+    "lyrn.full_size",
+    "lyrn.resize",
+    "lyrn.channel_order",
+    "lyrn.normalisation",
+    "lyrn.ioc_threshold",
+    "lyrn.momentum_eta",
+    "lyrn.config_digest",
+    "lyrn.lambda_diff",
+    "lyrn.T_flange_tcp",
+    "lyrn.opset",
 )
 
 
@@ -63,7 +75,9 @@ class ModelMeta:
     def from_props(cls, props: dict, source: str = "model") -> ModelMeta:
         missing = [k for k in REQUIRED_KEYS if k not in props]
         if missing:
-            raise PolicyLoadError(f"{source}: metadata_props lacks {missing} (was it written by 'lyrn export'?)")
+            raise PolicyLoadError(
+                f"{source}: metadata_props lacks {missing} (was it written by 'lyrn export'?)"
+            )
 
         def parse(key, fn):
             try:
@@ -73,15 +87,21 @@ class ModelMeta:
 
         T = parse("lyrn.T_flange_tcp", lambda s: np.asarray(json.loads(s), dtype=float).reshape(4, 4))
         meta = cls(
-            version=props["lyrn.version"], preset=props["lyrn.preset"],
-            input_size=parse("lyrn.input_size", int), grid=parse("lyrn.grid", int),
+            version=props["lyrn.version"],
+            preset=props["lyrn.preset"],
+            input_size=parse("lyrn.input_size", int),
+            grid=parse("lyrn.grid", int),
             crop=parse("lyrn.crop", lambda s: tuple(int(v) for v in json.loads(s))),
             full_size=parse("lyrn.full_size", lambda s: tuple(int(v) for v in json.loads(s))),
-            resize=props["lyrn.resize"], channel_order=props["lyrn.channel_order"],
+            resize=props["lyrn.resize"],
+            channel_order=props["lyrn.channel_order"],
             normalisation=props["lyrn.normalisation"],
-            ioc_threshold=parse("lyrn.ioc_threshold", float), momentum_eta=parse("lyrn.momentum_eta", float),
-            config_digest=props["lyrn.config_digest"], lambda_diff=parse("lyrn.lambda_diff", float),
-            T_flange_tcp=T, opset=parse("lyrn.opset", int),
+            ioc_threshold=parse("lyrn.ioc_threshold", float),
+            momentum_eta=parse("lyrn.momentum_eta", float),
+            config_digest=props["lyrn.config_digest"],
+            lambda_diff=parse("lyrn.lambda_diff", float),
+            T_flange_tcp=T,
+            opset=parse("lyrn.opset", int),
             extra={k: v for k, v in props.items() if k.startswith("lyrn.") and k not in REQUIRED_KEYS},
         )
         if meta.channel_order != "RGB":
@@ -95,12 +115,19 @@ class ModelMeta:
     def to_props(self) -> dict:
         """The inverse of ``from_props`` (what ``lyrn export`` writes)."""
         props = {
-            "lyrn.version": self.version, "lyrn.preset": self.preset, "lyrn.input_size": str(self.input_size),
-            "lyrn.grid": str(self.grid), "lyrn.crop": json.dumps(list(self.crop)),
-            "lyrn.full_size": json.dumps(list(self.full_size)), "lyrn.resize": self.resize,
-            "lyrn.channel_order": self.channel_order, "lyrn.normalisation": self.normalisation,
-            "lyrn.ioc_threshold": repr(float(self.ioc_threshold)), "lyrn.momentum_eta": repr(float(self.momentum_eta)),
-            "lyrn.config_digest": self.config_digest, "lyrn.lambda_diff": repr(float(self.lambda_diff)),
+            "lyrn.version": self.version,
+            "lyrn.preset": self.preset,
+            "lyrn.input_size": str(self.input_size),
+            "lyrn.grid": str(self.grid),
+            "lyrn.crop": json.dumps(list(self.crop)),
+            "lyrn.full_size": json.dumps(list(self.full_size)),
+            "lyrn.resize": self.resize,
+            "lyrn.channel_order": self.channel_order,
+            "lyrn.normalisation": self.normalisation,
+            "lyrn.ioc_threshold": repr(float(self.ioc_threshold)),
+            "lyrn.momentum_eta": repr(float(self.momentum_eta)),
+            "lyrn.config_digest": self.config_digest,
+            "lyrn.lambda_diff": repr(float(self.lambda_diff)),
             "lyrn.T_flange_tcp": json.dumps(np.asarray(self.T_flange_tcp, float).tolist()),
             "lyrn.opset": str(self.opset),
         }
@@ -148,15 +175,23 @@ AP_DAMPING = 0.6
 AP_MAX_ITER = 100
 
 
-def select_target(ioc: np.ndarray, V: np.ndarray, u: np.ndarray, threshold: float,
-                  damping: float = AP_DAMPING, max_iter: int = AP_MAX_ITER) -> Selection:
+def select_target(
+    ioc: np.ndarray,
+    V: np.ndarray,
+    u: np.ndarray,
+    threshold: float,
+    damping: float = AP_DAMPING,
+    max_iter: int = AP_MAX_ITER,
+) -> Selection:
     """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
     average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
     If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster."""
     rows, cols = np.nonzero(ioc > threshold)
     n = rows.size
     if n == 0:
-        return Selection(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None)
+        return Selection(
+            np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None
+        )
     X = np.empty((n, 7))
     X[:, 0] = V[rows, cols]
     X[:, 1:] = u[rows, cols]
@@ -205,12 +240,20 @@ class _ControlState:
             self.n_below = 0
             qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
             self.qd_prev = qd
-            return Command(qd=qd, clf=None, status="no_target", reason="no cell above the IoC threshold", **kw)
+            return Command(
+                qd=qd, clf=None, status="no_target", reason="no cell above the IoC threshold", **kw
+            )
         self.n_below = self.n_below + 1 if clf < cfg.v_converged else 0
         if self.n_below >= cfg.k_converged:
             self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
-            return Command(qd=np.zeros(6), clf=clf, status="converged", u_hat=u_hat,
-                           reason=f"V < {cfg.v_converged:g} for {self.n_below} frames", **kw)
+            return Command(
+                qd=np.zeros(6),
+                clf=clf,
+                status="converged",
+                u_hat=u_hat,
+                reason=f"V < {cfg.v_converged:g} for {self.n_below} frames",
+                **kw,
+            )
         qd, self.u_bar = command(u_hat, self.u_bar, self.qd_prev, cfg, dt)
         self.qd_prev = qd
         return Command(qd=qd, clf=clf, status="tracking", u_hat=u_hat, **kw)
@@ -237,8 +280,13 @@ class Policy:
     """The LyRN edge policy. Build with ``Policy.load(path)``; ``Policy(meta)`` (no session) gives the
     post-processing path only (``postprocess``), for tests and offline analysis."""
 
-    def __init__(self, meta: ModelMeta, session=None, control: ControlConfig | None = None,
-                 ioc_threshold: float | None = None):
+    def __init__(
+        self,
+        meta: ModelMeta,
+        session=None,
+        control: ControlConfig | None = None,
+        ioc_threshold: float | None = None,
+    ):
         self.meta = meta
         self.session = session
         self.control = control if control is not None else ControlConfig(eta=meta.momentum_eta)
@@ -252,8 +300,14 @@ class Policy:
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path, threads: int = 2, control: ControlConfig | None = None,
-             ioc_threshold: float | None = None, providers: Sequence[str] = ("CPUExecutionProvider",)) -> Policy:
+    def load(
+        cls,
+        path: str | Path,
+        threads: int = 2,
+        control: ControlConfig | None = None,
+        ioc_threshold: float | None = None,
+        providers: Sequence[str] = ("CPUExecutionProvider",),
+    ) -> Policy:
         """Open ``path`` with onnxruntime (``threads`` intra-op threads, all graph optimisations) and read
         the lyrn metadata. Raises ``PolicyLoadError`` with the reason for a missing or corrupt file."""
         import onnxruntime as ort
@@ -262,8 +316,9 @@ class Policy:
         if not path.is_file():
             raise PolicyLoadError(f"model file {path} does not exist (export one with 'lyrn export')")
         try:
-            sess = ort.InferenceSession(str(path), sess_options=make_session_options(threads),
-                                        providers=list(providers))
+            sess = ort.InferenceSession(
+                str(path), sess_options=make_session_options(threads), providers=list(providers)
+            )
         except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
             raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
         meta = ModelMeta.from_props(dict(sess.get_modelmeta().custom_metadata_map), source=str(path))
@@ -273,8 +328,9 @@ class Policy:
         ins = {i.name: i for i in sess.get_inputs()}
         outs = [o.name for o in sess.get_outputs()]
         if set(ins) != {"image", "q"} or not {"ioc", "V", "u"} <= set(outs):
-            raise PolicyLoadError(f"model inputs {sorted(ins)} / outputs {outs} are not lyrn's "
-                                  "(image, q) -> (ioc, V, u)")
+            raise PolicyLoadError(
+                f"model inputs {sorted(ins)} / outputs {outs} are not lyrn's (image, q) -> (ioc, V, u)"
+            )
         self._out_names = ["ioc", "V", "u"]
 
     # -- state ---------------------------------------------------------------------------------
@@ -325,20 +381,29 @@ class Policy:
         S = self.meta.grid
         ioc, V, u = np.asarray(ioc), np.asarray(V), np.asarray(u)
         if ioc.shape != (S, S) or V.shape != (S, S) or u.shape != (S, S, 6):
-            return self._state.stop(f"network outputs have shapes {ioc.shape}, {V.shape}, {u.shape}; "
-                                    f"expected ({S},{S}), ({S},{S}), ({S},{S},6)")
+            return self._state.stop(
+                f"network outputs have shapes {ioc.shape}, {V.shape}, {u.shape}; "
+                f"expected ({S},{S}), ({S},{S}), ({S},{S},6)"
+            )
         keep = ioc > self.ioc_threshold
         if not (np.all(np.isfinite(ioc)) and np.all(np.isfinite(V[keep])) and np.all(np.isfinite(u[keep]))):
             return self._state.stop("network output contains NaN or inf")
         sel = select_target(ioc, V, u, self.ioc_threshold)
         t1 = time.perf_counter()
-        extra = dict(n_cells=int(sel.cells.shape[0]), clusters=int(sel.cluster_V.size), chosen=sel.chosen,
-                     cluster_V=sel.cluster_V, cells=sel.cells, labels=sel.labels)
+        extra = dict(
+            n_cells=int(sel.cells.shape[0]),
+            clusters=int(sel.cluster_V.size),
+            chosen=sel.chosen,
+            cluster_V=sel.cluster_V,
+            cells=sel.cells,
+            labels=sel.labels,
+        )
         if sel.chosen is None:
             cmd = self._state.advance(None, None, dt, **extra)
         else:
-            cmd = self._state.advance(sel.cluster_u[sel.chosen].copy(), float(sel.cluster_V[sel.chosen]), dt,
-                                      **extra)
+            cmd = self._state.advance(
+                sel.cluster_u[sel.chosen].copy(), float(sel.cluster_V[sel.chosen]), dt, **extra
+            )
         cmd.timings.update(postprocess=t1 - t0, control=time.perf_counter() - t1)
         return cmd
 
@@ -355,8 +420,14 @@ class OraclePolicy:
     ``Command.clf`` is always V of the real goal of the followed mug.
     """
 
-    def __init__(self, goals: Callable[[], Sequence[np.ndarray]], tcp: np.ndarray | None = None,
-                 control: ControlConfig | None = None, approach: float = 0.08, approach_V: float = 2e-4):
+    def __init__(
+        self,
+        goals: Callable[[], Sequence[np.ndarray]],
+        tcp: np.ndarray | None = None,
+        control: ControlConfig | None = None,
+        approach: float = 0.08,
+        approach_V: float = 2e-4,
+    ):
         from lyrn_runtime.kinematics import T_FLANGE_TCP
 
         if not 0.0 <= approach <= 0.3:
@@ -405,7 +476,14 @@ class OraclePolicy:
             u = pre[k][1]
             if Va[k] < self.approach_V:
                 self._descending = k
-        cmd = self._state.advance(np.asarray(u, float), float(Vs[k]), dt, n_cells=len(goals),
-                                  clusters=len(goals), chosen=k, cluster_V=Vs)
+        cmd = self._state.advance(
+            np.asarray(u, float),
+            float(Vs[k]),
+            dt,
+            n_cells=len(goals),
+            clusters=len(goals),
+            chosen=k,
+            cluster_V=Vs,
+        )
         cmd.timings["total"] = time.perf_counter() - t0
         return cmd

@@ -22,8 +22,18 @@ import numpy as np
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
 
-PALETTE = [(60, 180, 75), (230, 25, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
-           (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]  # BGR-ish distinct colours
+PALETTE = [
+    (60, 180, 75),
+    (230, 25, 75),
+    (255, 225, 25),
+    (0, 130, 200),
+    (245, 130, 48),
+    (145, 30, 180),
+    (70, 240, 240),
+    (240, 50, 230),
+    (210, 245, 60),
+    (250, 190, 212),
+]  # BGR-ish distinct colours
 ORACLE_CONTROL = dict(gain=2.0, v_converged=2e-5, k_converged=3)
 NETWORK_CONTROL = dict(gain=2.0)
 
@@ -44,8 +54,10 @@ class VideoOverlay:
         sx, sy = W / self.full_size[0], H / self.full_size[1]
         x0, y0, w, h = self.crop
         cw, ch = w * sx / self.grid, h * sy / self.grid
-        cv2.rectangle(img, (int(x0 * sx), int(y0 * sy)), (int((x0 + w) * sx), int((y0 + h) * sy)), (200, 200, 200), 1)
-        for (r, c), lab in zip(cmd.cells, cmd.labels):
+        cv2.rectangle(
+            img, (int(x0 * sx), int(y0 * sy)), (int((x0 + w) * sx), int((y0 + h) * sy)), (200, 200, 200), 1
+        )
+        for (r, c), lab in zip(cmd.cells, cmd.labels, strict=False):
             p0 = (int(x0 * sx + c * cw), int(y0 * sy + r * ch))
             p1 = (int(x0 * sx + (c + 1) * cw), int(y0 * sy + (r + 1) * ch))
             col = PALETTE[int(lab) % len(PALETTE)]
@@ -59,12 +71,21 @@ class VideoOverlay:
         n = len(v)
         xs = np.linspace(0, W - 1, max(n, 2))[:n] if n > 1 else np.zeros(1)
         ys = (self.trace_h - 1) * (1.0 - (v + 6.0) / 7.0)
-        pts = [(int(x), int(y)) for x, y in zip(xs, ys) if np.isfinite(y)]
-        for a, b in zip(pts[:-1], pts[1:]):
+        pts = [(int(x), int(y)) for x, y in zip(xs, ys, strict=False) if np.isfinite(y)]
+        for a, b in zip(pts[:-1], pts[1:], strict=False):
             cv2.line(trace, a, b, (0, 255, 255), 1)
-        label = f"t {t:5.2f}s {cmd.status} V {cmd.clf if cmd.clf is not None else float('nan'):.2e} cells {cmd.n_cells}"
+        v = cmd.clf if cmd.clf is not None else float("nan")
+        label = f"t {t:5.2f}s {cmd.status} V {v:.2e} cells {cmd.n_cells}"
         cv2.putText(trace, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
-        cv2.putText(trace, "log10 V (1e-6..10)", (4, self.trace_h - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (150, 150, 150), 1)
+        cv2.putText(
+            trace,
+            "log10 V (1e-6..10)",
+            (4, self.trace_h - 4),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.35,
+            (150, 150, 150),
+            1,
+        )
         self.frames.append(np.vstack([img, trace]))
 
     def write(self, path: str | os.PathLike) -> None:
@@ -92,7 +113,7 @@ class VideoOverlay:
 
 
 def sim_reach_probe(scene, tcp: np.ndarray):
-    """``on_reach_end``: the nearest mug and the tcp's position / axis error to its goal at the end of the reach."""
+    """``on_reach_end``: the nearest mug and the tcp's position / axis error to its goal at the reach end."""
     from lyrn_runtime.kinematics import forward_kinematics
 
     def probe(res: LoopResult) -> dict:
@@ -123,9 +144,20 @@ def sim_judge(scene, table_height: float, min_lift: float = 0.05):
     return judge
 
 
-def run_sim(model: str | None = None, mugs: int = 1, seed: int = 0, oracle: bool = False, video: str | None = None,
-            gui: bool = False, calibration: str | None = None, threads: int = 2, max_time: float = 20.0,
-            render_scale: float | None = None, control: ControlConfig | None = None, scene=None) -> dict:
+def run_sim(
+    model: str | None = None,
+    mugs: int = 1,
+    seed: int = 0,
+    oracle: bool = False,
+    video: str | None = None,
+    gui: bool = False,
+    calibration: str | None = None,
+    threads: int = 2,
+    max_time: float = 20.0,
+    render_scale: float | None = None,
+    control: ControlConfig | None = None,
+    scene=None,
+) -> dict:
     """One simulated episode; returns the JSON-able summary. ``scene``: reuse a ``SimScene``."""
     from calibration.io import load as load_calibration
     from lyrn_runtime.policy import OraclePolicy, Policy
@@ -157,14 +189,30 @@ def run_sim(model: str | None = None, mugs: int = 1, seed: int = 0, oracle: bool
         overlay = VideoOverlay(crop, calib.image_size, grid) if video else None
         cfg = LoopConfig(period=ctrl.robot.period, max_time=max_time)
         tcp = policy.T_flange_tcp
-        with LoopRunner(ctrl, recv, scene.camera, policy, gripper=grip, config=cfg, clock=lambda: scene.time,
-                        on_frame=overlay, judge=sim_judge(scene, calib.table_height), tcp=tcp,
-                        on_reach_end=sim_reach_probe(scene, tcp)) as runner:
+        with LoopRunner(
+            ctrl,
+            recv,
+            scene.camera,
+            policy,
+            gripper=grip,
+            config=cfg,
+            clock=lambda: scene.time,
+            on_frame=overlay,
+            judge=sim_judge(scene, calib.table_height),
+            tcp=tcp,
+            on_reach_end=sim_reach_probe(scene, tcp),
+        ) as runner:
             res = runner.run()
         if overlay is not None:
             overlay.write(video)
-        out = {"mode": "oracle" if oracle else "network", "model": None if oracle else str(model), "seed": seed,
-               "mugs": mugs, "render_scale": scale, **res.to_dict()}
+        out = {
+            "mode": "oracle" if oracle else "network",
+            "model": None if oracle else str(model),
+            "seed": seed,
+            "mugs": mugs,
+            "render_scale": scale,
+            **res.to_dict(),
+        }
         return out
     finally:
         if own:
@@ -179,12 +227,16 @@ def summary_line(d: dict) -> str:
         err += f" / {ang:.1f} deg"
     why = f": {d['reason']}" if d.get("reason") else ""
     v_txt = "n/a" if v is None else f"{v:.2e}"
-    return (f"{'SUCCESS' if d.get('success') else 'FAIL'} ({d['status']}{why})  time {d['time_s']:.2f} s"
-            f"  final error {err}  final V {v_txt}  loop {d['loop_hz']:.0f} Hz  policy {d['policy_hz']:.0f} Hz"
-            f"  frames {d['frames']}")
+    return (
+        f"{'SUCCESS' if d.get('success') else 'FAIL'} ({d['status']}{why})  time {d['time_s']:.2f} s"
+        f"  final error {err}  final V {v_txt}  loop {d['loop_hz']:.0f} Hz  policy {d['policy_hz']:.0f} Hz"
+        f"  frames {d['frames']}"
+    )
 
 
-def run_robot(robot: str, camera: str, calibration: str, model: str, threads: int = 2, max_time: float = 30.0) -> dict:
+def run_robot(
+    robot: str, camera: str, calibration: str, model: str, threads: int = 2, max_time: float = 30.0
+) -> dict:
     from calibration.io import load as load_calibration
     from lyrn_runtime.camera import OpenCVCamera
     from lyrn_runtime.policy import Policy
@@ -198,14 +250,18 @@ def run_robot(robot: str, camera: str, calibration: str, model: str, threads: in
     try:
         from lyrn_runtime.robot import connect
     except ImportError as e:
-        raise click.ClickException(f"real-robot support is unavailable ({e}); pip install 'lyrn[rtde]'") from e
+        raise click.ClickException(
+            f"real-robot support is unavailable ({e}); pip install 'lyrn[rtde]'"
+        ) from e
     try:
         conn = connect(robot)
     except Exception as e:
         raise click.ClickException(f"cannot connect to {robot}: {e}") from e
-    ctrl, recv, grip = (tuple(conn) + (None, None, None))[:3] if isinstance(conn, tuple) else (conn.control,
-                                                                                              conn.receive,
-                                                                                              getattr(conn, "gripper", None))
+    ctrl, recv, grip = (
+        (tuple(conn) + (None, None, None))[:3]
+        if isinstance(conn, tuple)
+        else (conn.control, conn.receive, getattr(conn, "gripper", None))
+    )
     cam = OpenCVCamera(camera)
     try:
         cfg = LoopConfig(period=1.0 / 500.0, max_time=max_time)
@@ -221,18 +277,36 @@ def run_robot(robot: str, camera: str, calibration: str, model: str, threads: in
 @click.option("--robot", help="A real UR5: ur-rtde://HOST (needs --camera, --calibration and --model).")
 @click.option("--camera", help="OpenCV device index or video file (real robot).")
 @click.option("--model", type=click.Path(exists=True, dir_okay=False), help="ONNX model from 'lyrn export'.")
-@click.option("--mugs", default=1, show_default=True, type=click.IntRange(1, 4), help="Mugs in the scene (sim).")
+@click.option(
+    "--mugs", default=1, show_default=True, type=click.IntRange(1, 4), help="Mugs in the scene (sim)."
+)
 @click.option("--seed", default=0, show_default=True, type=int, help="Scene and start-pose seed (sim).")
-@click.option("--oracle", is_flag=True, help="Follow the ground-truth cLf of the min-V mug instead of the network.")
+@click.option(
+    "--oracle", is_flag=True, help="Follow the ground-truth cLf of the min-V mug instead of the network."
+)
 @click.option("--video", type=click.Path(dir_okay=False), help="Write an annotated mp4 here (sim).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the summary here (JSON, SI units).")
+@click.option(
+    "--json", "json_path", type=click.Path(dir_okay=False), help="Write the summary here (JSON, SI units)."
+)
 @click.option("--gui", is_flag=True, help="Show the PyBullet GUI (sim).")
-@click.option("--calibration", type=click.Path(exists=True, dir_okay=False),
-              help="Calibration JSON [default: the shipped simulated camera].")
-@click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 64), help="onnxruntime threads.")
-@click.option("--max-time", default=20.0, show_default=True, type=click.FloatRange(0.1, 3600),
-              help="Give up after this many seconds of robot time.")
-def run_cmd(sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui, calibration, threads, max_time):
+@click.option(
+    "--calibration",
+    type=click.Path(exists=True, dir_okay=False),
+    help="Calibration JSON [default: the shipped simulated camera].",
+)
+@click.option(
+    "--threads", default=2, show_default=True, type=click.IntRange(1, 64), help="onnxruntime threads."
+)
+@click.option(
+    "--max-time",
+    default=20.0,
+    show_default=True,
+    type=click.FloatRange(0.1, 3600),
+    help="Give up after this many seconds of robot time.",
+)
+def run_cmd(
+    sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui, calibration, threads, max_time
+):
     """Run the closed loop: reach the mug the policy follows, open the gripper inside it and lift."""
     from calibration.io import atomic_write_text
 
@@ -241,7 +315,9 @@ def run_cmd(sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui
     if sim:
         d = run_sim(model, mugs, seed, oracle, video, gui, calibration, threads, max_time)
     else:
-        missing = [n for n, v in (("--camera", camera), ("--calibration", calibration), ("--model", model)) if not v]
+        missing = [
+            n for n, v in (("--camera", camera), ("--calibration", calibration), ("--model", model)) if not v
+        ]
         if missing:
             raise click.UsageError(f"--robot needs {', '.join(missing)}")
         if oracle:

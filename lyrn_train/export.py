@@ -55,7 +55,9 @@ def config_digest(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def make_meta(preset, config: dict | None = None, version: str = "0", opset: int = DEFAULT_OPSET) -> ModelMeta:
+def make_meta(
+    preset, config: dict | None = None, version: str = "0", opset: int = DEFAULT_OPSET
+) -> ModelMeta:
     """The metadata of a model of ``preset`` trained with ``config`` (a checkpoint's ``config``)."""
     from calibration.io import load as load_calibration
     from lyrn_runtime.kinematics import T_FLANGE_TCP
@@ -69,11 +71,21 @@ def make_meta(preset, config: dict | None = None, version: str = "0", opset: int
         crop, full_size = cal.crop, cal.image_size
     lam = (config.get("loss") or {}).get("lambda_diff", (config.get("train") or {}).get("lambda_diff", 0.0))
     return ModelMeta(
-        version=str(version), preset=preset.name, input_size=preset.input_size, grid=preset.grid,
-        crop=tuple(int(v) for v in crop), full_size=tuple(int(v) for v in full_size), resize="INTER_AREA",
-        channel_order="RGB", normalisation="imagenet mean/std inside graph; input /255",
-        ioc_threshold=0.6, momentum_eta=0.6, config_digest=config_digest(config), lambda_diff=float(lam),
-        T_flange_tcp=np.asarray(T_FLANGE_TCP, float), opset=int(opset),
+        version=str(version),
+        preset=preset.name,
+        input_size=preset.input_size,
+        grid=preset.grid,
+        crop=tuple(int(v) for v in crop),
+        full_size=tuple(int(v) for v in full_size),
+        resize="INTER_AREA",
+        channel_order="RGB",
+        normalisation="imagenet mean/std inside graph; input /255",
+        ioc_threshold=0.6,
+        momentum_eta=0.6,
+        config_digest=config_digest(config),
+        lambda_diff=float(lam),
+        T_flange_tcp=np.asarray(T_FLANGE_TCP, float),
+        opset=int(opset),
     )
 
 
@@ -94,8 +106,17 @@ def _torch_to_onnx_bytes(model, preset, opset: int) -> bytes:
     f = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(model, args, f, dynamo=False, input_names=["image", "q"], output_names=list(OUTPUTS),
-                          opset_version=opset, dynamic_axes=dyn, do_constant_folding=True)
+        torch.onnx.export(
+            model,
+            args,
+            f,
+            dynamo=False,
+            input_names=["image", "q"],
+            output_names=list(OUTPUTS),
+            opset_version=opset,
+            dynamic_axes=dyn,
+            do_constant_folding=True,
+        )
     return f.getvalue()
 
 
@@ -124,7 +145,7 @@ def parity(model, onnx_bytes: bytes, preset, n: int = 2, seed: int = 0) -> dict:
         ref = [t.numpy() for t in model(image, q)]
     sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
     got = sess.run(list(OUTPUTS), {"image": image.numpy(), "q": q.numpy()})
-    return {k: float(np.max(np.abs(a - b))) for k, a, b in zip(OUTPUTS, got, ref)}
+    return {k: float(np.max(np.abs(a - b))) for k, a, b in zip(OUTPUTS, got, ref, strict=False)}
 
 
 def export_model(model, out: str | os.PathLike, meta: ModelMeta, opset: int = DEFAULT_OPSET) -> ExportReport:
@@ -134,7 +155,9 @@ def export_model(model, out: str | os.PathLike, meta: ModelMeta, opset: int = DE
     diffs = parity(model, data, model.preset)
     worst = max(diffs.values())
     if not np.isfinite(worst) or worst >= PARITY_TOL:
-        raise click.ClickException(f"onnxruntime/torch parity failed: max abs diff {diffs} (limit {PARITY_TOL})")
+        raise click.ClickException(
+            f"onnxruntime/torch parity failed: max abs diff {diffs} (limit {PARITY_TOL})"
+        )
     atomic_write_bytes(out, data)
     return ExportReport(path=str(out), opset=opset, max_abs_diff=diffs, bytes=len(data))
 
@@ -147,7 +170,9 @@ def export_checkpoint(ckpt_path: str | os.PathLike, out: str | os.PathLike, opse
     return export_model(model, out, meta, opset), model, ckpt
 
 
-def random_model_onnx(preset_name: str = "edge", out: str | os.PathLike | None = None, seed: int = 0) -> bytes:
+def random_model_onnx(
+    preset_name: str = "edge", out: str | os.PathLike | None = None, seed: int = 0
+) -> bytes:
     """A randomly initialised ``LyrnNet`` of ``preset_name`` as ONNX bytes with metadata (benchmarks, tests);
     written to ``out`` when given."""
     import torch
@@ -158,8 +183,10 @@ def random_model_onnx(preset_name: str = "edge", out: str | os.PathLike | None =
     torch.manual_seed(seed)
     preset = get_preset(preset_name)
     model = LyrnNet(preset).eval()
-    data = _attach_metadata(_torch_to_onnx_bytes(model, preset, DEFAULT_OPSET),
-                            make_meta(preset, {"random_init": True, "seed": seed}, "random"))
+    data = _attach_metadata(
+        _torch_to_onnx_bytes(model, preset, DEFAULT_OPSET),
+        make_meta(preset, {"random_init": True, "seed": seed}, "random"),
+    )
     if out is not None:
         atomic_write_bytes(out, data)
     return data
@@ -193,9 +220,11 @@ def _run_all(sess, samples: dict) -> dict:
 
     outs = {k: [] for k in OUTPUTS}
     for i in range(samples["image"].shape[0]):
-        r = sess.run(list(OUTPUTS), {"image": to_network_input(samples["image"][i]),
-                                     "q": samples["q"][i : i + 1].astype(np.float32)})
-        for k, v in zip(OUTPUTS, r):
+        r = sess.run(
+            list(OUTPUTS),
+            {"image": to_network_input(samples["image"][i]), "q": samples["q"][i : i + 1].astype(np.float32)},
+        )
+        for k, v in zip(OUTPUTS, r, strict=False):
             outs[k].append(v[0])
     return {k: np.stack(v) for k, v in outs.items()}
 
@@ -227,7 +256,9 @@ def latency_ms(sess, samples: dict, n: int = 200) -> dict:
     return {"p50": 1e3 * float(np.percentile(ts, 50)), "p99": 1e3 * float(np.percentile(ts, 99))}
 
 
-def quantize_int8(fp32_path: str | os.PathLike, out: str | os.PathLike, samples: dict, meta: ModelMeta) -> None:
+def quantize_int8(
+    fp32_path: str | os.PathLike, out: str | os.PathLike, samples: dict, meta: ModelMeta
+) -> None:
     """Static QDQ int8 quantisation (per-channel weights) calibrated on ``samples``; metadata re-attached."""
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
@@ -242,12 +273,22 @@ def quantize_int8(fp32_path: str | os.PathLike, out: str | os.PathLike, samples:
             if self.i >= samples["image"].shape[0]:
                 return None
             i, self.i = self.i, self.i + 1
-            return {"image": to_network_input(samples["image"][i]), "q": samples["q"][i : i + 1].astype(np.float32)}
+            return {
+                "image": to_network_input(samples["image"][i]),
+                "q": samples["q"][i : i + 1].astype(np.float32),
+            }
 
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d) / "int8.onnx"
-        quantize_static(str(fp32_path), str(tmp), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+        quantize_static(
+            str(fp32_path),
+            str(tmp),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+        )
         m = onnx.load(str(tmp))
     del m.metadata_props[:]
     props = meta.to_props()
@@ -271,18 +312,46 @@ def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 
 
 @click.command("export")
 @click.argument("ckpt", type=click.Path(exists=True, dir_okay=False))
-@click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False),
-              help="Output ONNX file, e.g. exports/lyrn-edge.onnx.")
-@click.option("--opset", default=DEFAULT_OPSET, show_default=True, type=click.IntRange(13, 21),
-              help="ONNX opset version.")
-@click.option("--int8", "int8", is_flag=True, help="Also write <out stem>-int8.onnx (static QDQ quantisation).")
-@click.option("--calib-data", type=click.Path(exists=True, file_okay=False),
-              help="Dataset folder (lyrn datagen) whose images calibrate --int8.")
-@click.option("--calib-samples", default=64, show_default=True, type=click.IntRange(1, 10000),
-              help="Number of calibration samples for --int8.")
-@click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 64),
-              help="onnxruntime intra-op threads for the int8 latency comparison.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the export report here (JSON).")
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Output ONNX file, e.g. exports/lyrn-edge.onnx.",
+)
+@click.option(
+    "--opset",
+    default=DEFAULT_OPSET,
+    show_default=True,
+    type=click.IntRange(13, 21),
+    help="ONNX opset version.",
+)
+@click.option(
+    "--int8", "int8", is_flag=True, help="Also write <out stem>-int8.onnx (static QDQ quantisation)."
+)
+@click.option(
+    "--calib-data",
+    type=click.Path(exists=True, file_okay=False),
+    help="Dataset folder (lyrn datagen) whose images calibrate --int8.",
+)
+@click.option(
+    "--calib-samples",
+    default=64,
+    show_default=True,
+    type=click.IntRange(1, 10000),
+    help="Number of calibration samples for --int8.",
+)
+@click.option(
+    "--threads",
+    default=2,
+    show_default=True,
+    type=click.IntRange(1, 64),
+    help="onnxruntime intra-op threads for the int8 latency comparison.",
+)
+@click.option(
+    "--json", "json_path", type=click.Path(dir_okay=False), help="Write the export report here (JSON)."
+)
 def export_cmd(ckpt, out, opset, int8, calib_data, calib_samples, threads, json_path):
     """Export CKPT's single-branch network to ONNX with the runtime's metadata (parity-checked vs torch)."""
     from calibration.io import atomic_write_text
@@ -291,10 +360,17 @@ def export_cmd(ckpt, out, opset, int8, calib_data, calib_samples, threads, json_
         raise click.UsageError("--int8 needs --calib-data DIR (a dataset folder written by 'lyrn datagen')")
     rep, model, ck = export_checkpoint(ckpt, out, opset)
     diffs = ", ".join(f"{k} {v:.2e}" for k, v in rep.max_abs_diff.items())
-    click.echo(f"wrote {out} ({rep.bytes / 1e6:.1f} MB, opset {opset}, preset {model.preset.name}); "
-               f"parity vs torch max abs diff: {diffs} (limit {PARITY_TOL:g})")
-    report = {"path": rep.path, "opset": opset, "preset": model.preset.name, "bytes": rep.bytes,
-              "parity_max_abs_diff": rep.max_abs_diff}
+    click.echo(
+        f"wrote {out} ({rep.bytes / 1e6:.1f} MB, opset {opset}, preset {model.preset.name}); "
+        f"parity vs torch max abs diff: {diffs} (limit {PARITY_TOL:g})"
+    )
+    report = {
+        "path": rep.path,
+        "opset": opset,
+        "preset": model.preset.name,
+        "bytes": rep.bytes,
+        "parity_max_abs_diff": rep.max_abs_diff,
+    }
     if int8:
         out8 = Path(out).with_name(Path(out).stem + "-int8.onnx")
         samples = load_calibration_samples(calib_data, calib_samples)
@@ -306,8 +382,10 @@ def export_cmd(ckpt, out, opset, int8, calib_data, calib_samples, threads, json_
         click.echo(f"  {'':6s} {'mae_V':>8s} {'mae_u':>8s} {'ioc_acc':>8s} {'p50 ms':>8s} {'p99 ms':>8s}")
         for k in ("fp32", "int8"):
             m = r8[k]
-            click.echo(f"  {k:6s} {m['mae_V']:8.4f} {m['mae_u']:8.4f} {m['ioc_acc@0.6']:8.4f} "
-                       f"{m['latency_ms']['p50']:8.2f} {m['latency_ms']['p99']:8.2f}")
+            click.echo(
+                f"  {k:6s} {m['mae_V']:8.4f} {m['mae_u']:8.4f} {m['ioc_acc@0.6']:8.4f} "
+                f"{m['latency_ms']['p50']:8.2f} {m['latency_ms']['p99']:8.2f}"
+            )
         click.echo(f"  int8 vs fp32 max abs diff: {r8['max_abs_diff_vs_fp32']}")
     if json_path:
         atomic_write_text(json_path, json.dumps(report, indent=2) + "\n")

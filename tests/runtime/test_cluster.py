@@ -1,0 +1,74 @@
+import warnings
+
+import numpy as np
+import pytest
+
+from lyrn_runtime.cluster import affinity_propagation, affinity_propagation_result
+
+sklearn_cluster = pytest.importorskip("sklearn.cluster")
+
+
+def _sk(X, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return sklearn_cluster.AffinityPropagation(random_state=0, **kw).fit(X)
+
+
+def test_matches_sklearn_randomised():
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(120):
+        n, k = int(rng.integers(3, 51)), int(rng.integers(1, 5))
+        X = rng.normal(0, 1, (k, 7))[rng.integers(0, k, n)] + rng.normal(
+            0, rng.choice([0.05, 0.3, 1.0]), (n, 7)
+        )
+        ap = _sk(X)
+        if ap.n_iter_ >= 200:
+            continue
+        labels, ex = affinity_propagation(X)
+        assert np.array_equal(labels, ap.labels_)
+        assert np.array_equal(ex, ap.cluster_centers_indices_)
+        checked += 1
+    assert checked > 100
+
+
+@pytest.mark.parametrize("damping,pref", [(0.7, None), (0.5, -2.0), (0.9, -50.0)])
+def test_matches_sklearn_parameters(damping, pref):
+    rng = np.random.default_rng(1)
+    X = rng.normal(0, 1, (30, 7))
+    ap = _sk(X, damping=damping, preference=pref)
+    labels, ex = affinity_propagation(X, damping=damping, preference=pref)
+    if ap.n_iter_ < 200:
+        assert np.array_equal(labels, ap.labels_) and np.array_equal(ex, ap.cluster_centers_indices_)
+
+
+def test_edge_cases():
+    l, e = affinity_propagation(np.zeros((0, 7)))
+    assert l.shape == (0,) and e.shape == (0,)
+    l, e = affinity_propagation(np.ones((1, 7)))
+    assert l.tolist() == [0] and e.tolist() == [0]
+    X2 = np.array([[0.0] * 7, [1.0] * 7])
+    l, e = affinity_propagation(X2)
+    assert l.tolist() == list(_sk(X2).labels_) == [0, 1]
+    same = np.ones((6, 7))
+    l, e = affinity_propagation(same)
+    assert l.tolist() == [0] * 6 and e.tolist() == [0]
+    assert l.tolist() == list(_sk(same).labels_)
+
+
+def test_deterministic_and_nonconvergence_documented():
+    X = np.repeat(np.random.default_rng(2).normal(0, 1, (3, 7)), 17, 0)[:50]
+    X = X + np.random.default_rng(3).normal(0, 0.05, X.shape)
+    a = affinity_propagation_result(X, max_iter=20)
+    b = affinity_propagation_result(X, max_iter=20)
+    assert np.array_equal(a.labels, b.labels) and not a.converged and a.n_iter == 20
+    assert a.labels.shape == (50,) and (a.exemplars.size == 0) == (a.labels[0] == -1)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError):
+        affinity_propagation(np.full((3, 7), np.nan))
+    with pytest.raises(ValueError):
+        affinity_propagation(np.zeros(7))
+    with pytest.raises(ValueError):
+        affinity_propagation(np.zeros((3, 7)), damping=0.2)

@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+from _onnx_graphs import GRID, grid_with_targets, make_meta
+
+from lyrn_runtime.control import ControlConfig
+from lyrn_runtime.policy import REQUIRED_KEYS, ModelMeta, Policy, PolicyLoadError, select_target
+
+FRAME = np.zeros((192, 320, 3), np.uint8)  # 0.25 scale of the 1280x768 camera
+Q = np.zeros(6)
+U_A, U_B = np.array([0.5, 0, 0, 0, 0, 0]), np.array([0, -0.5, 0, 0, 0, 0])
+TWO = [([(0, 0), (0, 1), (1, 0)], 0.4, U_A), ([(3, 3), (3, 2), (2, 3)], 0.1, U_B)]
+
+
+def test_select_min_v_cluster_and_threshold():
+    ioc, V, u = grid_with_targets(TWO)
+    ioc[2, 0], V[2, 0] = 0.6, -10.0  # exactly at the threshold: not kept
+    sel = select_target(ioc, V, u, 0.6)
+    assert sel.cells.shape == (6, 2) and sel.cluster_V.size == 2
+    assert np.isclose(sel.cluster_V[sel.chosen], 0.1) and np.allclose(sel.cluster_u[sel.chosen], U_B)
+
+
+def test_postprocess_momentum_and_statuses():
+    ctl = ControlConfig(eta=0.6, gain=1.0, v_converged=0.05, k_converged=2, qdd_max=np.full(6, 1000.0))
+    pol = Policy(make_meta(grid=GRID), control=ctl)
+    ioc, V, u = grid_with_targets(TWO)
+    c1 = pol.postprocess(ioc, V, u)
+    assert c1.status == "tracking" and np.allclose(c1.qd, 0.4 * U_B) and np.isclose(c1.clf, 0.1)
+    c2 = pol.postprocess(ioc, V, u)
+    assert np.allclose(c2.qd, 0.6 * 0.4 * U_B + 0.4 * U_B)
+    pol.reset()
+    assert np.allclose(pol.postprocess(ioc, V, u).qd, 0.4 * U_B)
+    # no target: decays to zero
+    empty = (np.zeros((GRID, GRID)), V, u)
+    last = pol.postprocess(*empty)
+    assert last.status == "no_target" and last.clf is None and np.max(np.abs(last.qd)) < 0.4 * 0.5
+    for _ in range(40):
+        last = pol.postprocess(*empty)
+    assert np.all(last.qd == 0)
+    # converged after k frames below v_converged
+    low = grid_with_targets([([(1, 1)], 0.01, U_A)])
+    assert pol.postprocess(*low).status == "tracking"
+    c = pol.postprocess(*low)
+    assert c.status == "converged" and np.all(c.qd == 0)
+    # non-finite output -> stopped
+    bad = grid_with_targets([([(1, 1)], np.nan, U_A)])
+    assert pol.postprocess(*bad).status == "stopped"
+
+
+def test_step_on_onnx_graph(const_model):
+    ioc, V, u = grid_with_targets(TWO)
+    pol = Policy.load(const_model(ioc, V, u), threads=1)
+    c = pol.step(FRAME, Q)
+    assert c.status == "tracking" and c.n_cells == 6 and c.clusters == 2 and np.isclose(c.clf, 0.1)
+    assert set(c.timings) >= {"preprocess", "inference", "postprocess", "control", "total"}
+    assert pol.step(np.zeros((768, 1280, 3), np.uint8), Q).status == "tracking"  # full-size frame
+
+
+@pytest.mark.parametrize(
+    "image,q",
+    [
+        (FRAME, np.array([0, 0, np.nan, 0, 0, 0])),
+        (FRAME, np.zeros(5)),
+        (FRAME, "abc"),
+        (FRAME.astype(np.float32), Q),
+        (FRAME[:, :, 0], Q),
+        (np.zeros((100, 100, 3), np.uint8), Q),
+        (None, Q),
+    ],
+)
+def test_bad_inputs_stop(const_model, image, q):
+    ioc, V, u = grid_with_targets(TWO)
+    pol = Policy.load(const_model(ioc, V, u), threads=1)
+    pol.step(FRAME, Q)
+    c = pol.step(image, q)
+    assert c.status == "stopped" and np.all(c.qd == 0) and c.reason
+    assert pol.step(FRAME, Q).status == "tracking"  # recovers on the next good frame
+
+
+def test_metadata_round_trip(const_model):
+    meta = make_meta(lambda_diff=0.25, T_flange_tcp=np.diag([1.0, -1.0, -1.0, 1.0]))
+    assert ModelMeta.from_props(meta.to_props()).to_props() == meta.to_props()
+    ioc, V, u = grid_with_targets(TWO)
+    pol = Policy.load(const_model(ioc, V, u, meta=meta), threads=1)
+    assert pol.meta.to_props() == meta.to_props()
+    assert np.allclose(pol.T_flange_tcp, np.diag([1.0, -1.0, -1.0, 1.0]))
+
+
+def test_load_errors(tmp_path, const_model):
+    with pytest.raises(PolicyLoadError, match="does not exist"):
+        Policy.load(tmp_path / "none.onnx")
+    (tmp_path / "bad.onnx").write_bytes(b"not a model")
+    with pytest.raises(PolicyLoadError, match="cannot load"):
+        Policy.load(tmp_path / "bad.onnx")
+    ioc, V, u = grid_with_targets(TWO)
+    props = make_meta().to_props()
+    props.pop("lyrn.grid")
+    with pytest.raises(PolicyLoadError, match="lyrn.grid"):
+        Policy.load(const_model(ioc, V, u, props=props))
+    props = make_meta().to_props()
+    props["lyrn.crop"] = "[1, 2"
+    with pytest.raises(PolicyLoadError, match="lyrn.crop"):
+        Policy.load(const_model(ioc, V, u, props=props, name="c.onnx"))
+    assert len(REQUIRED_KEYS) == 15
