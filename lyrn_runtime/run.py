@@ -106,6 +106,7 @@ class VideoOverlay:
             for f in self.frames:
                 vw.write(f)
             vw.release()
+            os.chmod(tmp, 0o644)
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
