@@ -249,7 +249,7 @@ def run_robot(
     policy = Policy.load(model, threads=threads, control=ControlConfig(**NETWORK_CONTROL))
     policy.crop_resize = CropResize(calib.crop, calib.image_size, policy.meta.input_size)
     try:
-        from lyrn_runtime.robot import connect
+        from lyrn_runtime.robot import connect, parse_url
     except ImportError as e:
         raise click.ClickException(
             f"real-robot support is unavailable ({e}); pip install 'lyrn[rtde]'"
@@ -265,7 +265,7 @@ def run_robot(
     )
     cam = OpenCVCamera(camera)
     try:
-        cfg = LoopConfig(period=1.0 / 500.0, max_time=max_time)
+        cfg = LoopConfig(period=1.0 / float(parse_url(robot).frequency), max_time=max_time)
         with LoopRunner(ctrl, recv, cam, policy, gripper=grip, config=cfg) as runner:
             res = runner.run()
     finally:
