@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 
@@ -36,16 +37,18 @@ def train_rate(model, batch: dict, lambda_diff: float, steps: int) -> float:
     step, cfg = TrainStep(model.train()), LossConfig(lambda_diff=lambda_diff)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     delta = 0.05 if lambda_diff > 0 else None
-    times = []
+    times, cpu = [], []
     for i in range(steps + 1):  # first step: warm-up (oneDNN primitive creation)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         total, _ = lyrn_loss(step(batch["image"], batch["q"], delta, batch["ioc"] > 0), batch, cfg, 0.05)
         opt.zero_grad()
         total.backward()
         opt.step()
         if i:
             times.append(time.perf_counter() - t0)
-    return len(batch["q"]) / statistics.median(times)
+            cpu.append(time.process_time() - c0)
+    B = len(batch["q"])
+    return B / statistics.median(times), 1e3 * statistics.median(cpu) / B
 
 
 @torch.inference_mode()
@@ -90,18 +93,26 @@ def main(presets, threads, batch_sizes, steps, infer_runs, json_path):
         model = LyrnNet(p)
         B = int(bs.get(name, 16))
         batch = random_batch(p, B)
+        (r_diff, c_diff), (r_van, c_van) = (
+            train_rate(model, batch, 0.1, steps),
+            train_rate(model, batch, 0.0, steps),
+        )
         row = {
             "preset": name,
             "batch": B,
             "threads": threads,
-            "train_samples_per_s_diff": train_rate(model, batch, 0.1, steps),
-            "train_samples_per_s_vanilla": train_rate(model, batch, 0.0, steps),
+            "train_samples_per_s_diff": r_diff,
+            "train_samples_per_s_vanilla": r_van,
+            "train_cpu_ms_per_sample_diff": c_diff,  # CPU time over all threads: robust to a shared machine
+            "train_cpu_ms_per_sample_vanilla": c_van,
             "infer_ms_batch1_torch": infer_ms(model, p, infer_runs),
+            "load_average_1min": os.getloadavg()[0],
         }
         rows.append(row)
         click.echo(
             f"{name:8s} {B:5d} {row['train_samples_per_s_diff']:15.1f} "
-            f"{row['train_samples_per_s_vanilla']:16.1f} {row['infer_ms_batch1_torch']:13.2f}"
+            f"{row['train_samples_per_s_vanilla']:16.1f} {row['infer_ms_batch1_torch']:13.2f}   "
+            f"(CPU ms/sample {c_diff:.1f} / {c_van:.1f}, load {row['load_average_1min']:.1f})"
         )
     if json_path:
         from calibration.io import atomic_write_text
