@@ -23,7 +23,10 @@ covered or empty, a sub-cell approximation at box edges). The new ``ioc`` is the
 and the new ``owner`` the argmax (-1 where the warped ioc is below 1e-3), so every object cell keeps a
 valid owner and its target (V, u) comes from the instance now covering it. The identity transform
 returns the stored maps unchanged. A secondary instance that shared a cell with the owner is dropped
-from that cell (the stored data keep only the owner).
+from that cell (the stored data keep only the owner). Because a partly covered cell is treated as
+uniformly covered, a sub-cell shift spills a little coverage into the next cell: on generated edge data
+an augmented batch has ~20 % more (low-IoC, < 0.3) object cells than the stored maps; they take their
+owner's (V, u), which is the right target there, and cells above the runtime's 0.6 are barely affected.
 """
 
 from __future__ import annotations
@@ -84,6 +87,9 @@ class LyrnDataset:
         preallocated arrays shard by shard (peak memory = final size + one shard)."""
         code = SPLITS[self.split]
         shards = [self.folder / sh["name"] for sh in self.manifest["shards"]]
+        missing = [p.name for p in shards if not p.is_file()]
+        if missing:
+            raise DatasetError(f"dataset {self.folder}: shards in manifest.json are missing: {missing[:5]}")
         keeps, total = [], 0
         for path in shards:
             with np.load(path, allow_pickle=False) as z:
