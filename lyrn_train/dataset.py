@@ -25,8 +25,8 @@ valid owner and its target (V, u) comes from the instance now covering it. The i
 returns the stored maps unchanged. A secondary instance that shared a cell with the owner is dropped
 from that cell (the stored data keep only the owner). Because a partly covered cell is treated as
 uniformly covered, a sub-cell shift spills a little coverage into the next cell: on generated edge data
-an augmented batch has ~20 % more (low-IoC, < 0.3) object cells than the stored maps; they take their
-owner's (V, u), which is the right target there, and cells above the runtime's 0.6 are barely affected.
+an augmented batch has ~23 % more object cells than the stored maps (90 % of the new ones with IoC
+< 0.16; they take their owner's (V, u), the right target there) and ~3.5 % fewer cells above 0.6.
 """
 
 from __future__ import annotations
