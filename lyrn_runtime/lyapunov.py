@@ -75,14 +75,31 @@ def symmetric_goal(T_base_tcp: np.ndarray, T_base_goal: np.ndarray, symmetry: Sy
     return T
 
 
-def clf_value(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray) -> float:
-    """``V = 0.5 ||T_H - T_G*||_F^2`` (dimensionless mix of rotation and metres)."""
-    return 0.5 * float(np.sum((T_base_tcp - T_base_goal_star) ** 2))
+def _axis_weights(w_lateral: float, w_axial: float) -> np.ndarray:
+    return np.array([w_lateral, w_lateral, w_axial])
 
 
-def clf_gradient(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray) -> np.ndarray:
-    """``grad V = proj_se3(T_H^T (T_H - T_G*))`` (4x4, in se(3), body frame of the tcp)."""
-    return proj_se3(T_base_tcp.T @ (T_base_tcp - T_base_goal_star))
+def clf_value(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray, w_lateral: float = 1.0, w_axial: float = 1.0) -> float:
+    """``V = 0.5 ||T_H - T_G*||_F^2`` (eq. 1; dimensionless mix of rotation and metres).
+
+    With weights: ``V = 0.5 (||R_H - R_G*||_F^2 + e^T W e)``, ``e = R_G*^T (p_H - p_G)`` the tcp position in
+    the goal frame and ``W = diag(w_lateral, w_lateral, w_axial)``; ``W = I`` is the paper's cLf exactly.
+    """
+    R_H, R_G = T_base_tcp[:3, :3], T_base_goal_star[:3, :3]
+    e = R_G.T @ (T_base_tcp[:3, 3] - T_base_goal_star[:3, 3])
+    return 0.5 * float(np.sum((R_H - R_G) ** 2) + e @ (_axis_weights(w_lateral, w_axial) * e))
+
+
+def clf_gradient(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray, w_lateral: float = 1.0,
+                 w_axial: float = 1.0) -> np.ndarray:
+    """``grad V = proj_se3(T_H^T (T_H - T_G*))`` (4x4, in se(3), body frame of the tcp); with weights the
+    translation column becomes ``R_H^T R_G* W e`` (the same formula at ``W = I``)."""
+    R_H, R_G = T_base_tcp[:3, :3], T_base_goal_star[:3, :3]
+    e = R_G.T @ (T_base_tcp[:3, 3] - T_base_goal_star[:3, 3])
+    M = np.zeros((4, 4))
+    M[:3, :3] = R_H.T @ (R_H - R_G)
+    M[:3, 3] = R_H.T @ (R_G @ (_axis_weights(w_lateral, w_axial) * e))
+    return proj_se3(M)
 
 
 @dataclass(frozen=True)
@@ -96,24 +113,33 @@ class ClfConfig:
     and keeps ``dV/dt = g^T Q J u <= 0`` for every lambda (a descent direction even at a singularity).
     The result is then scaled so that ``max |u_i| <= u_max`` (rad/s, direction kept). Never NaN,
     never unbounded.
+
+    Weights (see ``clf_value``): with ``u = -J^-1 vee(grad V)`` the tcp position error in the goal frame
+    obeys ``de/dt = -W e`` exactly, so each axis decays at its own rate; ``w_lateral > w_axial`` aligns
+    the tcp over the mug before it descends. The differential constraint (eq. 5, Q) holds for any W.
     """
 
     sigma_threshold: float = 0.05
     damping_max: float = 0.0025  # lambda^2 at s_min = 0
     u_max: float = 3.0  # rad/s, bound on every label component
+    w_lateral: float = 2.0  # weight of the tcp's position error across the goal's z axis (paper: 1)
+    w_axial: float = 0.5  # weight of the error along the goal z axis, the approach axis (paper: 1)
 
     def __post_init__(self):
-        if self.sigma_threshold <= 0 or self.damping_max <= 0 or self.u_max <= 0:
-            raise ValueError(
-                f"ClfConfig values must be positive, got sigma_threshold={self.sigma_threshold}, "
-                f"damping_max={self.damping_max}, u_max={self.u_max}"
-            )
+        for name in ("sigma_threshold", "damping_max", "u_max", "w_lateral", "w_axial"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ClfConfig.{name} must be > 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
-        return {"sigma_threshold": self.sigma_threshold, "damping_max": self.damping_max, "u_max": self.u_max}
+        return {k: getattr(self, k) for k in ("sigma_threshold", "damping_max", "u_max", "w_lateral", "w_axial")}
 
 
+#: The product's cLf: approach-shaped (lateral error decays 4x faster than depth, so the fingers enter
+#: the cavity from above; the paper's equal weights drive a straight line that jams the fingers on the
+#: rim in the simulator: 0/10 oracle grasps against 10/10 shaped).
 DEFAULT_CLF = ClfConfig()
+#: The paper's eq. 1 exactly (W = I).
+PAPER_CLF = ClfConfig(w_lateral=1.0, w_axial=1.0)
 
 
 def damped_inverse_apply(J: np.ndarray, g: np.ndarray, cfg: ClfConfig = DEFAULT_CLF) -> np.ndarray:
@@ -143,15 +169,16 @@ def clf_control(
     q = np.asarray(q, float)
     T_H, J = fk_and_body_jacobian(q, tcp)
     T_G = symmetric_goal(T_H, T_base_goal, symmetry)
-    g = vee(clf_gradient(T_H, T_G))
+    g = vee(clf_gradient(T_H, T_G, cfg.w_lateral, cfg.w_axial))
     u = -damped_inverse_apply(J, g, cfg)
-    return clf_value(T_H, T_G), clamp_norm_inf(u, cfg.u_max)
+    return clf_value(T_H, T_G, cfg.w_lateral, cfg.w_axial), clamp_norm_inf(u, cfg.u_max)
 
 
-def clf_value_at(q: np.ndarray, T_base_goal: np.ndarray, tcp=T_FLANGE_TCP, symmetry=MUG_SYMMETRY) -> float:
+def clf_value_at(q: np.ndarray, T_base_goal: np.ndarray, tcp=T_FLANGE_TCP, symmetry=MUG_SYMMETRY,
+                 cfg: ClfConfig = DEFAULT_CLF) -> float:
     """V at joint angles q (symmetric goal re-solved at q)."""
     T_H = forward_kinematics(np.asarray(q, float), tcp)
-    return clf_value(T_H, symmetric_goal(T_H, T_base_goal, symmetry))
+    return clf_value(T_H, symmetric_goal(T_H, T_base_goal, symmetry), cfg.w_lateral, cfg.w_axial)
 
 
 def jtqj(q: np.ndarray, tcp: np.ndarray = T_FLANGE_TCP) -> np.ndarray:

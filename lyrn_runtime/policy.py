@@ -413,10 +413,12 @@ class OraclePolicy:
     statuses as ``Policy``. ``goals()`` returns the current goal frames ``T_base_goal`` (4, 4); the image is
     only checked, not used.
 
-    Pre-grasp: the oracle first follows the *approach* goal ``approach`` m above each goal (along the goal's
-    -z, i.e. straight up out of the cavity), choosing the mug whose approach goal has the smallest V; once
-    that V drops below ``approach_V`` it follows the mug's real goal down into the cavity (a direct cLf path
-    lets the fingers hit the rim). ``approach=0`` follows the real goals directly (min V, as the network).
+    By default (``approach=0``) it follows the real goals directly, choosing the min-V mug each frame, as the
+    network does: the approach-shaped cLf (``lyapunov.DEFAULT_CLF``) already aligns the tcp over the mug
+    before it descends. Optional pre-grasp waypoint: with ``approach > 0`` the oracle first follows the goal
+    ``approach`` m above each goal (along the goal's -z), and once that V drops below ``approach_V`` it
+    follows the mug's real goal down into the cavity (needed with the paper's unshaped cLf, whose straight
+    path lets the fingers hit the rim).
     ``Command.clf`` is always V of the real goal of the followed mug.
     """
 
@@ -425,7 +427,7 @@ class OraclePolicy:
         goals: Callable[[], Sequence[np.ndarray]],
         tcp: np.ndarray | None = None,
         control: ControlConfig | None = None,
-        approach: float = 0.08,
+        approach: float = 0.0,
         approach_V: float = 2e-4,
     ):
         from lyrn_runtime.kinematics import T_FLANGE_TCP

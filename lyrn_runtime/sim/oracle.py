@@ -24,7 +24,8 @@ from lyrn_runtime.sim.scene import SimScene
 class GraspConfig:
     gain: float = 2.0  # speedJ = gain * u (u of clf_control, rad/s)
     acceleration: float = 4.0  # rad/s^2 for speedJ
-    approach: float = 0.08  # m, pre-grasp point above the goal (0 = reach the goal directly)
+    approach: float = 0.0  # m, optional pre-grasp point above the goal (0 = reach the goal directly: the
+    # approach-shaped cLf enters the cavity from above by itself)
     pos_tol: float = 0.002  # m, converged when the tcp is this close to the (symmetric) goal ...
     rot_tol: float = 0.02  # rad, ... and its approach axis this close to the goal's
     reach_timeout: float = 8.0  # s of simulated time per reaching stage

@@ -68,6 +68,41 @@ def test_gradient_against_finite_differences_along_body_twists(rng):
             assert np.isclose(np.sum(G * hat(xi)), fd, atol=1e-7, rtol=1e-6)
 
 
+@pytest.mark.parametrize("w", [(1.0, 1.0), (2.0, 0.5)])
+def test_weighted_gradient_against_finite_differences(rng, w):
+    for _ in range(30):
+        T_H, T_G = _random_pose(rng), _random_pose(rng)
+        G = ly.clf_gradient(T_H, T_G, *w)
+        for _ in range(5):
+            xi = rng.normal(size=6)
+            h = 1e-6
+            fd = (ly.clf_value(T_H @ exp_se3(h * xi), T_G, *w) - ly.clf_value(T_H @ exp_se3(-h * xi), T_G, *w)) / (2 * h)
+            assert np.isclose(np.sum(G * hat(xi)), fd, atol=1e-7, rtol=1e-6)
+
+
+def test_weighted_value_reduces_to_paper():
+    rng = np.random.default_rng(3)
+    A, B = _random_pose(rng), _random_pose(rng)
+    assert np.isclose(ly.clf_value(A, B, 1.0, 1.0), 0.5 * np.linalg.norm(A - B, "fro") ** 2)
+
+
+def test_position_error_decays_per_axis_in_goal_frame(rng):
+    """With u = -J^-1 grad V, de/dt = -W e for the tcp position e in the goal frame."""
+    cfg = ly.ClfConfig(u_max=1e9)
+    q = kin.Q_HOME + rng.uniform(-0.3, 0.3, 6)
+    T_goal = mug_goal(_random_mug_pose(rng))
+    _, u = ly.clf_control(q, T_goal, cfg=cfg)
+    h = 1e-6
+
+    def e_of(qq):
+        T_H = kin.forward_kinematics(qq, TCP)
+        G = ly.symmetric_goal(T_H, T_goal)
+        return G[:3, :3].T @ (T_H[:3, 3] - G[:3, 3])
+
+    de = (e_of(q + h * u) - e_of(q - h * u)) / (2 * h)
+    np.testing.assert_allclose(de, -np.array([cfg.w_lateral, cfg.w_lateral, cfg.w_axial]) * e_of(q), atol=1e-6)
+
+
 def test_dv_dt_equals_minus_grad_norm_and_is_negative(rng):
     checked = 0
     while checked < 100:
@@ -79,7 +114,8 @@ def test_dv_dt_equals_minus_grad_norm_and_is_negative(rng):
         h = 1e-6
         dV = (ly.clf_value_at(q + h * u, T_goal) - ly.clf_value_at(q - h * u, T_goal)) / (2 * h)
         T_H = kin.forward_kinematics(q, TCP)
-        G = ly.clf_gradient(T_H, ly.symmetric_goal(T_H, T_goal))
+        cfg = ly.DEFAULT_CLF
+        G = ly.clf_gradient(T_H, ly.symmetric_goal(T_H, T_goal), cfg.w_lateral, cfg.w_axial)
         assert np.isclose(dV, -np.sum(G * G), rtol=1e-5, atol=1e-9)
         assert dV < 0
         checked += 1
