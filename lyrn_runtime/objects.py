@@ -20,7 +20,8 @@ class MugGeometry:
     handle_reach: float = 0.030  # how far the handle sticks out beyond the outer wall (+x)
     handle_width: float = 0.012
     handle_z: tuple = (0.025, 0.080)  # handle extent along z
-    grasp_depth: float = 0.035  # goal origin below the rim (tcp = fingertips)
+    grasp_depth: float = 0.050  # goal origin below the rim (tcp = fingertips); deep enough that a reach
+    # stopping 2 cm short (V ~ 1e-4, the network's converged threshold) still has the fingers in the cavity
     mass: float = 0.30  # kg
 
     def __post_init__(self):
