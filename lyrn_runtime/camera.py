@@ -23,10 +23,11 @@ class Camera(Protocol):
 
 
 def is_stale(frame_t: float | None, now: float, max_age: float) -> bool:
-    """True when there is no frame (``frame_t`` None) or it is older than ``max_age`` s at ``now``."""
+    """True when there is no frame (``frame_t`` None), it is older than ``max_age`` s at ``now``, or it is
+    stamped more than ``max_age`` in the future (a camera clock that disagrees with ours is not trusted)."""
     if max_age <= 0:
         raise ValueError(f"max_age must be > 0 s, got {max_age}")
-    return frame_t is None or (now - frame_t) > max_age
+    return frame_t is None or abs(now - frame_t) > max_age
 
 
 class StaleFrameDetector:

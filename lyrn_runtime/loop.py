@@ -245,7 +245,9 @@ class LoopRunner:
                     else "no camera frame"
                 )
                 break
-            c.speedJ(qd.tolist(), cfg.speedj_acceleration, cfg.period)
+            if c.speedJ(qd.tolist(), cfg.speedj_acceleration, cfg.period) is False:
+                res.status, res.reason = "stopped", "speedJ refused by the controller (protective stop or watchdog)"
+                break
             c.kickWatchdog()
             res.periods += 1
             c.waitPeriod(t_cycle)

@@ -186,7 +186,7 @@ def run_sim(
         if video and render_scale is None:
             scale = max(scale, 0.3)
         scene.camera.scale = scale
-        scene.camera._last = None
+        scene.camera.reset()
         overlay = VideoOverlay(crop, calib.image_size, grid) if video else None
         cfg = LoopConfig(period=ctrl.robot.period, max_time=max_time)
         tcp = policy.T_flange_tcp

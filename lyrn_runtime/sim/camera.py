@@ -124,6 +124,10 @@ class SimCamera:
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)
         return np.ascontiguousarray(rgba[:, :, 2::-1])
 
+    def reset(self) -> None:
+        """Forget the cached frame (called when the scene's clock restarts)."""
+        self._last = None
+
     def read(self) -> tuple[np.ndarray, float]:
         """The current frame and its (simulated) timestamp in s."""
         t = self.clock() if self.clock is not None else time.monotonic()

@@ -282,6 +282,7 @@ class SimScene:
         if not (0 <= n_clutter <= 6):
             raise ValueError(f"n_clutter must be in [0, 6], got {n_clutter}")
         self.seed, self.time = seed, 0.0
+        self.camera.reset()  # its cached frame belongs to the previous scene and clock
         footprints: list[tuple[np.ndarray, float]] = []  # (centre (2,), radius)
         mug_T = [self._sample_mug(rng, footprints) for _ in range(n_mugs)]
         chosen = rng.choice(len(self.clutter_pool), size=n_clutter, replace=False) if n_clutter else []

@@ -1,0 +1,386 @@
+"""Closed-loop evaluation in the simulator: the paper's Table III protocol (sec. V-C) and a dynamic variant.
+
+``table3``: 40 scenes, 10 each with 1, 2, 3 and 4 identical mugs plus clutter, scene seeds from the
+evaluation stream (``sampling.PURPOSE_EVAL``, disjoint from every training seed), 10 start poses per scene
+from the data generator's start-pose sampler: 400 trajectories. Each runs the full runtime path (camera
+frames through ``Policy.step``, the ur_rtde-style simulator, ``LoopRunner``) for at most 15 s of simulated
+time at 50 Hz, then the inner grasp and a 10 cm lift. Success: the mug's bottom at least 5 cm above the
+table after the hold.
+
+``dynamic``: 40 trajectories (10 per mug count) in which the followed mug is moved 10-20 cm to a free place
+at a random time mid-reach; reports success and the frames the policy took to re-target.
+
+Along each trajectory the followed instance is the mug whose projected box owns most of the chosen
+cluster's cells (the same IoC geometry as the labels); the MAE/MRE of the chosen cluster's (V, u) are taken
+against the ground-truth cLf of that instance at the current q. ``--oracle`` runs the ground-truth cLf
+controller through the same path (its errors are zero by construction and not reported).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import click
+import numpy as np
+
+from calibration.io import atomic_write_text
+from lyrn_runtime.lyapunov import clf_control
+from lyrn_runtime.preprocess import CropResize
+from lyrn_train.labels import ioc_and_owner, mug_box_input
+from lyrn_train.sampling import PURPOSE_DYNAMIC, PURPOSE_EVAL, StartPoseConfig, sample_start_q, scene_seed
+
+MRE_EPS = 1e-3  # paper IV-C
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    name: str = "table3"  # table3 | dynamic
+    mug_counts: tuple = (1, 2, 3, 4)
+    scenes_per_count: int = 10
+    starts_per_scene: int = 10
+    max_time: float = 15.0  # s of simulated time for the reach
+    seed: int = 2026  # base seed of the evaluation stream
+    move_distance: tuple = (0.10, 0.20)  # m (dynamic)
+    move_time: tuple = (0.4, 1.6)  # s after the start (dynamic): mid-reach (the oracle converges in ~3.5 s)
+
+    def __post_init__(self):
+        if self.name not in ("table3", "dynamic"):
+            raise ValueError(f"protocol must be 'table3' or 'dynamic', got {self.name!r}")
+        if not all(1 <= n <= 4 for n in self.mug_counts):
+            raise ValueError(f"mug counts must lie in 1..4, got {self.mug_counts}")
+        if self.scenes_per_count < 1 or self.starts_per_scene < 1 or self.max_time <= 0:
+            raise ValueError("scenes_per_count, starts_per_scene and max_time must be positive")
+
+
+PROTOCOLS = {
+    "table3": ProtocolConfig(),
+    "dynamic": ProtocolConfig(name="dynamic", starts_per_scene=1),
+}
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    index: int
+    scene: int  # scene index within the protocol
+    n_mugs: int
+    scene_seed: int
+    start: int  # start-pose index within the scene
+
+
+def trajectories(cfg: ProtocolConfig) -> list[Trajectory]:
+    """The protocol's trajectories in a fixed order (scene-major; mug counts interleaved so that
+    ``--limit N`` covers every count)."""
+    purpose = PURPOSE_EVAL if cfg.name == "table3" else PURPOSE_DYNAMIC
+    out = []
+    scene = 0
+    for j in range(cfg.scenes_per_count):
+        for n in cfg.mug_counts:
+            seed = scene_seed(cfg.seed, scene, purpose)
+            out.extend(Trajectory(0, scene, n, seed, s) for s in range(cfg.starts_per_scene))
+            scene += 1
+    # interleave starts across scenes so that a prefix is a balanced sample
+    order = sorted(range(len(out)), key=lambda i: (out[i].start, out[i].scene))
+    return [Trajectory(k, out[i].scene, out[i].n_mugs, out[i].scene_seed, out[i].start) for k, i in enumerate(order)]
+
+
+@dataclass
+class TrajectoryResult:
+    index: int
+    scene: int
+    n_mugs: int
+    start: int
+    success: bool
+    status: str
+    reason: str
+    time_s: float
+    converged: bool
+    target_switches: int
+    protective_stops: int
+    no_target_frames: int
+    frames: int
+    pos_error_m: float | None
+    V_abs: list = field(default_factory=list)  # per frame |V_hat - V| of the followed instance
+    V_rel: list = field(default_factory=list)
+    u_abs: list = field(default_factory=list)  # per frame mean_i |u_hat_i - u_i|
+    u_rel: list = field(default_factory=list)
+    retarget_frames: int | None = None  # dynamic: frames from the move to following a mug again
+    moved: bool = False
+    wall_s: float = 0.0
+
+    def summary(self) -> dict:
+        d = asdict(self)
+        for k in ("V_abs", "V_rel", "u_abs", "u_rel"):
+            v = d.pop(k)
+            d[k.replace("_abs", "_mae").replace("_rel", "_mre")] = float(np.mean(v)) if v else None
+        d["error_frames"] = len(self.V_abs)
+        return d
+
+
+class FollowedInstance:
+    """Which mug the chosen cluster lies on: majority owner of its cells on the current IoC/owner map."""
+
+    def __init__(self, scene, grid: int, input_size: int):
+        self.scene, self.grid, self.input_size = scene, grid, input_size
+        cal = scene.camera.calib
+        self.cr = CropResize(cal.crop, cal.image_size, input_size)
+        self.refresh()
+
+    def refresh(self) -> None:
+        cal = self.scene.camera.calib
+        boxes = np.array([mug_box_input(cal.K, cal.T_base_cam, T, self.cr) for T in self.scene.mug_poses()])
+        self.ioc, self.owner = ioc_and_owner(boxes, self.input_size, self.grid)
+
+    def of(self, cmd) -> int | None:
+        if cmd.chosen is None or cmd.cells.shape[0] == 0:
+            return None
+        cells = cmd.cells[cmd.labels == cmd.chosen]
+        owners = self.owner[cells[:, 0], cells[:, 1]]
+        owners = owners[owners >= 0]
+        if owners.size == 0:
+            return None
+        return int(np.bincount(owners).argmax())
+
+
+def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarray | None:
+    """A new pose for mug i, 10-20 cm away, inside the workspace and clear of the other mugs."""
+    cfg = scene.config
+    poses = scene.mug_poses()
+    T0 = poses[i]
+    r_clear = 2.0 * (0.046 + 0.03) + 0.01
+    for _ in range(200):
+        a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*dist)
+        x, y = T0[0, 3] + d * np.cos(a), T0[1, 3] + d * np.sin(a)
+        if not (cfg.workspace_x[0] <= x <= cfg.workspace_x[1] and cfg.workspace_y[0] <= y <= cfg.workspace_y[1]):
+            continue
+        if any(np.hypot(x - P[0, 3], y - P[1, 3]) < r_clear for k, P in enumerate(poses) if k != i):
+            continue
+        T = T0.copy()
+        T[0, 3], T[1, 3] = x, y
+        return T
+    return None
+
+
+class Evaluator:
+    """Runs trajectories with one simulator and one policy (one per worker process)."""
+
+    def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1):
+        from lyrn_runtime.control import ControlConfig
+        from lyrn_runtime.policy import OraclePolicy, Policy
+        from lyrn_runtime.run import ORACLE_CONTROL
+        from lyrn_runtime.sim.scene import SimScene
+
+        self.protocol, self.oracle = protocol, oracle
+        self.scene = SimScene()
+        if oracle:
+            self.policy = OraclePolicy(self.scene.mug_goals, control=ControlConfig(**ORACLE_CONTROL))
+            self.grid, self.input_size = 16, 128
+        else:
+            self.policy = Policy.load(model, threads=threads)
+            self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
+        crop_w = self.scene.camera.calib.crop[2]
+        self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
+
+    def run(self, tr: Trajectory) -> TrajectoryResult:
+        from lyrn_runtime.loop import LoopConfig, LoopRunner
+        from lyrn_runtime.run import sim_judge, sim_reach_probe
+        from lyrn_runtime.sim.rtde import connect_sim
+
+        scene, p = self.scene, self.protocol
+        scene.reset(tr.scene_seed, n_mugs=tr.n_mugs)
+        rng = np.random.default_rng([tr.scene_seed, tr.start])
+        table = scene.camera.calib.table_height
+
+        def collides(q):
+            scene.set_q(q)
+            return scene.in_collision()
+
+        q0 = sample_start_q(rng, StartPoseConfig(), collides, table)
+        if q0 is None:
+            raise RuntimeError(f"no start pose for trajectory {tr.index}")
+        scene.set_q(q0)
+        ctrl, recv, grip = connect_sim(scene)
+        scene.camera.scale = self.render_scale
+        follow = FollowedInstance(scene, self.grid, self.input_size)
+        tcp = self.policy.T_flange_tcp
+        errs = {"V_abs": [], "V_rel": [], "u_abs": [], "u_rel": []}
+        dyn = {"t_move": rng.uniform(*p.move_time), "moved": False, "frames_since": 0, "retarget": None}
+
+        def on_frame(frame, cmd, q, t):
+            k = cmd.chosen if self.oracle else follow.of(cmd)
+            if p.name == "dynamic":
+                self._dynamic_step(dyn, cmd, k, t, rng)
+            if self.oracle or k is None or cmd.u_hat is None or cmd.clf is None:
+                return
+            V, u = clf_control(q, scene.mug_goals()[k], tcp=tcp)
+            errs["V_abs"].append(abs(cmd.clf - V))
+            errs["V_rel"].append(abs(cmd.clf - V) / (abs(V) + MRE_EPS))
+            du = np.abs(cmd.u_hat - u)
+            errs["u_abs"].append(float(du.mean()))
+            errs["u_rel"].append(float(np.mean(du / (np.abs(u) + MRE_EPS))))
+
+        self._follow = follow
+        cfg = LoopConfig(period=ctrl.robot.period, max_time=p.max_time)
+        t0 = time.monotonic()
+        with LoopRunner(ctrl, recv, scene.camera, self.policy, gripper=grip, config=cfg, clock=lambda: scene.time,
+                        on_frame=on_frame, judge=sim_judge(scene, table), tcp=tcp,
+                        on_reach_end=sim_reach_probe(scene, tcp)) as runner:
+            res = runner.run()
+        j = res.judge or {}
+        return TrajectoryResult(
+            index=tr.index, scene=tr.scene, n_mugs=tr.n_mugs, start=tr.start, success=bool(res.success),
+            status=res.status, reason=res.reason, time_s=res.time_s, converged=res.status == "converged",
+            target_switches=res.target_switches, protective_stops=int(ctrl.robot.n_protective_stops),
+            no_target_frames=int(res.status_counts.get("no_target", 0)), frames=res.frames,
+            pos_error_m=j.get("pos_error_m"), retarget_frames=dyn["retarget"], moved=dyn["moved"],
+            wall_s=time.monotonic() - t0, **errs,
+        )
+
+    def _dynamic_step(self, dyn: dict, cmd, k: int | None, t: float, rng) -> None:
+        if not dyn["moved"]:
+            if t >= dyn["t_move"] and k is not None:
+                T = _free_spot(self.scene, k, rng, self.protocol.move_distance)
+                if T is not None:
+                    self.scene.move_mug(k, T)
+                    self._follow.refresh()
+                    dyn.update(moved=True, moved_mug=k)
+            return
+        if dyn["retarget"] is None:
+            dyn["frames_since"] += 1
+            if k is not None:  # the chosen cluster lies on a mug again (at its current place)
+                dyn["retarget"] = dyn["frames_since"]
+
+
+# --- aggregation -------------------------------------------------------------------------------------
+def _mean(xs):
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else None
+
+
+def aggregate(results: list[dict]) -> dict:
+    """Per mug count and overall: GSS (%), MAE/MRE of V and u (frame-weighted means over trajectories),
+    median time to converge, target switches, protective stops, no_target frames."""
+
+    def block(rs):
+        if not rs:
+            return None
+        n_err = sum(r["error_frames"] for r in rs)
+
+        def fw(key):  # frame-weighted mean of per-trajectory means
+            tot = sum(r[key] * r["error_frames"] for r in rs if r[key] is not None)
+            return tot / n_err if n_err else None
+
+        conv = [r["time_s"] for r in rs if r["converged"]]
+        ret = [r["retarget_frames"] for r in rs if r.get("moved")]
+        return {
+            "trajectories": len(rs), "successes": sum(r["success"] for r in rs),
+            "GSS_percent": 100.0 * sum(r["success"] for r in rs) / len(rs),
+            "V_mae": fw("V_mae"), "u_mae": fw("u_mae"), "V_mre": fw("V_mre"), "u_mre": fw("u_mre"),
+            "converged": len(conv), "time_to_converge_median_s": float(np.median(conv)) if conv else None,
+            "target_switches_mean": _mean([r["target_switches"] for r in rs]),
+            "protective_stops": sum(r["protective_stops"] for r in rs),
+            "no_target_frames_mean": _mean([r["no_target_frames"] for r in rs]),
+            "moved": len(ret), "retargeted": sum(x is not None for x in ret),
+            "retarget_frames_median": float(np.median([x for x in ret if x is not None])) if any(
+                x is not None for x in ret) else None,
+        }
+
+    counts = sorted({r["n_mugs"] for r in results})
+    return {"per_mug_count": {str(n): block([r for r in results if r["n_mugs"] == n]) for n in counts},
+            "overall": block(results)}
+
+
+def _f(v, fmt="{:.3f}"):
+    return "-" if v is None else fmt.format(v)
+
+
+def markdown_table(summary: dict, title: str) -> str:
+    rows = [f"### {title}", "",
+            "| # objs | MAE V | MAE u | MRE V | MRE u | GSS (%) | trajectories | t converge (s, median) "
+            "| target switches (mean) | protective stops | no_target frames (mean) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    blocks = list(summary["per_mug_count"].items()) + [("All", summary["overall"])]
+    for name, b in blocks:
+        rows.append(f"| {name} | {_f(b['V_mae'], '{:.4f}')} | {_f(b['u_mae'])} | {_f(b['V_mre'], '{:.2f}')} | "
+                    f"{_f(b['u_mre'], '{:.2f}')} | {b['GSS_percent']:.1f} | {b['trajectories']} | "
+                    f"{_f(b['time_to_converge_median_s'], '{:.2f}')} | {_f(b['target_switches_mean'], '{:.2f}')} | "
+                    f"{b['protective_stops']} | {_f(b['no_target_frames_mean'], '{:.1f}')} |")
+    o = summary["overall"]
+    if o.get("moved"):
+        rows += ["", f"Dynamic: mug moved in {o['moved']} trajectories, re-targeted in {o['retargeted']}, "
+                 f"median {_f(o['retarget_frames_median'], '{:.0f}')} frames (50 Hz) to re-target."]
+    return "\n".join(rows) + "\n"
+
+
+# --- running -----------------------------------------------------------------------------------------
+_W: dict = {}
+
+
+def _init(model, oracle, protocol_dict, threads):
+    _W["ev"] = Evaluator(model, oracle, ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                                           for k, v in protocol_dict.items()}), threads)
+
+
+def _run_one(tr_dict) -> dict:
+    return _W["ev"].run(Trajectory(**tr_dict)).summary()
+
+
+def evaluate_closed_loop(model: str | None, oracle: bool, protocol: ProtocolConfig, workers: int = 1,
+                         limit: int | None = None, progress: bool = True) -> dict:
+    trs = trajectories(protocol)
+    if limit is not None:
+        trs = trs[:limit]
+    args = (model, oracle, asdict(protocol), 1)
+    t0 = time.monotonic()
+    results = []
+    sink = None if progress else open("/dev/null", "w")
+    with click.progressbar(length=len(trs), label=f"closed loop ({protocol.name})", file=sink, show_pos=True) as bar:
+        if workers <= 1:
+            _init(*args)
+            it = (_run_one(asdict(t)) for t in trs)
+            pool = None
+        else:
+            pool = mp.get_context("fork").Pool(workers, initializer=_init, initargs=args)
+            it = pool.imap_unordered(_run_one, [asdict(t) for t in trs])
+        try:
+            for r in it:
+                results.append(r)
+                bar.update(1)
+        finally:
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+    results.sort(key=lambda r: r["index"])
+    return {
+        "protocol": asdict(protocol), "mode": "oracle" if oracle else "network", "model": model,
+        "limit": limit, "workers": workers, "wall_s": time.monotonic() - t0,
+        "summary": aggregate(results), "trajectories": results,
+    }
+
+
+@click.command("closed-loop")
+@click.option("--model", type=click.Path(exists=True, dir_okay=False), help="ONNX model (from 'lyrn export').")
+@click.option("--oracle", is_flag=True, help="Run the ground-truth cLf controller instead of a model.")
+@click.option("--protocol", type=click.Choice(sorted(PROTOCOLS)), default="table3", show_default=True,
+              help="table3: 40 scenes x 10 starts; dynamic: 40 trajectories with a mug moved mid-reach.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@click.option("--limit", type=int, default=None, help="Run only the first N trajectories (balanced over counts).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), required=True,
+              help="Summary + per-trajectory results; a Markdown table is written next to it (.md).")
+def closed_loop_cmd(model, oracle, protocol, workers, limit, json_path):
+    """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
+    if not oracle and not model:
+        raise click.UsageError("give --model PATH or --oracle")
+    if limit is not None and limit < 1:
+        raise click.UsageError("--limit must be >= 1")
+    out = evaluate_closed_loop(model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit)
+    atomic_write_text(json_path, json.dumps(out, indent=1))
+    title = f"{'oracle' if oracle else Path(model).name}: protocol {protocol}, {len(out['trajectories'])} trajectories"
+    md = markdown_table(out["summary"], title)
+    atomic_write_text(Path(json_path).with_suffix(".md"), md)
+    click.echo(md)
+    o = out["summary"]["overall"]
+    click.echo(f"GSS {o['GSS_percent']:.1f}% over {o['trajectories']} trajectories in {out['wall_s']:.0f} s")

@@ -1,0 +1,63 @@
+"""The closed-loop protocol: fixed seeds disjoint from training, balanced prefixes, a two-trajectory run."""
+
+import numpy as np
+import pytest
+
+from lyrn_train.closed_loop import PROTOCOLS, aggregate, markdown_table, trajectories
+from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
+
+
+def test_table3_has_400_trajectories_10_scenes_per_count():
+    trs = trajectories(PROTOCOLS["table3"])
+    assert len(trs) == 400
+    scenes = {(t.scene, t.n_mugs, t.scene_seed) for t in trs}
+    assert len(scenes) == 40
+    for n in (1, 2, 3, 4):
+        assert sum(1 for s in scenes if s[1] == n) == 10
+    assert [t.index for t in trs] == list(range(400))
+    assert trajectories(PROTOCOLS["table3"]) == trs  # fixed
+
+
+def test_prefix_is_balanced_over_mug_counts():
+    trs = trajectories(PROTOCOLS["table3"])[:8]
+    assert sorted(t.n_mugs for t in trs) == [1, 1, 2, 2, 3, 3, 4, 4]
+
+
+def test_evaluation_seeds_never_meet_training_seeds():
+    eval_seeds = {t.scene_seed for t in trajectories(PROTOCOLS["table3"])}
+    eval_seeds |= {t.scene_seed for t in trajectories(PROTOCOLS["dynamic"])}
+    train = {scene_seed(base, i, PURPOSE_TRAIN) for base in range(3) for i in range(20000)}
+    assert not eval_seeds & train
+
+
+def test_start_poses_are_reproducible():
+    a = sample_start_q(np.random.default_rng([123, 4]), StartPoseConfig())
+    b = sample_start_q(np.random.default_rng([123, 4]), StartPoseConfig())
+    np.testing.assert_array_equal(a, b)
+
+
+def test_aggregate_and_table():
+    rs = [dict(n_mugs=n, success=s, converged=s, time_s=3.0, target_switches=0, protective_stops=0,
+               no_target_frames=1, error_frames=10, V_mae=0.01, u_mae=0.1, V_mre=0.5, u_mre=1.0,
+               retarget_frames=None, moved=False) for n, s in [(1, True), (1, False), (2, True)]]
+    summ = aggregate(rs)
+    assert summ["per_mug_count"]["1"]["GSS_percent"] == 50.0
+    assert summ["overall"]["successes"] == 2 and np.isclose(summ["overall"]["u_mae"], 0.1)
+    assert "| All |" in markdown_table(summ, "t")
+
+
+@pytest.mark.slow
+def test_two_trajectory_oracle_run_and_scene_reuse():
+    """Two trajectories through the full path; a re-run on the reused simulator gives the same result
+    (regression: a cached camera frame of the previous episode once drove the arm into the table)."""
+    pytest.importorskip("pybullet")
+    from lyrn_train.closed_loop import Evaluator, evaluate_closed_loop
+
+    out = evaluate_closed_loop(None, True, PROTOCOLS["table3"], workers=1, limit=2, progress=False)
+    assert len(out["trajectories"]) == 2
+    assert all(r["success"] for r in out["trajectories"]), out["trajectories"]
+    assert out["summary"]["overall"]["GSS_percent"] == 100.0
+    ev = Evaluator(None, True, PROTOCOLS["table3"])
+    tr = trajectories(PROTOCOLS["table3"])[1]
+    r1, r2 = ev.run(tr), ev.run(tr)
+    assert r1.success and r2.success and r1.frames == r2.frames and r1.protective_stops == 0
