@@ -66,8 +66,8 @@ def log_se3(T: np.ndarray) -> np.ndarray:
     w = matrix_to_rotvec(T[:3, :3])
     th = np.linalg.norm(w)
     W = _skew(w)
-    if th < 1e-8:
-        Vinv = np.eye(3) - 0.5 * W
+    if th < 1e-4:  # series: (1 - cos th) underflows for tiny th
+        Vinv = np.eye(3) - 0.5 * W + (W @ W) / 12.0
     else:
         Vinv = np.eye(3) - 0.5 * W + (1.0 / th**2) * (1.0 - (th * np.sin(th)) / (2.0 * (1.0 - np.cos(th)))) * (W @ W)
     return np.concatenate([w, Vinv @ T[:3, 3]])
@@ -79,8 +79,8 @@ def exp_se3(xi: np.ndarray) -> np.ndarray:
     th = np.linalg.norm(w)
     R = rotvec_to_matrix(w)
     W = _skew(w)
-    if th < 1e-8:
-        V = np.eye(3) + 0.5 * W
+    if th < 1e-4:  # series, as in log_se3
+        V = np.eye(3) + 0.5 * W + (W @ W) / 6.0
     else:
         V = np.eye(3) + ((1 - np.cos(th)) / th**2) * W + ((th - np.sin(th)) / th**3) * (W @ W)
     T = np.eye(4)
