@@ -28,13 +28,15 @@ class ControlConfig:
     """Control-law parameters, validated on construction (bounds and units in the messages)."""
 
     eta: float = 0.6  # momentum in [0, 1); 0 = no momentum (paper: 0.6)
-    gain: float = 1.0  # dimensionless multiplier of u_bar, in (0, 10]
+    gain: float = 2.0  # dimensionless multiplier of u_bar, in (0, 10] (2: the oracle reaches in ~3.5 s)
     qd_max: np.ndarray = field(default_factory=lambda: QD_MAX.copy())  # (6,) rad/s, <= UR5 QD_MAX
     qdd_max: np.ndarray = field(default_factory=lambda: QDD_MAX.copy())  # (6,) rad/s^2
     dt: float = 0.02  # s, nominal time between two policy steps (camera frame period, 50 Hz)
     decay: float = 0.5  # per-step factor on the command without a target, in [0, 1)
     zero_below: float = 1e-3  # rad/s: a decaying command below this (max |qd_i|) is set to exactly zero
-    v_converged: float = 5e-4  # cLf value below which a frame counts as converged (V units: m^2-like, >= 0)
+    # cLf value below which a frame counts as converged (V units: m^2-like, >= 0). 1e-4 with the shaped
+    # cLf is at most 2 cm along the approach axis: the fingertips are then >= 3 cm inside the cavity.
+    v_converged: float = 1e-4
     k_converged: int = 5  # consecutive converged frames to report ``converged`` (>= 1)
 
     def __post_init__(self):

@@ -50,6 +50,9 @@ class PolicyLoadError(RuntimeError):
     """The ONNX file is missing, unreadable, not a lyrn model, or lacks a metadata key (named)."""
 
 
+IOC_THRESHOLD = 0.6  #: cells kept by the runtime (paper: IoC > 0.6); written into every exported model
+
+
 @dataclass(frozen=True)
 class ModelMeta:
     """The parsed ``metadata_props`` of a lyrn ONNX model."""

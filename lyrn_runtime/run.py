@@ -34,8 +34,8 @@ PALETTE = [
     (210, 245, 60),
     (250, 190, 212),
 ]  # BGR-ish distinct colours
-ORACLE_CONTROL = dict(gain=2.0, v_converged=2e-5, k_converged=3)
-NETWORK_CONTROL = dict(gain=2.0)
+#: The oracle's V is exact, so it may wait for a tighter convergence than the network's default.
+ORACLE_CONTROL = dict(v_converged=2e-5, k_converged=3)
 
 
 class VideoOverlay:
@@ -179,7 +179,7 @@ def run_sim(
             policy = OraclePolicy(scene.mug_goals, control=control or ControlConfig(**ORACLE_CONTROL))
             crop, grid, input_size = calib.crop, 1, 128
         else:
-            policy = Policy.load(model, threads=threads, control=control or ControlConfig(**NETWORK_CONTROL))
+            policy = Policy.load(model, threads=threads, control=control)
             crop, grid, input_size = policy.meta.crop, policy.meta.grid, policy.meta.input_size
         # render just large enough for the network input (TinyRenderer cost grows with the pixel count)
         scale = render_scale or min(1.0, max(0.1, 1.05 * input_size / crop[2]))
@@ -246,7 +246,7 @@ def run_robot(
     if not robot.startswith("ur-rtde://") or len(robot) <= len("ur-rtde://"):
         raise click.BadParameter(f"expected ur-rtde://HOST, got {robot!r}", param_hint="--robot")
     calib = load_calibration(calibration)
-    policy = Policy.load(model, threads=threads, control=ControlConfig(**NETWORK_CONTROL))
+    policy = Policy.load(model, threads=threads, control=None)
     policy.crop_resize = CropResize(calib.crop, calib.image_size, policy.meta.input_size)
     try:
         from lyrn_runtime.robot import connect, parse_url

@@ -61,7 +61,10 @@ def make_meta(
 ) -> ModelMeta:
     """The metadata of a model of ``preset`` trained with ``config`` (a checkpoint's ``config``)."""
     from calibration.io import load as load_calibration
+    from lyrn_runtime.control import ControlConfig
     from lyrn_runtime.kinematics import T_FLANGE_TCP
+    from lyrn_runtime.lyapunov import DEFAULT_CLF
+    from lyrn_runtime.policy import IOC_THRESHOLD
 
     config = config or {}
     ds = config.get("dataset", {}) or {}
@@ -81,12 +84,13 @@ def make_meta(
         resize="INTER_AREA",
         channel_order="RGB",
         normalisation="imagenet mean/std inside graph; input /255",
-        ioc_threshold=0.6,
-        momentum_eta=0.6,
+        ioc_threshold=IOC_THRESHOLD,
+        momentum_eta=ControlConfig.eta,
         config_digest=config_digest(config),
         lambda_diff=float(lam),
         T_flange_tcp=np.asarray(T_FLANGE_TCP, float),
         opset=int(opset),
+        extra={"lyrn.clf": json.dumps(ds.get("clf") or DEFAULT_CLF.to_dict(), sort_keys=True)},
     )
 
 
