@@ -1,6 +1,6 @@
 """Data generation throughput: samples/s with N workers at a preset's resolution, and where the time goes.
 
-    .venv/bin/python benchmarks/bench_datagen.py --preset edge --workers 2 --scenes 60
+.venv/bin/python benchmarks/bench_datagen.py --preset edge --workers 2 --scenes 60
 """
 
 from __future__ import annotations
@@ -26,8 +26,10 @@ def main(preset, workers, scenes):
         dt = time.monotonic() - t0
         size = sum(p.stat().st_size for p in __import__("pathlib").Path(d).glob("shard-*.npz"))
     n = m["counts"]["samples"]
-    print(f"preset {preset}: {n} samples, {workers} workers: {n / dt:.1f} samples/s "
-          f"({size / n * 1000 / 1e6:.1f} MB per 1000 samples on disk)")
+    print(
+        f"preset {preset}: {n} samples, {workers} workers: {n / dt:.1f} samples/s "
+        f"({size / n * 1000 / 1e6:.1f} MB per 1000 samples on disk)"
+    )
     # single-process profile of one scene's stages
     s = SceneSampler(DatagenConfig(preset=preset, scenes=1, samples_per_scene=5, seed=1))
     s.scene_samples(0)
@@ -47,7 +49,10 @@ def main(preset, workers, scenes):
     for i in range(5):
         s.scene_samples(i + 1)
     t["scene (5 samples) ms"] = (time.perf_counter() - t0) / 5 * 1e3
-    print("  ".join(f"{k}: {v:.1f}" for k, v in t.items()), f"(rollout <= {cfg.rollout.t_max / cfg.rollout.dt:.0f} steps)")
+    print(
+        "  ".join(f"{k}: {v:.1f}" for k, v in t.items()),
+        f"(rollout <= {cfg.rollout.t_max / cfg.rollout.dt:.0f} steps)",
+    )
     np.random.seed(0)
 
 

@@ -45,8 +45,10 @@ class LazyGroup(click.Group):
             try:
                 return _resolve(self.lazy[name][0])
             except ImportError as e:  # an optional extra is missing: say which
-                raise click.ClickException(f"'lyrn {name}' is unavailable: {e}. Install the extra it needs "
-                                           f"(pip install 'lyrn[sim]' or 'lyrn[train]').") from e
+                raise click.ClickException(
+                    f"'lyrn {name}' is unavailable: {e}. Install the extra it needs "
+                    f"(pip install 'lyrn[sim]' or 'lyrn[train]')."
+                ) from e
         return super().get_command(ctx, name)
 
     def format_commands(self, ctx, formatter):

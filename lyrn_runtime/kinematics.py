@@ -170,7 +170,9 @@ def elbow_up(q: np.ndarray) -> bool:
     """True when the elbow lies above the line from shoulder to wrist (the usual tabletop posture)."""
     frames = joint_frames(q)
     shoulder, elbow, wrist = frames[1][:3, 3], frames[2][:3, 3], frames[3][:3, 3]
-    t = np.clip(np.dot(elbow - shoulder, wrist - shoulder) / max(np.sum((wrist - shoulder) ** 2), 1e-12), 0, 1)
+    t = np.clip(
+        np.dot(elbow - shoulder, wrist - shoulder) / max(np.sum((wrist - shoulder) ** 2), 1e-12), 0, 1
+    )
     return bool(elbow[2] > (shoulder + t * (wrist - shoulder))[2])
 
 
@@ -189,7 +191,12 @@ def _dls_solve(T_target, q0, tcp, cfg: IKConfig) -> tuple[np.ndarray, float, flo
             dq *= cfg.max_step / n
         q = q + dq
     T = forward_kinematics(q, tcp)
-    return q, float(np.linalg.norm(T_target[:3, 3] - T[:3, 3])), float(np.linalg.norm(pose_error(T, T_target)[:3])), cfg.max_iter
+    return (
+        q,
+        float(np.linalg.norm(T_target[:3, 3] - T[:3, 3])),
+        float(np.linalg.norm(pose_error(T, T_target)[:3])),
+        cfg.max_iter,
+    )
 
 
 def inverse_kinematics(
@@ -202,15 +209,17 @@ def inverse_kinematics(
 ) -> IKResult:
     """Joint angles placing the flange (or tcp) at ``T_base_target``; damped least squares from several seeds.
 
-    Seeds: ``q_seed`` (if given), ``Q_HOME``, then random ones. Among converged solutions an elbow-up
-    one closest to the first seed is preferred; with ``require_elbow_up`` an elbow-down-only answer is
-    a failure. Never returns a wrong answer: ``success`` is False and ``q`` None when no seed converged.
+    Seeds, in order: ``q_seed`` (if given), ``Q_HOME``, ``cfg.seeds``, then random ones around home. The
+    first seed that converges to an admissible solution wins (within the joint limits, and elbow up when
+    ``require_elbow_up``), its angles wrapped to the equivalent closest to the first seed. Never returns a
+    wrong answer: ``success`` is False and ``q`` None when no seed converged; the errors reported then are
+    the smallest reached.
     """
     cfg = cfg or IKConfig()
     rng = rng or np.random.default_rng(0)
     seeds = ([np.asarray(q_seed, float)] if q_seed is not None else []) + [Q_HOME] + list(cfg.seeds)
     seeds += [Q_HOME + rng.uniform(-1.0, 1.0, 6) for _ in range(cfg.n_random_seeds)]
-    best, best_err, iters = None, (np.inf, np.inf), 0
+    best_err, iters = (np.inf, np.inf), 0
     for s in seeds:
         q, e_pos, e_rot, it = _dls_solve(T_base_target, s, tcp, cfg)
         iters += it
@@ -221,5 +230,5 @@ def inverse_kinematics(
             if not require_elbow_up or elbow_up(q):
                 return IKResult(True, q, e_pos, e_rot, iters)
         if (e_pos, e_rot) < best_err:
-            best, best_err = q, (e_pos, e_rot)
+            best_err = (e_pos, e_rot)
     return IKResult(False, None, float(best_err[0]), float(best_err[1]), iters)

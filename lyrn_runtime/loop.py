@@ -246,7 +246,8 @@ class LoopRunner:
                 )
                 break
             if c.speedJ(qd.tolist(), cfg.speedj_acceleration, cfg.period) is False:
-                res.status, res.reason = "stopped", "speedJ refused by the controller (protective stop or watchdog)"
+                res.status = "stopped"
+                res.reason = "speedJ refused by the controller (protective stop or watchdog)"
                 break
             c.kickWatchdog()
             res.periods += 1

@@ -58,7 +58,9 @@ def best_z_angle(R_base_tcp: np.ndarray, R_base_g: np.ndarray) -> float:
     return float(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))
 
 
-def symmetric_goal(T_base_tcp: np.ndarray, T_base_goal: np.ndarray, symmetry: Symmetry = MUG_SYMMETRY) -> np.ndarray:
+def symmetric_goal(
+    T_base_tcp: np.ndarray, T_base_goal: np.ndarray, symmetry: Symmetry = MUG_SYMMETRY
+) -> np.ndarray:
     """``T_base_goal_star`` (eq. 1): the goal's symmetric copy (same origin) whose rotation is
     Frobenius-closest to the tcp's."""
     R_H = T_base_tcp[:3, :3]
@@ -79,7 +81,9 @@ def _axis_weights(w_lateral: float, w_axial: float) -> np.ndarray:
     return np.array([w_lateral, w_lateral, w_axial])
 
 
-def clf_value(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray, w_lateral: float = 1.0, w_axial: float = 1.0) -> float:
+def clf_value(
+    T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray, w_lateral: float = 1.0, w_axial: float = 1.0
+) -> float:
     """``V = 0.5 ||T_H - T_G*||_F^2`` (eq. 1; dimensionless mix of rotation and metres).
 
     With weights: ``V = 0.5 (||R_H - R_G*||_F^2 + e^T W e)``, ``e = R_G*^T (p_H - p_G)`` the tcp position in
@@ -90,8 +94,9 @@ def clf_value(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray, w_lateral: f
     return 0.5 * float(np.sum((R_H - R_G) ** 2) + e @ (_axis_weights(w_lateral, w_axial) * e))
 
 
-def clf_gradient(T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray, w_lateral: float = 1.0,
-                 w_axial: float = 1.0) -> np.ndarray:
+def clf_gradient(
+    T_base_tcp: np.ndarray, T_base_goal_star: np.ndarray, w_lateral: float = 1.0, w_axial: float = 1.0
+) -> np.ndarray:
     """``grad V = proj_se3(T_H^T (T_H - T_G*))`` (4x4, in se(3), body frame of the tcp); with weights the
     translation column becomes ``R_H^T R_G* W e`` (the same formula at ``W = I``)."""
     R_H, R_G = T_base_tcp[:3, :3], T_base_goal_star[:3, :3]
@@ -131,7 +136,9 @@ class ClfConfig:
                 raise ValueError(f"ClfConfig.{name} must be > 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("sigma_threshold", "damping_max", "u_max", "w_lateral", "w_axial")}
+        return {
+            k: getattr(self, k) for k in ("sigma_threshold", "damping_max", "u_max", "w_lateral", "w_axial")
+        }
 
 
 #: The product's cLf: approach-shaped (lateral error decays 4x faster than depth, so the fingers enter
@@ -174,8 +181,13 @@ def clf_control(
     return clf_value(T_H, T_G, cfg.w_lateral, cfg.w_axial), clamp_norm_inf(u, cfg.u_max)
 
 
-def clf_value_at(q: np.ndarray, T_base_goal: np.ndarray, tcp=T_FLANGE_TCP, symmetry=MUG_SYMMETRY,
-                 cfg: ClfConfig = DEFAULT_CLF) -> float:
+def clf_value_at(
+    q: np.ndarray,
+    T_base_goal: np.ndarray,
+    tcp=T_FLANGE_TCP,
+    symmetry=MUG_SYMMETRY,
+    cfg: ClfConfig = DEFAULT_CLF,
+) -> float:
     """V at joint angles q (symmetric goal re-solved at q)."""
     T_H = forward_kinematics(np.asarray(q, float), tcp)
     return clf_value(T_H, symmetric_goal(T_H, T_base_goal, symmetry), cfg.w_lateral, cfg.w_axial)
@@ -187,7 +199,9 @@ def jtqj(q: np.ndarray, tcp: np.ndarray = T_FLANGE_TCP) -> np.ndarray:
     return J.T @ Q_DIFF @ J
 
 
-def differential_residual(JtQJ: np.ndarray, u: np.ndarray, V_q: float, V_perturbed: np.ndarray, d: np.ndarray) -> np.ndarray:
+def differential_residual(
+    JtQJ: np.ndarray, u: np.ndarray, V_q: float, V_perturbed: np.ndarray, d: np.ndarray
+) -> np.ndarray:
     """Residuals (6,) of eq. 6: ``e_i^T J^T Q J u + (V(q + d_i e_i) - V(q)) / d_i``.
 
     ``V_perturbed[i] = V(q + d[i] e_i)``. Zero to first order in d when u is the cLf control (eq. 2)

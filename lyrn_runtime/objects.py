@@ -26,7 +26,9 @@ class MugGeometry:
 
     def __post_init__(self):
         if not (0.0 < self.grasp_depth < self.height - self.bottom):
-            raise ValueError(f"grasp_depth must be in (0, {self.height - self.bottom}), got {self.grasp_depth}")
+            raise ValueError(
+                f"grasp_depth must be in (0, {self.height - self.bottom}), got {self.grasp_depth}"
+            )
         if self.inner_radius <= 0 or self.wall <= 0:
             raise ValueError("inner_radius and wall must be positive")
 

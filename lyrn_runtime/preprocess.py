@@ -45,7 +45,9 @@ class CropResize:
         """Map full-resolution pixel coordinates (..., 2) to network-input pixel coordinates."""
         x0, y0, w, h = self.crop
         uv = np.asarray(uv, float)
-        return np.stack([(uv[..., 0] - x0) * self.input_size / w, (uv[..., 1] - y0) * self.input_size / h], -1)
+        return np.stack(
+            [(uv[..., 0] - x0) * self.input_size / w, (uv[..., 1] - y0) * self.input_size / h], -1
+        )
 
 
 def check_frame(image_bgr: np.ndarray) -> str | None:

@@ -69,7 +69,11 @@ def log_se3(T: np.ndarray) -> np.ndarray:
     if th < 1e-4:  # series: (1 - cos th) underflows for tiny th
         Vinv = np.eye(3) - 0.5 * W + (W @ W) / 12.0
     else:
-        Vinv = np.eye(3) - 0.5 * W + (1.0 / th**2) * (1.0 - (th * np.sin(th)) / (2.0 * (1.0 - np.cos(th)))) * (W @ W)
+        Vinv = (
+            np.eye(3)
+            - 0.5 * W
+            + (1.0 / th**2) * (1.0 - (th * np.sin(th)) / (2.0 * (1.0 - np.cos(th)))) * (W @ W)
+        )
     return np.concatenate([w, Vinv @ T[:3, 3]])
 
 

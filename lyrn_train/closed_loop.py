@@ -77,14 +77,17 @@ def trajectories(cfg: ProtocolConfig) -> list[Trajectory]:
     purpose = PURPOSE_EVAL if cfg.name == "table3" else PURPOSE_DYNAMIC
     out = []
     scene = 0
-    for j in range(cfg.scenes_per_count):
+    for _ in range(cfg.scenes_per_count):
         for n in cfg.mug_counts:
             seed = scene_seed(cfg.seed, scene, purpose)
             out.extend(Trajectory(0, scene, n, seed, s) for s in range(cfg.starts_per_scene))
             scene += 1
     # interleave starts across scenes so that a prefix is a balanced sample
     order = sorted(range(len(out)), key=lambda i: (out[i].start, out[i].scene))
-    return [Trajectory(k, out[i].scene, out[i].n_mugs, out[i].scene_seed, out[i].start) for k, i in enumerate(order)]
+    return [
+        Trajectory(k, out[i].scene, out[i].n_mugs, out[i].scene_seed, out[i].start)
+        for k, i in enumerate(order)
+    ]
 
 
 @dataclass
@@ -154,7 +157,9 @@ def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarr
     for _ in range(200):
         a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*dist)
         x, y = T0[0, 3] + d * np.cos(a), T0[1, 3] + d * np.sin(a)
-        if not (cfg.workspace_x[0] <= x <= cfg.workspace_x[1] and cfg.workspace_y[0] <= y <= cfg.workspace_y[1]):
+        if not (
+            cfg.workspace_x[0] <= x <= cfg.workspace_x[1] and cfg.workspace_y[0] <= y <= cfg.workspace_y[1]
+        ):
             continue
         if any(np.hypot(x - P[0, 3], y - P[1, 3]) < r_clear for k, P in enumerate(poses) if k != i):
             continue
@@ -225,18 +230,40 @@ class Evaluator:
         self._follow = follow
         cfg = LoopConfig(period=ctrl.robot.period, max_time=p.max_time)
         t0 = time.monotonic()
-        with LoopRunner(ctrl, recv, scene.camera, self.policy, gripper=grip, config=cfg, clock=lambda: scene.time,
-                        on_frame=on_frame, judge=sim_judge(scene, table), tcp=tcp,
-                        on_reach_end=sim_reach_probe(scene, tcp)) as runner:
+        with LoopRunner(
+            ctrl,
+            recv,
+            scene.camera,
+            self.policy,
+            gripper=grip,
+            config=cfg,
+            clock=lambda: scene.time,
+            on_frame=on_frame,
+            judge=sim_judge(scene, table),
+            tcp=tcp,
+            on_reach_end=sim_reach_probe(scene, tcp),
+        ) as runner:
             res = runner.run()
         j = res.judge or {}
         return TrajectoryResult(
-            index=tr.index, scene=tr.scene, n_mugs=tr.n_mugs, start=tr.start, success=bool(res.success),
-            status=res.status, reason=res.reason, time_s=res.time_s, converged=res.status == "converged",
-            target_switches=res.target_switches, protective_stops=int(ctrl.robot.n_protective_stops),
-            no_target_frames=int(res.status_counts.get("no_target", 0)), frames=res.frames,
-            pos_error_m=j.get("pos_error_m"), retarget_frames=dyn["retarget"], moved=dyn["moved"],
-            wall_s=time.monotonic() - t0, **errs,
+            index=tr.index,
+            scene=tr.scene,
+            n_mugs=tr.n_mugs,
+            start=tr.start,
+            success=bool(res.success),
+            status=res.status,
+            reason=res.reason,
+            time_s=res.time_s,
+            converged=res.status == "converged",
+            target_switches=res.target_switches,
+            protective_stops=int(ctrl.robot.n_protective_stops),
+            no_target_frames=int(res.status_counts.get("no_target", 0)),
+            frames=res.frames,
+            pos_error_m=j.get("pos_error_m"),
+            retarget_frames=dyn["retarget"],
+            moved=dyn["moved"],
+            wall_s=time.monotonic() - t0,
+            **errs,
         )
 
     def _dynamic_step(self, dyn: dict, cmd, k: int | None, t: float, rng) -> None:
@@ -276,21 +303,30 @@ def aggregate(results: list[dict]) -> dict:
         conv = [r["time_s"] for r in rs if r["converged"]]
         ret = [r["retarget_frames"] for r in rs if r.get("moved")]
         return {
-            "trajectories": len(rs), "successes": sum(r["success"] for r in rs),
+            "trajectories": len(rs),
+            "successes": sum(r["success"] for r in rs),
             "GSS_percent": 100.0 * sum(r["success"] for r in rs) / len(rs),
-            "V_mae": fw("V_mae"), "u_mae": fw("u_mae"), "V_mre": fw("V_mre"), "u_mre": fw("u_mre"),
-            "converged": len(conv), "time_to_converge_median_s": float(np.median(conv)) if conv else None,
+            "V_mae": fw("V_mae"),
+            "u_mae": fw("u_mae"),
+            "V_mre": fw("V_mre"),
+            "u_mre": fw("u_mre"),
+            "converged": len(conv),
+            "time_to_converge_median_s": float(np.median(conv)) if conv else None,
             "target_switches_mean": _mean([r["target_switches"] for r in rs]),
             "protective_stops": sum(r["protective_stops"] for r in rs),
             "no_target_frames_mean": _mean([r["no_target_frames"] for r in rs]),
-            "moved": len(ret), "retargeted": sum(x is not None for x in ret),
-            "retarget_frames_median": float(np.median([x for x in ret if x is not None])) if any(
-                x is not None for x in ret) else None,
+            "moved": len(ret),
+            "retargeted": sum(x is not None for x in ret),
+            "retarget_frames_median": float(np.median([x for x in ret if x is not None]))
+            if any(x is not None for x in ret)
+            else None,
         }
 
     counts = sorted({r["n_mugs"] for r in results})
-    return {"per_mug_count": {str(n): block([r for r in results if r["n_mugs"] == n]) for n in counts},
-            "overall": block(results)}
+    return {
+        "per_mug_count": {str(n): block([r for r in results if r["n_mugs"] == n]) for n in counts},
+        "overall": block(results),
+    }
 
 
 def _f(v, fmt="{:.3f}"):
@@ -298,20 +334,28 @@ def _f(v, fmt="{:.3f}"):
 
 
 def markdown_table(summary: dict, title: str) -> str:
-    rows = [f"### {title}", "",
-            "| # objs | MAE V | MAE u | MRE V | MRE u | GSS (%) | trajectories | t converge (s, median) "
-            "| target switches (mean) | protective stops | no_target frames (mean) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        f"### {title}",
+        "",
+        "| # objs | MAE V | MAE u | MRE V | MRE u | GSS (%) | trajectories | t converge (s, median) "
+        "| target switches (mean) | protective stops | no_target frames (mean) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     blocks = list(summary["per_mug_count"].items()) + [("All", summary["overall"])]
     for name, b in blocks:
-        rows.append(f"| {name} | {_f(b['V_mae'], '{:.4f}')} | {_f(b['u_mae'])} | {_f(b['V_mre'], '{:.2f}')} | "
-                    f"{_f(b['u_mre'], '{:.2f}')} | {b['GSS_percent']:.1f} | {b['trajectories']} | "
-                    f"{_f(b['time_to_converge_median_s'], '{:.2f}')} | {_f(b['target_switches_mean'], '{:.2f}')} | "
-                    f"{b['protective_stops']} | {_f(b['no_target_frames_mean'], '{:.1f}')} |")
+        rows.append(
+            f"| {name} | {_f(b['V_mae'], '{:.4f}')} | {_f(b['u_mae'])} | {_f(b['V_mre'], '{:.2f}')} | "
+            f"{_f(b['u_mre'], '{:.2f}')} | {b['GSS_percent']:.1f} | {b['trajectories']} | "
+            f"{_f(b['time_to_converge_median_s'], '{:.2f}')} | {_f(b['target_switches_mean'], '{:.2f}')} | "
+            f"{b['protective_stops']} | {_f(b['no_target_frames_mean'], '{:.1f}')} |"
+        )
     o = summary["overall"]
     if o.get("moved"):
-        rows += ["", f"Dynamic: mug moved in {o['moved']} trajectories, re-targeted in {o['retargeted']}, "
-                 f"median {_f(o['retarget_frames_median'], '{:.0f}')} frames (50 Hz) to re-target."]
+        rows += [
+            "",
+            f"Dynamic: mug moved in {o['moved']} trajectories, re-targeted in {o['retargeted']}, "
+            f"median {_f(o['retarget_frames_median'], '{:.0f}')} frames (50 Hz) to re-target.",
+        ]
     return "\n".join(rows) + "\n"
 
 
@@ -320,16 +364,26 @@ _W: dict = {}
 
 
 def _init(model, oracle, protocol_dict, threads):
-    _W["ev"] = Evaluator(model, oracle, ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                                           for k, v in protocol_dict.items()}), threads)
+    _W["ev"] = Evaluator(
+        model,
+        oracle,
+        ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in protocol_dict.items()}),
+        threads,
+    )
 
 
 def _run_one(tr_dict) -> dict:
     return _W["ev"].run(Trajectory(**tr_dict)).summary()
 
 
-def evaluate_closed_loop(model: str | None, oracle: bool, protocol: ProtocolConfig, workers: int = 1,
-                         limit: int | None = None, progress: bool = True) -> dict:
+def evaluate_closed_loop(
+    model: str | None,
+    oracle: bool,
+    protocol: ProtocolConfig,
+    workers: int = 1,
+    limit: int | None = None,
+    progress: bool = True,
+) -> dict:
     trs = trajectories(protocol)
     if limit is not None:
         trs = trs[:limit]
@@ -337,7 +391,9 @@ def evaluate_closed_loop(model: str | None, oracle: bool, protocol: ProtocolConf
     t0 = time.monotonic()
     results = []
     sink = None if progress else open("/dev/null", "w")
-    with click.progressbar(length=len(trs), label=f"closed loop ({protocol.name})", file=sink, show_pos=True) as bar:
+    with click.progressbar(
+        length=len(trs), label=f"closed loop ({protocol.name})", file=sink, show_pos=True
+    ) as bar:
         if workers <= 1:
             _init(*args)
             it = (_run_one(asdict(t)) for t in trs)
@@ -355,21 +411,40 @@ def evaluate_closed_loop(model: str | None, oracle: bool, protocol: ProtocolConf
                 pool.join()
     results.sort(key=lambda r: r["index"])
     return {
-        "protocol": asdict(protocol), "mode": "oracle" if oracle else "network", "model": model,
-        "limit": limit, "workers": workers, "wall_s": time.monotonic() - t0,
-        "summary": aggregate(results), "trajectories": results,
+        "protocol": asdict(protocol),
+        "mode": "oracle" if oracle else "network",
+        "model": model,
+        "limit": limit,
+        "workers": workers,
+        "wall_s": time.monotonic() - t0,
+        "summary": aggregate(results),
+        "trajectories": results,
     }
 
 
 @click.command("closed-loop")
-@click.option("--model", type=click.Path(exists=True, dir_okay=False), help="ONNX model (from 'lyrn export').")
+@click.option(
+    "--model", type=click.Path(exists=True, dir_okay=False), help="ONNX model (from 'lyrn export')."
+)
 @click.option("--oracle", is_flag=True, help="Run the ground-truth cLf controller instead of a model.")
-@click.option("--protocol", type=click.Choice(sorted(PROTOCOLS)), default="table3", show_default=True,
-              help="table3: 40 scenes x 10 starts; dynamic: 40 trajectories with a mug moved mid-reach.")
+@click.option(
+    "--protocol",
+    type=click.Choice(sorted(PROTOCOLS)),
+    default="table3",
+    show_default=True,
+    help="table3: 40 scenes x 10 starts; dynamic: 40 trajectories with a mug moved mid-reach.",
+)
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
-@click.option("--limit", type=int, default=None, help="Run only the first N trajectories (balanced over counts).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), required=True,
-              help="Summary + per-trajectory results; a Markdown table is written next to it (.md).")
+@click.option(
+    "--limit", type=int, default=None, help="Run only the first N trajectories (balanced over counts)."
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False),
+    required=True,
+    help="Summary + per-trajectory results; a Markdown table is written next to it (.md).",
+)
 def closed_loop_cmd(model, oracle, protocol, workers, limit, json_path):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
@@ -378,7 +453,8 @@ def closed_loop_cmd(model, oracle, protocol, workers, limit, json_path):
         raise click.UsageError("--limit must be >= 1")
     out = evaluate_closed_loop(model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit)
     atomic_write_text(json_path, json.dumps(out, indent=1))
-    title = f"{'oracle' if oracle else Path(model).name}: protocol {protocol}, {len(out['trajectories'])} trajectories"
+    name = "oracle" if oracle else Path(model).name
+    title = f"{name}: protocol {protocol}, {len(out['trajectories'])} trajectories"
     md = markdown_table(out["summary"], title)
     atomic_write_text(Path(json_path).with_suffix(".md"), md)
     click.echo(md)

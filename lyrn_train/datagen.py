@@ -132,7 +132,9 @@ class SceneSampler:
         self.scene.reset(seed, n_mugs=n_mugs)
         calib = self.scene.camera.calib  # the (jittered) camera this scene renders with
         goals = self.scene.mug_goals()
-        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, self.cr) for T in self.scene.mug_poses()])
+        boxes = np.array(
+            [mug_box_input(calib.K, calib.T_base_cam, T, self.cr) for T in self.scene.mug_poses()]
+        )
         ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
         out = []
         for _ in range(cfg.samples_per_scene):
@@ -147,8 +149,14 @@ class SceneSampler:
                 image = preprocess(self.scene.render(self.render_scale), self.cr)
                 s = instance_labels(q, goals, cfg.k_max)
                 s.update(
-                    image=image, q=q.astype(np.float32), n_instances=np.int8(n_mugs), ioc=ioc, owner=owner,
-                    JtQJ=jtqj(q).astype(np.float32), followed=np.int8(k), scene_id=np.int64(index),
+                    image=image,
+                    q=q.astype(np.float32),
+                    n_instances=np.int8(n_mugs),
+                    ioc=ioc,
+                    owner=owner,
+                    JtQJ=jtqj(q).astype(np.float32),
+                    followed=np.int8(k),
+                    scene_id=np.int64(index),
                     split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
                 )
                 out.append(s)
@@ -156,8 +164,20 @@ class SceneSampler:
         return out
 
 
-SHARD_KEYS = ("image", "q", "V", "u", "T_base_goal", "n_instances", "ioc", "owner", "JtQJ", "followed",
-              "scene_id", "split")
+SHARD_KEYS = (
+    "image",
+    "q",
+    "V",
+    "u",
+    "T_base_goal",
+    "n_instances",
+    "ioc",
+    "owner",
+    "JtQJ",
+    "followed",
+    "scene_id",
+    "split",
+)
 
 
 def shard_name(i: int) -> str:
@@ -230,7 +250,10 @@ def build_manifest(cfg: DatagenConfig, calib, shards: list[dict], complete: bool
         "full_size": list(calib.image_size),
         "calibration": calib.to_dict(),
         "T_flange_tcp": kin.T_FLANGE_TCP.tolist(),
-        "symmetry": {"continuous_z": MUG_SYMMETRY.continuous_z, "discrete": [list(map(list, R)) for R in MUG_SYMMETRY.discrete]},
+        "symmetry": {
+            "continuous_z": MUG_SYMMETRY.continuous_z,
+            "discrete": [list(map(list, R)) for R in MUG_SYMMETRY.discrete],
+        },
         "channel_order": "RGB",
         "clf": DEFAULT_CLF.to_dict(),
         "u_bound_rad_s": DEFAULT_CLF.u_max,
@@ -239,8 +262,11 @@ def build_manifest(cfg: DatagenConfig, calib, shards: list[dict], complete: bool
         "seed": cfg.seed,
         "n_scenes": cfg.scenes,
         "samples_per_scene": cfg.samples_per_scene,
-        "split": {"rule": f"scene_index % {cfg.val_every} == {cfg.val_every - 1} -> val",
-                  "val_scenes": n_val_scenes, "train_scenes": cfg.scenes - n_val_scenes},
+        "split": {
+            "rule": f"scene_index % {cfg.val_every} == {cfg.val_every - 1} -> val",
+            "val_scenes": n_val_scenes,
+            "train_scenes": cfg.scenes - n_val_scenes,
+        },
         "shards": shards,
         "counts": {"samples": sum(s["n"] for s in shards)},
         "versions": {"lyrn_dataset": DATASET_VERSION, "numpy": np.__version__},
@@ -270,15 +296,26 @@ def generate(cfg: DatagenConfig, out: str | os.PathLike, workers: int = 1, progr
     todo = [i for i in range(cfg.n_shards) if i not in done]
 
     def shards_list():
-        return [{"name": shard_name(i), "n": done[i], "scene_range": [shard_scenes(cfg, i)[0], shard_scenes(cfg, i)[-1] + 1]}
-                for i in sorted(done)]
+        return [
+            {
+                "name": shard_name(i),
+                "n": done[i],
+                "scene_range": [shard_scenes(cfg, i)[0], shard_scenes(cfg, i)[-1] + 1],
+            }
+            for i in sorted(done)
+        ]
 
     atomic_write_text(mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1))
     total = cfg.scenes * cfg.samples_per_scene
     t0 = time.monotonic()
     produced = 0
-    with click.progressbar(length=total, label="datagen", show_pos=True, file=None if progress else open(os.devnull, "w"),
-                           item_show_func=lambda r: r) as bar:
+    with click.progressbar(
+        length=total,
+        label="datagen",
+        show_pos=True,
+        file=None if progress else open(os.devnull, "w"),
+        item_show_func=lambda r: r,
+    ) as bar:
         bar.update(sum(done.values()))
         if workers <= 1:
             _worker_init(cfg.to_dict())
@@ -293,28 +330,53 @@ def generate(cfg: DatagenConfig, out: str | os.PathLike, workers: int = 1, progr
                 produced += n
                 bar.current_item = f"{produced / max(time.monotonic() - t0, 1e-9):.1f} samples/s"
                 bar.update(n)
-                atomic_write_text(mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1))
+                atomic_write_text(
+                    mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1)
+                )
         finally:
             if pool is not None:
                 pool.terminate()
                 pool.join()
     manifest = build_manifest(cfg, calib, shards_list(), True)
-    manifest["generation"] = {"seconds": time.monotonic() - t0, "samples_generated": produced, "workers": workers}
+    manifest["generation"] = {
+        "seconds": time.monotonic() - t0,
+        "samples_generated": produced,
+        "workers": workers,
+    }
     atomic_write_text(mpath, json.dumps(manifest, indent=1))
     return manifest
 
 
 @click.group("datagen", invoke_without_command=True)
 @click.option("--scenes", type=int, default=DatagenConfig.scenes, show_default=True, help="Number of scenes.")
-@click.option("--samples-per-scene", type=int, default=DatagenConfig.samples_per_scene, show_default=True,
-              help="Samples (start pose + rollout) per scene.")
-@click.option("--preset", type=click.Choice(["tiny", "edge", "paper"]), default=DatagenConfig.preset,
-              show_default=True, help="Input size and grid of the network the data is for.")
+@click.option(
+    "--samples-per-scene",
+    type=int,
+    default=DatagenConfig.samples_per_scene,
+    show_default=True,
+    help="Samples (start pose + rollout) per scene.",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(["tiny", "edge", "paper"]),
+    default=DatagenConfig.preset,
+    show_default=True,
+    help="Input size and grid of the network the data is for.",
+)
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
-@click.option("--seed", type=int, default=DatagenConfig.seed, show_default=True, help="Base seed of the scenes.")
-@click.option("--scenes-per-shard", type=int, default=DatagenConfig.scenes_per_shard, show_default=True,
-              help="Scenes per shard file (the unit of resume).")
-@click.option("--out", type=click.Path(file_okay=False), help="Dataset folder (created; resumed if it exists).")
+@click.option(
+    "--seed", type=int, default=DatagenConfig.seed, show_default=True, help="Base seed of the scenes."
+)
+@click.option(
+    "--scenes-per-shard",
+    type=int,
+    default=DatagenConfig.scenes_per_shard,
+    show_default=True,
+    help="Scenes per shard file (the unit of resume).",
+)
+@click.option(
+    "--out", type=click.Path(file_okay=False), help="Dataset folder (created; resumed if it exists)."
+)
 @click.pass_context
 def datagen_cmd(ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out):
     """Generate a labelled dataset in the simulator (resumes an interrupted run in the same --out)."""
@@ -322,14 +384,21 @@ def datagen_cmd(ctx, scenes, samples_per_scene, preset, workers, seed, scenes_pe
         return
     if not out:
         raise click.UsageError("--out DIR is required")
-    cfg = DatagenConfig(preset=preset, scenes=scenes, samples_per_scene=samples_per_scene, seed=seed,
-                        scenes_per_shard=scenes_per_shard)
+    cfg = DatagenConfig(
+        preset=preset,
+        scenes=scenes,
+        samples_per_scene=samples_per_scene,
+        seed=seed,
+        scenes_per_shard=scenes_per_shard,
+    )
     m = generate(cfg, out, workers=workers)
     g = m["generation"]
     size = sum(f.stat().st_size for f in Path(out).glob("shard-*.npz"))
-    click.echo(f"{m['counts']['samples']} samples in {len(m['shards'])} shards, {g['seconds']:.1f} s "
-               f"({g['samples_generated'] / max(g['seconds'], 1e-9):.1f} samples/s with {workers} workers), "
-               f"{size / 1e6:.1f} MB ({size / 1e6 / max(m['counts']['samples'], 1) * 1000:.1f} MB per 1000 samples)")
+    click.echo(
+        f"{m['counts']['samples']} samples in {len(m['shards'])} shards, {g['seconds']:.1f} s "
+        f"({g['samples_generated'] / max(g['seconds'], 1e-9):.1f} samples/s with {workers} workers), "
+        f"{size / 1e6:.1f} MB ({size / 1e6 / max(m['counts']['samples'], 1) * 1000:.1f} MB per 1000 samples)"
+    )
 
 
 @datagen_cmd.command("inspect")

@@ -46,9 +46,18 @@ class Preset:
 
 PRESETS = {
     "tiny": Preset("tiny", input_size=64, grid=8, widths=(8, 16, 32, 64), fpn_channels=32, head_hidden=32),
-    "edge": Preset("edge", input_size=128, grid=16, widths=(32, 64, 128, 256), fpn_channels=128, head_hidden=128),
-    "paper": Preset("paper", input_size=416, grid=13, widths=(64, 128, 256, 512), fpn_channels=256,
-                    head_hidden=256, coordconv=False),
+    "edge": Preset(
+        "edge", input_size=128, grid=16, widths=(32, 64, 128, 256), fpn_channels=128, head_hidden=128
+    ),
+    "paper": Preset(
+        "paper",
+        input_size=416,
+        grid=13,
+        widths=(64, 128, 256, 512),
+        fpn_channels=256,
+        head_hidden=256,
+        coordconv=False,
+    ),
 }
 
 

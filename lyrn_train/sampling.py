@@ -47,7 +47,9 @@ class StartPoseConfig:
         for name in ("x", "y", "z", "aim_region_x", "aim_region_y"):
             lo, hi = getattr(self, name)
             if not lo < hi:
-                raise ValueError(f"StartPoseConfig.{name} must be (low, high) with low < high, got {(lo, hi)}")
+                raise ValueError(
+                    f"StartPoseConfig.{name} must be (low, high) with low < high, got {(lo, hi)}"
+                )
         if not 0 <= self.euler_bound <= np.pi / 2:
             raise ValueError(f"euler_bound must be in [0, pi/2] rad, got {self.euler_bound}")
 
@@ -60,7 +62,9 @@ def _euler_xyz(r, p, y) -> np.ndarray:
     return Rx @ Ry @ Rz
 
 
-def sample_tcp_pose(rng: np.random.Generator, cfg: StartPoseConfig, table_height: float = 0.0) -> np.ndarray | None:
+def sample_tcp_pose(
+    rng: np.random.Generator, cfg: StartPoseConfig, table_height: float = 0.0
+) -> np.ndarray | None:
     """One ``T_base_tcp`` candidate, or None when the tool axis misses the aim region."""
     b = cfg.euler_bound
     yaw = rng.uniform(-np.pi, np.pi) if cfg.full_yaw else rng.uniform(-b, b)
@@ -71,7 +75,10 @@ def sample_tcp_pose(rng: np.random.Generator, cfg: StartPoseConfig, table_height
         return None
     t = (table_height - p[2]) / z[2]
     hit = p + t * z
-    if not (cfg.aim_region_x[0] <= hit[0] <= cfg.aim_region_x[1] and cfg.aim_region_y[0] <= hit[1] <= cfg.aim_region_y[1]):
+    if not (
+        cfg.aim_region_x[0] <= hit[0] <= cfg.aim_region_x[1]
+        and cfg.aim_region_y[0] <= hit[1] <= cfg.aim_region_y[1]
+    ):
         return None
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, p

@@ -158,8 +158,8 @@ def build_model(cfg: TrainConfig) -> LyrnNet:
 def make_checkpoint(
     model, opt, cfg: TrainConfig, epoch: int, step: int, metrics: dict, best: float, manifest
 ):
-    keep = ("version", "preset", "input_size", "grid", "seed", "n_scenes", "counts", "crop", "full_size", "clf",
-            "config_digest")
+    keep = ("version", "preset", "input_size", "grid", "seed", "n_scenes", "counts", "crop", "full_size",
+            "clf", "config_digest")
     config = {
         "preset": model.preset.to_dict(),
         "train": asdict(cfg),

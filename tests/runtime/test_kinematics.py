@@ -45,7 +45,9 @@ def test_se3_exp_log_round_trip(rng):
             continue
         np.testing.assert_allclose(log_se3(exp_se3(xi)), xi, atol=1e-9)
     r = np.array([np.pi - 1e-6, 0, 0])
-    np.testing.assert_allclose(rotvec_to_matrix(matrix_to_rotvec(rotvec_to_matrix(r))), rotvec_to_matrix(r), atol=1e-8)
+    np.testing.assert_allclose(
+        rotvec_to_matrix(matrix_to_rotvec(rotvec_to_matrix(r))), rotvec_to_matrix(r), atol=1e-8
+    )
 
 
 def _sample_tool_down_pose(rng):

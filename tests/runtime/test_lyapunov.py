@@ -4,7 +4,7 @@ import pytest
 from lyrn_runtime import kinematics as kin
 from lyrn_runtime import lyapunov as ly
 from lyrn_runtime.objects import MUG, mug_goal
-from lyrn_runtime.se3 import exp_se3, hat, rotvec_to_matrix, vee
+from lyrn_runtime.se3 import exp_se3, hat, rotvec_to_matrix
 
 TCP = kin.T_FLANGE_TCP
 
@@ -64,7 +64,9 @@ def test_gradient_against_finite_differences_along_body_twists(rng):
         for _ in range(5):
             xi = rng.normal(size=6)
             h = 1e-6
-            fd = (ly.clf_value(T_H @ exp_se3(h * xi), T_G) - ly.clf_value(T_H @ exp_se3(-h * xi), T_G)) / (2 * h)
+            fd = (ly.clf_value(T_H @ exp_se3(h * xi), T_G) - ly.clf_value(T_H @ exp_se3(-h * xi), T_G)) / (
+                2 * h
+            )
             assert np.isclose(np.sum(G * hat(xi)), fd, atol=1e-7, rtol=1e-6)
 
 
@@ -76,7 +78,9 @@ def test_weighted_gradient_against_finite_differences(rng, w):
         for _ in range(5):
             xi = rng.normal(size=6)
             h = 1e-6
-            fd = (ly.clf_value(T_H @ exp_se3(h * xi), T_G, *w) - ly.clf_value(T_H @ exp_se3(-h * xi), T_G, *w)) / (2 * h)
+            fd = (
+                ly.clf_value(T_H @ exp_se3(h * xi), T_G, *w) - ly.clf_value(T_H @ exp_se3(-h * xi), T_G, *w)
+            ) / (2 * h)
             assert np.isclose(np.sum(G * hat(xi)), fd, atol=1e-7, rtol=1e-6)
 
 
@@ -100,7 +104,9 @@ def test_position_error_decays_per_axis_in_goal_frame(rng):
         return G[:3, :3].T @ (T_H[:3, 3] - G[:3, 3])
 
     de = (e_of(q + h * u) - e_of(q - h * u)) / (2 * h)
-    np.testing.assert_allclose(de, -np.array([cfg.w_lateral, cfg.w_lateral, cfg.w_axial]) * e_of(q), atol=1e-6)
+    np.testing.assert_allclose(
+        de, -np.array([cfg.w_lateral, cfg.w_lateral, cfg.w_axial]) * e_of(q), atol=1e-6
+    )
 
 
 def test_dv_dt_equals_minus_grad_norm_and_is_negative(rng):
@@ -139,7 +145,9 @@ def test_singularity_gives_bounded_finite_control():
     q = kin.Q_HOME.copy()
     q[4] = 0.0  # wrist singularity: joints 4 and 6 aligned
     assert np.linalg.svd(kin.body_jacobian(q, TCP), compute_uv=False)[-1] < 1e-9
-    T_goal = mug_goal(np.eye(4) @ np.diag([1, 1, 1, 1.0]) + np.array([[0, 0, 0, 0.1], [0, 0, 0, -0.5], [0] * 4, [0] * 4]))
+    T_goal = mug_goal(
+        np.eye(4) @ np.diag([1, 1, 1, 1.0]) + np.array([[0, 0, 0, 0.1], [0, 0, 0, -0.5], [0] * 4, [0] * 4])
+    )
     V, u = ly.clf_control(q, T_goal)
     assert np.all(np.isfinite(u)) and np.abs(u).max() <= ly.DEFAULT_CLF.u_max + 1e-12
     # still a descent direction

@@ -37,9 +37,25 @@ def test_start_poses_are_reproducible():
 
 
 def test_aggregate_and_table():
-    rs = [dict(n_mugs=n, success=s, converged=s, time_s=3.0, target_switches=0, protective_stops=0,
-               no_target_frames=1, error_frames=10, V_mae=0.01, u_mae=0.1, V_mre=0.5, u_mre=1.0,
-               retarget_frames=None, moved=False) for n, s in [(1, True), (1, False), (2, True)]]
+    rs = [
+        dict(
+            n_mugs=n,
+            success=s,
+            converged=s,
+            time_s=3.0,
+            target_switches=0,
+            protective_stops=0,
+            no_target_frames=1,
+            error_frames=10,
+            V_mae=0.01,
+            u_mae=0.1,
+            V_mre=0.5,
+            u_mre=1.0,
+            retarget_frames=None,
+            moved=False,
+        )
+        for n, s in [(1, True), (1, False), (2, True)]
+    ]
     summ = aggregate(rs)
     assert summ["per_mug_count"]["1"]["GSS_percent"] == 50.0
     assert summ["overall"]["successes"] == 2 and np.isclose(summ["overall"]["u_mae"], 0.1)

@@ -62,9 +62,18 @@ def _independent_clf(q, T_goal):
     for i in range(6):
         e = np.zeros(6)
         e[i] = h
-        J[:, i] = vee(Tinv @ (kin.forward_kinematics(q + e, kin.T_FLANGE_TCP) - kin.forward_kinematics(q - e, kin.T_FLANGE_TCP)) / (2 * h))
+        J[:, i] = vee(
+            Tinv
+            @ (
+                kin.forward_kinematics(q + e, kin.T_FLANGE_TCP)
+                - kin.forward_kinematics(q - e, kin.T_FLANGE_TCP)
+            )
+            / (2 * h)
+        )
     M = T_H.T @ (T_H - G)
-    grad = np.array([0.5 * (M[2, 1] - M[1, 2]), 0.5 * (M[0, 2] - M[2, 0]), 0.5 * (M[1, 0] - M[0, 1]), *M[:3, 3]])
+    grad = np.array(
+        [0.5 * (M[2, 1] - M[1, 2]), 0.5 * (M[0, 2] - M[2, 0]), 0.5 * (M[1, 0] - M[0, 1]), *M[:3, 3]]
+    )
     return V, -np.linalg.solve(J, grad), J
 
 
@@ -82,7 +91,6 @@ def test_labels_match_independent_derivation(dataset):
 
 
 def test_ioc_positive_exactly_over_projected_boxes(dataset):
-    from calibration import load
     from lyrn_runtime.preprocess import CropResize
     from lyrn_runtime.sim.scene import SimScene
     from lyrn_train.labels import mug_box_input
@@ -101,7 +109,10 @@ def test_ioc_positive_exactly_over_projected_boxes(dataset):
             cs = 8.0
             for r in range(8):
                 for c in range(8):
-                    touched = any(b[0] < (c + 1) * cs and b[2] > c * cs and b[1] < (r + 1) * cs and b[3] > r * cs for b in boxes)
+                    touched = any(
+                        b[0] < (c + 1) * cs and b[2] > c * cs and b[1] < (r + 1) * cs and b[3] > r * cs
+                        for b in boxes
+                    )
                     assert (a["ioc"][n, r, c] > 0) == touched
     finally:
         scene.close()
@@ -116,8 +127,24 @@ def test_same_seed_same_dataset(dataset, tmp_path):
 
 
 def test_resume_after_kill_matches_uninterrupted(dataset, tmp_path):
-    cmd = [sys.executable, "-m", "lyrn_runtime.cli", "datagen", "--preset", "tiny", "--scenes", "6",
-           "--samples-per-scene", "2", "--scenes-per-shard", "2", "--seed", "7", "--out", str(tmp_path)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lyrn_runtime.cli",
+        "datagen",
+        "--preset",
+        "tiny",
+        "--scenes",
+        "6",
+        "--samples-per-scene",
+        "2",
+        "--scenes-per-shard",
+        "2",
+        "--seed",
+        "7",
+        "--out",
+        str(tmp_path),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.monotonic()
     while not (tmp_path / "shard-00000.npz").exists() and time.monotonic() - t0 < 60:

@@ -48,7 +48,10 @@ def test_ioc_in_unit_interval_and_positive_exactly_over_boxes(rng):
         cs = 8.0
         for r in range(16):
             for c in range(16):
-                touched = any(b[0] < (c + 1) * cs and b[2] > c * cs and b[1] < (r + 1) * cs and b[3] > r * cs for b in boxes)
+                touched = any(
+                    b[0] < (c + 1) * cs and b[2] > c * cs and b[1] < (r + 1) * cs and b[3] > r * cs
+                    for b in boxes
+                )
                 assert (ioc[r, c] > 0) == touched
                 assert (owner[r, c] >= 0) == touched
 
