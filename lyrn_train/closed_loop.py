@@ -101,7 +101,7 @@ class TrajectoryResult:
     reason: str
     time_s: float
     converged: bool
-    target_switches: int
+    target_switches: int  # changes of the followed mug (instance under the chosen cluster)
     protective_stops: int
     no_target_frames: int
     frames: int
@@ -214,8 +214,13 @@ class Evaluator:
         errs = {"V_abs": [], "V_rel": [], "u_abs": [], "u_rel": []}
         dyn = {"t_move": rng.uniform(*p.move_time), "moved": False, "frames_since": 0, "retarget": None}
 
+        switches = {"prev": None, "n": 0}
+
         def on_frame(frame, cmd, q, t):
             k = cmd.chosen if self.oracle else follow.of(cmd)
+            if k is not None:
+                switches["n"] += int(switches["prev"] is not None and k != switches["prev"])
+                switches["prev"] = k
             if p.name == "dynamic":
                 self._dynamic_step(dyn, cmd, k, t, rng)
             if self.oracle or k is None or cmd.u_hat is None or cmd.clf is None:

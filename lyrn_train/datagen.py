@@ -39,7 +39,10 @@ class RolloutConfig:
 
     dt: float = 0.05  # s, Euler step
     gain: float = 1.0  # on u (rad/s per unit of u)
-    t_max: float = 6.0  # s, rollout duration ~ U[0, t_max]; ~V < 1e-4 is reached at about 4 s
+    # s, rollout duration ~ U[0, t_max]. The approach axis decays at rate w_axial * gain = 0.5 /s, so 12 s
+    # spans 25 cm down to < 1 mm: coarse far from the goal, dense near it (paper IV-B). 6 s left the last
+    # 1-2 cm (where the closed loop must converge) almost unsampled and the network stalled there.
+    t_max: float = 12.0
 
     def __post_init__(self):
         if not (0 < self.dt <= 0.2):
