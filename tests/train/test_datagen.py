@@ -13,7 +13,8 @@ import pytest
 pytest.importorskip("pybullet")
 
 from lyrn_runtime import kinematics as kin  # noqa: E402
-from lyrn_runtime.se3 import vee  # noqa: E402
+from lyrn_runtime.lyapunov import DEFAULT_CLF, Q_DIFF  # noqa: E402
+from lyrn_runtime.se3 import exp_se3, vee  # noqa: E402
 from lyrn_train.datagen import DatagenConfig, generate  # noqa: E402
 
 CFG = DatagenConfig(preset="tiny", scenes=6, samples_per_scene=2, scenes_per_shard=2, seed=7)
@@ -44,37 +45,46 @@ def test_manifest_and_shapes(dataset):
         assert np.all(np.isfinite(a["V"][n, :k])) and np.all(np.isnan(a["V"][n, k:]))
 
 
+W_CLF = np.array([DEFAULT_CLF.w_lateral, DEFAULT_CLF.w_lateral, DEFAULT_CLF.w_axial])
+
+
+def _V_brute(T_H, T_goal):
+    """The shaped cLf at the symmetric goal found by brute force over the rotation about the goal z
+    (a 0.5 deg grid, then a 0.003 deg grid around its best)."""
+
+    def costs(angles):
+        c, s = np.cos(angles), np.sin(angles)
+        Rz = np.zeros((angles.size, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+        R_G = T_goal[:3, :3] @ Rz  # (A, 3, 3)
+        e = np.einsum("aji,j->ai", R_G, T_H[:3, 3] - T_goal[:3, 3])  # R_G^T (p_H - p_G)
+        return 0.5 * (np.sum((T_H[:3, :3] - R_G) ** 2, axis=(1, 2)) + np.sum(W_CLF * e * e, axis=1))
+
+    coarse = np.linspace(-np.pi, np.pi, 721)
+    a0 = coarse[np.argmin(costs(coarse))]
+    return float(costs(np.linspace(a0 - 0.01, a0 + 0.01, 721)).min())
+
+
 def _independent_clf(q, T_goal):
-    """V and u from first principles: brute-force symmetric goal, finite-difference Jacobian."""
-    T_H = kin.forward_kinematics(q, kin.T_FLANGE_TCP)
-    best = None
-    for a in np.linspace(-np.pi, np.pi, 7201):
-        c, s = np.cos(a), np.sin(a)
-        G = T_goal.copy()
-        G[:3, :3] = T_goal[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-        v = 0.5 * np.sum((T_H - G) ** 2)
-        if best is None or v < best[0]:
-            best = (v, G)
-    V, G = best
+    """V and u from first principles: brute-force symmetric goal, finite-difference Jacobian, and the
+    se(3) gradient from finite differences of V along body twists (``dV(xi) = g^T Q xi``)."""
+    tcp = kin.T_FLANGE_TCP
+    T_H = kin.forward_kinematics(q, tcp)
     h = 1e-6
     J = np.zeros((6, 6))
     Tinv = np.linalg.inv(T_H)
     for i in range(6):
         e = np.zeros(6)
         e[i] = h
-        J[:, i] = vee(
-            Tinv
-            @ (
-                kin.forward_kinematics(q + e, kin.T_FLANGE_TCP)
-                - kin.forward_kinematics(q - e, kin.T_FLANGE_TCP)
-            )
-            / (2 * h)
-        )
-    M = T_H.T @ (T_H - G)
-    grad = np.array(
-        [0.5 * (M[2, 1] - M[1, 2]), 0.5 * (M[0, 2] - M[2, 0]), 0.5 * (M[1, 0] - M[0, 1]), *M[:3, 3]]
-    )
-    return V, -np.linalg.solve(J, grad), J
+        dT = kin.forward_kinematics(q + e, tcp) - kin.forward_kinematics(q - e, tcp)
+        J[:, i] = vee(Tinv @ dT / (2 * h))
+    dV = np.zeros(6)
+    for i in range(6):
+        xi = np.zeros(6)
+        xi[i] = 1e-5
+        dV[i] = (_V_brute(T_H @ exp_se3(xi), T_goal) - _V_brute(T_H @ exp_se3(-xi), T_goal)) / 2e-5
+    g = dV / np.diag(Q_DIFF)
+    return _V_brute(T_H, T_goal), -np.linalg.solve(J, g), J
 
 
 def test_labels_match_independent_derivation(dataset):
@@ -86,7 +96,7 @@ def test_labels_match_independent_derivation(dataset):
             V, u, J = _independent_clf(q, a["T_base_goal"][n, k].astype(float))
             assert abs(V - a["V"][n, k]) < 1e-4 + 1e-3 * V
             if np.linalg.svd(J, compute_uv=False)[-1] > 0.05 and np.abs(u).max() < 3.0:
-                np.testing.assert_allclose(a["u"][n, k], u, atol=2e-3, rtol=1e-3)
+                np.testing.assert_allclose(a["u"][n, k], u, atol=3e-3, rtol=2e-3)
         np.testing.assert_allclose(a["JtQJ"][n], J.T @ Q @ J, atol=1e-4)
 
 
