@@ -99,6 +99,23 @@ def _load_policy(model: str | None, threads: int, tmpdir: str):
     return Policy.load(path, threads=threads), "random-init edge graph (built on the fly)"
 
 
+def sim_frames(scale: float, n: int = 8, seed: int = 0):
+    """``(frames, qs)``: ``n`` camera frames of simulated scenes (1-4 mugs, the arm at a random start) and
+    their joint angles, or None without pybullet. Rendered once, before timing."""
+    try:
+        from lyrn_runtime.sim.oracle import random_start
+        from lyrn_runtime.sim.scene import SimScene
+    except ImportError:
+        return None
+    frames, qs = [], []
+    with SimScene() as scene:
+        for i in range(n):
+            scene.reset(seed * 1000 + i, n_mugs=1 + i % 4)
+            qs.append(random_start(scene, np.random.default_rng([seed, i]), 0.3))
+            frames.append(scene.render(scale))
+    return frames, np.array(qs)
+
+
 def run_bench(
     model: str | None = None,
     frames: int = 1000,
@@ -112,15 +129,24 @@ def run_bench(
         m = policy.meta
         W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
         rng = np.random.default_rng(seed)
-        imgs = [rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(4)]
-        qs = rng.uniform(-np.pi, np.pi, (8, 6))
+        sim = sim_frames(W / m.full_size[0], n=8, seed=seed)
+        if sim is not None:  # real scenes: mugs in view, so the kept cells and clustering are realistic
+            imgs, qs = sim
+            source = "simulator scenes (1-4 mugs)"
+        else:
+            imgs = [rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(4)]
+            qs = rng.uniform(-np.pi, np.pi, (8, 6))
+            source = "random noise (pybullet not installed)"
+        n_img = len(imgs)
         for i in range(20):  # warm-up
-            policy.step(imgs[i % 4], qs[i % 8])
+            policy.step(imgs[i % n_img], qs[i % len(qs)])
         stages = {k: [] for k in ("preprocess", "inference", "postprocess", "control", "end_to_end")}
+        kept: list[int] = []
         for i in range(frames):
             t = time.perf_counter()
-            cmd = policy.step(imgs[i % 4], qs[i % 8])
+            cmd = policy.step(imgs[i % n_img], qs[i % len(qs)])
             stages["end_to_end"].append(time.perf_counter() - t)
+            kept.append(cmd.n_cells)
             for k in ("preprocess", "inference", "postprocess", "control"):
                 stages[k].append(cmd.timings.get(k, 0.0))
         res = {
@@ -128,6 +154,8 @@ def run_bench(
             "threads": threads,
             "frames": frames,
             "frame_size": [W, H],
+            "frames_source": source,
+            "kept_cells_mean": float(np.mean(kept)),
             "input_size": m.input_size,
             "grid": m.grid,
             "stages_ms": {k: _pct(v) for k, v in stages.items()},
@@ -150,6 +178,7 @@ def format_table(res: dict) -> str:
     lines = [
         f"model: {res['model']}  threads {res['threads']}  frames {res['frames']}  frame {res['frame_size']}"
         f"  input {res['input_size']} grid {res['grid']}",
+        f"frames from {res['frames_source']}, {res['kept_cells_mean']:.1f} kept cells per frame on average",
         f"{'stage':24s} {'p50 ms':>9s} {'p99 ms':>9s}",
     ]
     for k, v in res["stages_ms"].items():

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -407,9 +408,15 @@ def evaluate_closed_loop(
             pool = mp.get_context("fork").Pool(workers, initializer=_init, initargs=args)
             it = pool.imap_unordered(_run_one, [asdict(t) for t in trs])
         try:
+            quiet_tty = progress and not sys.stdout.isatty()
             for r in it:
                 results.append(r)
                 bar.update(1)
+                if quiet_tty:  # a log file gets one line per trajectory instead of a progress bar
+                    ok = sum(x["success"] for x in results)
+                    print(f"[{len(results)}/{len(trs)}] #{r['index']} mugs {r['n_mugs']} {r['status']} "
+                          f"success={r['success']} t={r['time_s']:.1f}s  running GSS {100 * ok / len(results):.1f}%",
+                          flush=True)
         finally:
             if pool is not None:
                 pool.terminate()
