@@ -414,9 +414,9 @@ def evaluate_closed_loop(
                 bar.update(1)
                 if quiet_tty:  # a log file gets one line per trajectory instead of a progress bar
                     ok = sum(x["success"] for x in results)
+                    gss = 100 * ok / len(results)
                     print(f"[{len(results)}/{len(trs)}] #{r['index']} mugs {r['n_mugs']} {r['status']} "
-                          f"success={r['success']} t={r['time_s']:.1f}s  running GSS {100 * ok / len(results):.1f}%",
-                          flush=True)
+                          f"success={r['success']} t={r['time_s']:.1f}s  running GSS {gss:.1f}%", flush=True)
         finally:
             if pool is not None:
                 pool.terminate()
