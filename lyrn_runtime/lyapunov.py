@@ -209,3 +209,15 @@ def differential_residual(
     reference it is tested against.
     """
     return JtQJ @ np.asarray(u) + (np.asarray(V_perturbed) - V_q) / np.asarray(d)
+
+
+def control_from_value_gradient(q: np.ndarray, dV_dq: np.ndarray, tcp: np.ndarray = T_FLANGE_TCP,
+                                damping: float = 1e-4) -> np.ndarray:
+    """eq. 5 solved for u: ``dV/dq = -J^T Q J u`` -> ``u = -(J^T Q J + damping I)^-1 dV/dq`` (6,) rad/s.
+
+    For the exact cLf this is eq. 2's u (``J^T Q J`` is invertible away from singularities; ``damping``
+    keeps it bounded near them). The runtime uses it to turn the q-gradient of the network's predicted V
+    (finite differences over a batch of perturbed joint angles) into a control.
+    """
+    M = jtqj(np.asarray(q, float), tcp)
+    return -np.linalg.solve(M + damping * np.eye(6), np.asarray(dV_dq, float))

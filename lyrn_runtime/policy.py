@@ -50,6 +50,11 @@ class PolicyLoadError(RuntimeError):
     """The ONNX file is missing, unreadable, not a lyrn model, or lacks a metadata key (named)."""
 
 
+#: Where the followed cluster's u comes from: the network's u head (the paper), the q-gradient of the
+#: predicted V through eq. 5 (``lyapunov.control_from_value_gradient``; one batch of 7 per frame), or the
+#: mean of both.
+U_SOURCES = ("network", "gradient", "blend")
+
 IOC_THRESHOLD = 0.6  #: cells kept by the runtime (paper: IoC > 0.6); written into every exported model
 
 
@@ -289,7 +294,14 @@ class Policy:
         session=None,
         control: ControlConfig | None = None,
         ioc_threshold: float | None = None,
+        u_source: str = "network",
+        grad_step: float = 0.02,
     ):
+        if u_source not in U_SOURCES:
+            raise ValueError(f"u_source must be one of {U_SOURCES}, got {u_source!r}")
+        if not 1e-4 <= grad_step <= 0.2:
+            raise ValueError(f"grad_step must be in [1e-4, 0.2] rad, got {grad_step}")
+        self.u_source, self.grad_step = u_source, float(grad_step)
         self.meta = meta
         self.session = session
         self.control = control if control is not None else ControlConfig(eta=meta.momentum_eta)
@@ -310,6 +322,8 @@ class Policy:
         control: ControlConfig | None = None,
         ioc_threshold: float | None = None,
         providers: Sequence[str] = ("CPUExecutionProvider",),
+        u_source: str = "network",
+        grad_step: float = 0.02,
     ) -> Policy:
         """Open ``path`` with onnxruntime (``threads`` intra-op threads, all graph optimisations) and read
         the lyrn metadata. Raises ``PolicyLoadError`` with the reason for a missing or corrupt file."""
@@ -325,7 +339,8 @@ class Policy:
         except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
             raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
         meta = ModelMeta.from_props(dict(sess.get_modelmeta().custom_metadata_map), source=str(path))
-        return cls(meta, session=sess, control=control, ioc_threshold=ioc_threshold)
+        return cls(meta, session=sess, control=control, ioc_threshold=ioc_threshold, u_source=u_source,
+                   grad_step=grad_step)
 
     def _check_session(self, sess) -> None:
         ins = {i.name: i for i in sess.get_inputs()}
@@ -369,17 +384,42 @@ class Policy:
             return self._state.stop(f"frame rejected by preprocessing: {e}")
         t1 = time.perf_counter()
         try:
-            ioc, V, u = self.infer(rgb, q_ok)
+            if self.u_source == "network":
+                ioc, V, u = self.infer(rgb, q_ok)
+                V_pert = None
+            else:
+                ioc, V, u, V_pert = self._infer_perturbed(rgb, q_ok)
         except Exception as e:  # never raise inside the loop
             return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
         t2 = time.perf_counter()
-        cmd = self.postprocess(ioc, V, u, dt=dt)
+        cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_ok)
         cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, total=time.perf_counter() - t0)
         return cmd
 
-    def postprocess(self, ioc: np.ndarray, V: np.ndarray, u: np.ndarray, dt: float | None = None) -> Command:
+    def _infer_perturbed(self, image_rgb: np.ndarray, q: np.ndarray):
+        """One batch of 7: q and ``q + grad_step e_i`` (i = 1..6) on the same image -> ioc, V, u at q and
+        V at the perturbed joint angles (6, S, S)."""
+        Q = np.repeat(np.asarray(q, np.float32).reshape(1, 6), 7, axis=0)
+        Q[1:] += np.float32(self.grad_step) * np.eye(6, dtype=np.float32)
+        x = np.repeat(to_network_input(image_rgb), 7, axis=0)
+        ioc, V, u = self.session.run(self._out_names, {"image": x, "q": Q})
+        return ioc[0], V[0], u[0], V[1:]
+
+    def _u_from_value_gradient(self, sel: Selection, V: np.ndarray, V_perturbed: np.ndarray, q: np.ndarray):
+        """u of the chosen cluster from the q-gradient of its mean predicted V (eq. 5 solved for u)."""
+        from lyrn_runtime.lyapunov import control_from_value_gradient
+
+        cells = sel.cells[sel.labels == sel.chosen]
+        r, c = cells[:, 0], cells[:, 1]
+        dV = (V_perturbed[:, r, c].mean(axis=1) - V[r, c].mean()) / self.grad_step  # (6,)
+        return control_from_value_gradient(q, dV, self.T_flange_tcp)
+
+    def postprocess(self, ioc: np.ndarray, V: np.ndarray, u: np.ndarray, dt: float | None = None,
+                    V_perturbed: np.ndarray | None = None, q: np.ndarray | None = None) -> Command:
         """Network outputs of one frame (ioc (S,S), V (S,S), u (S,S,6)) -> ``Command``, updating the momentum.
-        The path ``step`` takes after inference; usable without onnxruntime."""
+        The path ``step`` takes after inference; usable without onnxruntime. With ``V_perturbed`` (6, S, S)
+        and ``q`` (``u_source`` 'gradient' or 'blend'), the chosen cluster's u comes from eq. 5 (or is
+        averaged with the predicted u)."""
         t0 = time.perf_counter()
         S = self.meta.grid
         ioc, V, u = np.asarray(ioc), np.asarray(V), np.asarray(u)
@@ -404,9 +444,11 @@ class Policy:
         if sel.chosen is None:
             cmd = self._state.advance(None, None, dt, **extra)
         else:
-            cmd = self._state.advance(
-                sel.cluster_u[sel.chosen].copy(), float(sel.cluster_V[sel.chosen]), dt, **extra
-            )
+            u_hat = sel.cluster_u[sel.chosen].copy()
+            if V_perturbed is not None and q is not None:
+                u_grad = self._u_from_value_gradient(sel, V, V_perturbed, q)
+                u_hat = u_grad if self.u_source == "gradient" else 0.5 * (u_hat + u_grad)
+            cmd = self._state.advance(u_hat, float(sel.cluster_V[sel.chosen]), dt, **extra)
         cmd.timings.update(postprocess=t1 - t0, control=time.perf_counter() - t1)
         return cmd
 

@@ -173,7 +173,8 @@ def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarr
 class Evaluator:
     """Runs trajectories with one simulator and one policy (one per worker process)."""
 
-    def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1):
+    def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
+                 u_source: str = "network"):
         from lyrn_runtime.control import ControlConfig
         from lyrn_runtime.policy import OraclePolicy, Policy
         from lyrn_runtime.run import ORACLE_CONTROL
@@ -185,7 +186,7 @@ class Evaluator:
             self.policy = OraclePolicy(self.scene.mug_goals, control=ControlConfig(**ORACLE_CONTROL))
             self.grid, self.input_size = 16, 128
         else:
-            self.policy = Policy.load(model, threads=threads)
+            self.policy = Policy.load(model, threads=threads, u_source=u_source)
             self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
         crop_w = self.scene.camera.calib.crop[2]
         self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
@@ -369,13 +370,9 @@ def markdown_table(summary: dict, title: str) -> str:
 _W: dict = {}
 
 
-def _init(model, oracle, protocol_dict, threads):
-    _W["ev"] = Evaluator(
-        model,
-        oracle,
-        ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in protocol_dict.items()}),
-        threads,
-    )
+def _init(model, oracle, protocol_dict, threads, u_source):
+    protocol = ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in protocol_dict.items()})
+    _W["ev"] = Evaluator(model, oracle, protocol, threads, u_source)
 
 
 def _run_one(tr_dict) -> dict:
@@ -389,11 +386,15 @@ def evaluate_closed_loop(
     workers: int = 1,
     limit: int | None = None,
     progress: bool = True,
+    u_source: str = "network",
+    on_result=None,
 ) -> dict:
+    """Run the protocol's trajectories (the first ``limit``); ``on_result(partial_output)`` is called after
+    each trajectory with the output so far (the command uses it to keep the JSON file current)."""
     trs = trajectories(protocol)
     if limit is not None:
         trs = trs[:limit]
-    args = (model, oracle, asdict(protocol), 1)
+    args = (model, oracle, asdict(protocol), 1, u_source)
     t0 = time.monotonic()
     results = []
     sink = None if progress else open("/dev/null", "w")
@@ -412,6 +413,9 @@ def evaluate_closed_loop(
             for r in it:
                 results.append(r)
                 bar.update(1)
+                if on_result is not None:
+                    on_result(_output(results, protocol, oracle, model, limit, u_source, workers, t0,
+                                      len(trs)))
                 if quiet_tty:  # a log file gets one line per trajectory instead of a progress bar
                     ok = sum(x["success"] for x in results)
                     gss = 100 * ok / len(results)
@@ -421,13 +425,19 @@ def evaluate_closed_loop(
             if pool is not None:
                 pool.terminate()
                 pool.join()
-    results.sort(key=lambda r: r["index"])
+    return _output(results, protocol, oracle, model, limit, u_source, workers, t0, len(trs))
+
+
+def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_total) -> dict:
+    results = sorted(results, key=lambda r: r["index"])
     return {
         "protocol": asdict(protocol),
         "mode": "oracle" if oracle else "network",
         "model": model,
         "limit": limit,
+        "u_source": None if oracle else u_source,
         "workers": workers,
+        "complete": len(results) == n_total,
         "wall_s": time.monotonic() - t0,
         "summary": aggregate(results),
         "trajectories": results,
@@ -448,6 +458,14 @@ def evaluate_closed_loop(
 )
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
 @click.option(
+    "--u-source",
+    type=click.Choice(["network", "gradient", "blend"]),
+    default="network",
+    show_default=True,
+    help="Policy's u: the network's u head (paper), eq. 5 on the q-gradient of the predicted V, "
+    "or their mean.",
+)
+@click.option(
     "--limit", type=int, default=None, help="Run only the first N trajectories (balanced over counts)."
 )
 @click.option(
@@ -457,14 +475,19 @@ def evaluate_closed_loop(
     required=True,
     help="Summary + per-trajectory results; a Markdown table is written next to it (.md).",
 )
-def closed_loop_cmd(model, oracle, protocol, workers, limit, json_path):
+def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
     if limit is not None and limit < 1:
         raise click.UsageError("--limit must be >= 1")
-    out = evaluate_closed_loop(model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit)
-    atomic_write_text(json_path, json.dumps(out, indent=1))
+    def save(out):  # after every trajectory: an interrupted run keeps what it measured
+        atomic_write_text(json_path, json.dumps(out, indent=1))
+
+    out = evaluate_closed_loop(
+        model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit, u_source=u_source, on_result=save
+    )
+    save(out)
     name = "oracle" if oracle else Path(model).name
     title = f"{name}: protocol {protocol}, {len(out['trajectories'])} trajectories"
     md = markdown_table(out["summary"], title)

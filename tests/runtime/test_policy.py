@@ -101,3 +101,38 @@ def test_load_errors(tmp_path, const_model):
     with pytest.raises(PolicyLoadError, match="lyrn.crop"):
         Policy.load(const_model(ioc, V, u, props=props, name="c.onnx"))
     assert len(REQUIRED_KEYS) == 15
+
+
+def test_control_from_value_gradient_recovers_clf_control():
+    """eq. 5 solved for u from finite differences of the exact V gives eq. 2's u."""
+    from lyrn_runtime import kinematics as kin
+    from lyrn_runtime.lyapunov import ClfConfig, clf_control, clf_value_at, control_from_value_gradient
+    from lyrn_runtime.objects import mug_goal
+
+    T = np.eye(4)
+    T[:3, 3] = [0.05, -0.5, 0.0]
+    G = mug_goal(T)
+    q = kin.Q_HOME + np.array([0.2, -0.1, 0.15, 0.1, -0.2, 0.3])
+    _, u = clf_control(q, G, cfg=ClfConfig(u_max=1e9))
+    h = 1e-6
+    g = np.array([(clf_value_at(q + h * e, G) - clf_value_at(q - h * e, G)) / (2 * h) for e in np.eye(6)])
+    np.testing.assert_allclose(control_from_value_gradient(q, g, damping=1e-12), u, rtol=1e-4, atol=1e-6)
+
+
+def test_gradient_u_source_uses_the_chosen_cluster_value_slope():
+    from lyrn_runtime.lyapunov import jtqj
+
+    ctl = ControlConfig(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0), qd_max=np.full(6, 3.0))
+    pol = Policy(make_meta(grid=GRID), control=ctl, u_source="gradient", grad_step=0.01)
+    ioc, V, u = grid_with_targets(TWO)
+    slope = np.array([0.01, -0.02, 0.0, 0.005, 0.0, 0.0])  # dV/dq of the chosen (V = 0.1) cluster
+    V_pert = np.repeat(V[None], 6, axis=0) + 0.01 * slope[:, None, None]
+    q = np.array([1.5, -1.5, 1.5, -1.5, -1.5, 0.0])
+    cmd = pol.postprocess(ioc, V, u, V_perturbed=V_pert, q=q)
+    expected = -np.linalg.solve(jtqj(q, pol.T_flange_tcp) + 1e-4 * np.eye(6), slope)  # the model's tcp
+    np.testing.assert_allclose(cmd.u_hat, expected, rtol=1e-6, atol=1e-9)
+    blend = Policy(make_meta(grid=GRID), control=ctl, u_source="blend", grad_step=0.01)
+    cmd_b = blend.postprocess(ioc, V, u, V_perturbed=V_pert, q=q)
+    np.testing.assert_allclose(cmd_b.u_hat, 0.5 * (expected + U_B), rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="u_source"):
+        Policy(make_meta(grid=GRID), u_source="magic")
