@@ -262,7 +262,7 @@ class Evaluator:
             reason=res.reason,
             time_s=res.time_s,
             converged=res.status == "converged",
-            target_switches=res.target_switches,
+            target_switches=switches["n"],
             protective_stops=int(ctrl.robot.n_protective_stops),
             no_target_frames=int(res.status_counts.get("no_target", 0)),
             frames=res.frames,
