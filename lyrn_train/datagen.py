@@ -22,7 +22,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from calibration.io import atomic_write_text
+from calibration.io import atomic_write_bytes, atomic_write_text
 from lyrn_runtime import kinematics as kin
 from lyrn_runtime.lyapunov import DEFAULT_CLF, MUG_SYMMETRY, clf_control, jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
@@ -413,15 +413,15 @@ def inspect_cmd(data, index, output, scale):
     """Draw one sample: the image with the grid, IoC shading, cell owners and each instance's V and |u|."""
     from lyrn_train.inspect import load_sample, render_sample
 
-    sample = load_sample(data, index)
+    try:
+        sample = load_sample(data, index)
+    except (IndexError, FileNotFoundError, KeyError, ValueError) as e:
+        raise click.ClickException(f"cannot read sample {index} of {data}: {e}") from e
     img = render_sample(sample, scale)
     import cv2
 
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise click.ClickException("PNG encoding failed")
-    Path(output).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(output).with_name(f".{Path(output).name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, output)
+    atomic_write_bytes(output, buf.tobytes())
     click.echo(f"wrote {output}")

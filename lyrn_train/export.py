@@ -27,28 +27,12 @@ from pathlib import Path
 import click
 import numpy as np
 
+from calibration.io import atomic_write_bytes
 from lyrn_runtime.policy import ModelMeta, Policy
 
 PARITY_TOL = 1e-4
 DEFAULT_OPSET = 17
 OUTPUTS = ("ioc", "V", "u")
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def config_digest(config: dict) -> str:

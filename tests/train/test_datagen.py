@@ -176,3 +176,18 @@ def test_other_config_in_same_folder_is_refused(dataset):
 
     with pytest.raises(click.ClickException, match="another config"):
         generate(DatagenConfig(preset="tiny", scenes=7, samples_per_scene=2, seed=7), dataset, progress=False)
+
+
+def test_inspect_writes_a_picture(dataset, tmp_path):
+    import cv2
+    from click.testing import CliRunner
+
+    from lyrn_runtime.cli import main
+
+    out = tmp_path / "sample.png"
+    r = CliRunner().invoke(main, ["datagen", "inspect", str(dataset), "--index", "3", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] == 64 * 4 and img.shape[1] > 64 * 4
+    r = CliRunner().invoke(main, ["datagen", "inspect", str(dataset), "--index", "999", "-o", str(out)])
+    assert r.exit_code == 1 and "out of range" in r.output
