@@ -174,7 +174,7 @@ class Evaluator:
     """Runs trajectories with one simulator and one policy (one per worker process)."""
 
     def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
-                 u_source: str = "network"):
+                 u_source: str = "network", v_converged: float | None = None):
         from lyrn_runtime.control import ControlConfig
         from lyrn_runtime.policy import OraclePolicy, Policy
         from lyrn_runtime.run import ORACLE_CONTROL
@@ -186,7 +186,8 @@ class Evaluator:
             self.policy = OraclePolicy(self.scene.mug_goals, control=ControlConfig(**ORACLE_CONTROL))
             self.grid, self.input_size = 16, 128
         else:
-            self.policy = Policy.load(model, threads=threads, u_source=u_source)
+            control = ControlConfig() if v_converged is None else ControlConfig(v_converged=v_converged)
+            self.policy = Policy.load(model, threads=threads, u_source=u_source, control=control)
             self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
         crop_w = self.scene.camera.calib.crop[2]
         self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
@@ -370,9 +371,9 @@ def markdown_table(summary: dict, title: str) -> str:
 _W: dict = {}
 
 
-def _init(model, oracle, protocol_dict, threads, u_source):
+def _init(model, oracle, protocol_dict, threads, u_source, v_converged):
     protocol = ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in protocol_dict.items()})
-    _W["ev"] = Evaluator(model, oracle, protocol, threads, u_source)
+    _W["ev"] = Evaluator(model, oracle, protocol, threads, u_source, v_converged)
 
 
 def _run_one(tr_dict) -> dict:
@@ -388,13 +389,14 @@ def evaluate_closed_loop(
     progress: bool = True,
     u_source: str = "network",
     on_result=None,
+    v_converged: float | None = None,
 ) -> dict:
     """Run the protocol's trajectories (the first ``limit``); ``on_result(partial_output)`` is called after
     each trajectory with the output so far (the command uses it to keep the JSON file current)."""
     trs = trajectories(protocol)
     if limit is not None:
         trs = trs[:limit]
-    args = (model, oracle, asdict(protocol), 1, u_source)
+    args = (model, oracle, asdict(protocol), 1, u_source, v_converged)
     t0 = time.monotonic()
     results = []
     sink = None if progress else open("/dev/null", "w")
@@ -475,7 +477,10 @@ def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_to
     required=True,
     help="Summary + per-trajectory results; a Markdown table is written next to it (.md).",
 )
-def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path):
+@click.option("--v-converged", type=float, default=None,
+              help="Override the network policy's threshold on predicted V for convergence "
+              "(default: ControlConfig's).")
+def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path, v_converged):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
@@ -485,7 +490,8 @@ def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path
         atomic_write_text(json_path, json.dumps(out, indent=1))
 
     out = evaluate_closed_loop(
-        model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit, u_source=u_source, on_result=save
+        model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit, u_source=u_source, on_result=save,
+        v_converged=v_converged,
     )
     save(out)
     name = "oracle" if oracle else Path(model).name
