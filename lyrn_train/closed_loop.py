@@ -30,8 +30,10 @@ import numpy as np
 
 from calibration.io import atomic_write_text
 from lyrn_runtime.lyapunov import clf_control
+from lyrn_runtime.objects import MUG
 from lyrn_runtime.preprocess import CropResize
 from lyrn_train.labels import ioc_and_owner, mug_box_input
+from lyrn_train.presets import get_preset
 from lyrn_train.sampling import PURPOSE_DYNAMIC, PURPOSE_EVAL, StartPoseConfig, sample_start_q, scene_seed
 
 MRE_EPS = 1e-3  # paper IV-C
@@ -154,7 +156,7 @@ def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarr
     cfg = scene.config
     poses = scene.mug_poses()
     T0 = poses[i]
-    r_clear = 2.0 * (0.046 + 0.03) + 0.01
+    r_clear = 2.0 * (MUG.outer_radius + MUG.handle_reach) + 0.01  # m, centre distance with 1 cm of gap
     for _ in range(200):
         a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*dist)
         x, y = T0[0, 3] + d * np.cos(a), T0[1, 3] + d * np.sin(a)
@@ -184,7 +186,8 @@ class Evaluator:
         self.scene = SimScene()
         if oracle:
             self.policy = OraclePolicy(self.scene.mug_goals, control=ControlConfig(**ORACLE_CONTROL))
-            self.grid, self.input_size = 16, 128
+            edge = get_preset("edge")  # the oracle sees no image; its cells are labelled at the edge grid
+            self.grid, self.input_size = edge.grid, edge.input_size
         else:
             control = ControlConfig() if v_converged is None else ControlConfig(v_converged=v_converged)
             self.policy = Policy.load(model, threads=threads, u_source=u_source, control=control)

@@ -240,8 +240,6 @@ def config_from_dict(d: dict) -> DatagenConfig:
 
 def build_manifest(cfg: DatagenConfig, calib, shards: list[dict], complete: bool) -> dict:
     p = get_preset(cfg.preset)
-    import numpy  # noqa: F401  (version recorded below)
-
     n_val_scenes = sum(1 for i in range(cfg.scenes) if i % cfg.val_every == cfg.val_every - 1)
     return {
         "version": DATASET_VERSION,
