@@ -21,8 +21,8 @@ Differences, all deliberate:
   the same and warns); if there are none, ``labels`` are all -1 and ``exemplars`` is empty (as
   scikit-learn). ``affinity_propagation_result`` also reports ``converged`` and ``n_iter``; no warnings.
 
-The per-iteration work is ~20 numpy calls on (N, N) arrays with preallocated buffers and flat
-``take``/``put`` instead of fancy indexing; there is no Python loop over points or clusters.
+The per-iteration work is 20 numpy calls on (N, N) arrays with preallocated buffers (see ``_iterate``);
+there is no Python loop over points or clusters.
 """
 
 from __future__ import annotations
@@ -126,21 +126,34 @@ def affinity_propagation(
     return r.labels, r.exemplars
 
 
+def _diag_view(M: np.ndarray) -> np.ndarray:
+    """A writable (n,) view of the diagonal of a C-contiguous (n, n) float64 array."""
+    n = M.shape[0]
+    return np.lib.stride_tricks.as_strided(M, shape=(n,), strides=((n + 1) * M.itemsize,))
+
+
 def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int):
-    """scikit-learn's damped message passing, with preallocated buffers and flat take/put (the cost is the
-    ~25 numpy calls per iteration, not the arithmetic, for N <= 50)."""
+    """scikit-learn's damped message passing. For N <= 50 the cost is the number of numpy calls, not the
+    arithmetic, so each iteration is 20 calls on preallocated buffers: flat ``take``/``put`` instead of
+    fancy indexing, strided views of the diagonals instead of copies, and the diagonal special cases of
+    the availability update folded into one masked ``maximum`` and one masked ``minimum``."""
     n = S.shape[0]
     keep, new = damping, 1.0 - damping
     A, R, tmp = np.zeros((n, n)), np.zeros((n, n)), np.empty((n, n))
-    tmp_flat, S_flat, R_flat, A_flat = tmp.reshape(-1), S.reshape(-1), R.reshape(-1), A.reshape(-1)
-    diag = np.arange(n) * (n + 1)  # flat indices of the diagonal
+    tmp_flat, S_flat = tmp.reshape(-1), S.reshape(-1)
+    A_d, R_d = _diag_view(A), _diag_view(R)
     row0 = np.arange(n) * n
+    # masks: max(R, 0) off the diagonal but R itself on it; min(., 0) off the diagonal, unclipped on it
+    floor = np.zeros((n, n))
+    np.fill_diagonal(floor, -np.inf)
+    ceil = np.zeros((n, n))
+    np.fill_diagonal(ceil, np.inf)
     Y = np.empty((n, 1))  # row max of A + S, as a column for broadcasting
     Y_flat = Y.reshape(-1)
-    Y2, R_d, dA, E_val = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    I, I2 = np.empty(n, dtype=np.intp), np.empty(n, dtype=np.intp)
-    add, sub, maximum, mul, greater = np.add, np.subtract, np.maximum, np.multiply, np.greater
-    argmax, col_sum, take_t, put_t = tmp.argmax, np.add.reduce, tmp_flat.take, tmp_flat.put
+    Y2, col, E_val = np.empty(n), np.empty((1, n)), np.empty(n)
+    I = np.empty(n, dtype=np.intp)
+    add, sub, maximum, minimum, mul, greater = np.add, np.subtract, np.maximum, np.minimum, np.multiply, np.greater
+    argmax, rowmax, col_sum, take_t, put_t = tmp.argmax, tmp.max, np.add.reduce, tmp_flat.take, tmp_flat.put
     E = np.zeros(n, dtype=bool)
     E_prev = b""
     stable = 0  # consecutive iterations with an unchanged exemplar set
@@ -152,9 +165,7 @@ def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int
         add(I, row0, out=I)  # flat index of each row's max
         take_t(I, out=Y_flat)
         put_t(I, -np.inf)
-        argmax(axis=1, out=I2)
-        add(I2, row0, out=I2)
-        take_t(I2, out=Y2)
+        rowmax(axis=1, out=Y2)  # second largest of each row
         sub(S, Y, out=tmp)
         sub(S_flat.take(I), Y2, out=Y2)
         put_t(I, Y2)
@@ -163,18 +174,14 @@ def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int
         add(R, tmp, out=R)
         # availabilities: a(i,k) = min(0, r(k,k) + sum_{i' not in {i,k}} max(0, r(i',k))),
         # a(k,k) = sum_{i' != k} max(0, r(i',k))
-        maximum(R, 0.0, out=tmp)
-        R_flat.take(diag, out=R_d)
-        put_t(diag, R_d)
-        sub(tmp, col_sum(tmp, axis=0), out=tmp)  # -A_new before the clip
-        take_t(diag, out=dA)
-        maximum(tmp, 0.0, out=tmp)
-        put_t(diag, dA)
+        maximum(R, floor, out=tmp)  # max(0, r) off the diagonal, r(k,k) on it
+        col_sum(tmp, axis=0, out=col[0])
+        sub(col, tmp, out=tmp)  # a before the clip
+        minimum(tmp, ceil, out=tmp)
         mul(tmp, new, out=tmp)
         mul(A, keep, out=A)
-        sub(A, tmp, out=A)
-        A_flat.take(diag, out=E_val)
-        add(E_val, R_d, out=E_val)
+        add(A, tmp, out=A)
+        add(A_d, R_d, out=E_val)
         greater(E_val, 0.0, out=E)
         E_bytes = E.tobytes()
         stable = stable + 1 if E_bytes == E_prev else 0

@@ -69,7 +69,7 @@ def siamese_values(
     b, y, x = cells.nonzero(as_tuple=True)  # N object cells
     n = b.numel()
     e = emb.permute(0, 2, 3, 1)[b, y, x][:, :, None, None]  # (N, H, 1, 1)
-    _, V6, _ = model.head_embedded(e.repeat(6, 1, 1, 1), perturbed_q(q[b], delta))  # (6N, 1, 1)
+    _, V6, _ = model.head_embedded(e.repeat(6, 1, 1, 1), perturbed_q(q[b], delta), with_u=False)  # (6N, 1, 1)
     out = emb.new_zeros(B, S, S, 6)
     out[b, y, x] = V6.reshape(6, n).T  # (N, 6)
     return out

@@ -16,6 +16,12 @@ H = ``preset.head_hidden``.
   the latter (``embed`` + ``head_embedded``), so the Siamese pass of the loss re-evaluates only the
   small head at the perturbed joint angles on the same features and the same embedding.
   CoordConv (normalised x, y of each cell centre in [-1, 1]) is handled the same way.
+- Kinematic head (``preset.kinematic_head``, the edge preset): the joint embedding is a 2-layer MLP
+  of ``lyrn_train.kinematic_layer.kinematic_features`` ([sin q, cos q], TCP position and rotation from
+  the UR5's DH chain), and the 6 control outputs are a base-frame TCP twist ``w = (omega; v)`` that a
+  fixed layer maps to joint velocities, ``u = M(q) w`` with ``M`` the damped pseudo-inverse of the TCP
+  Jacobian. The graph still takes (image, q) and returns (ioc, V, u); it only no longer has to learn
+  forward kinematics and the Jacobian's inverse from data.
 - Only ONNX-friendly ops: conv, batch norm, relu, max/avg pool, nearest resize, add, sigmoid.
 """
 
@@ -29,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lyrn_train.kinematic_layer import KIN_FEATURE_DIM, kinematic_features
 from lyrn_train.presets import Preset
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -142,7 +149,12 @@ class LyrnNet(nn.Module):
         self.fpn = FPN(tuple(preset.widths[1:]), C, preset.stride)
         # first head layer, split: features part, joint part (tiled q), CoordConv part
         self.embed_feat = nn.Conv2d(C, H, 1)
-        self.embed_q = nn.Linear(Q_ENCODING_DIM, H, bias=False)
+        if preset.kinematic_head:
+            self.embed_kin = nn.Sequential(
+                nn.Linear(KIN_FEATURE_DIM, H), nn.ReLU(inplace=True), nn.Linear(H, H, bias=False)
+            )
+        else:
+            self.embed_q = nn.Linear(Q_ENCODING_DIM, H, bias=False)
         if preset.coordconv:
             self.register_buffer("coords", cell_coords(S), persistent=False)
             self.embed_coord = nn.Conv2d(2, H, 1, bias=False)
@@ -162,13 +174,25 @@ class LyrnNet(nn.Module):
             e = e + self.embed_coord(self.coords)  # (1, H, S, S) broadcast over the batch
         return e
 
-    def head_embedded(self, emb: torch.Tensor, q: torch.Tensor):
-        """(B, H, S, S), (B, 6) rad -> ioc (B, S, S) in (0, 1), V (B, S, S), u (B, S, S, 6)."""
-        x = F.relu(emb + self.embed_q(encode_q(q))[:, :, None, None])  # tiled q: (B, H, 1, 1) broadcast
+    def head_embedded(self, emb: torch.Tensor, q: torch.Tensor, with_u: bool = True):
+        """(B, H, S, S), (B, 6) rad -> ioc (B, S, S) in (0, 1), V (B, S, S), u (B, S, S, 6).
+        ``with_u=False`` (V-only passes, the Siamese branch) may return u as None."""
+        if self.preset.kinematic_head:
+            feats, M = kinematic_features(q, with_pinv=with_u)  # (B, 24), (B, 6, 6) or None
+            e_q = self.embed_kin(feats)
+        else:
+            e_q = self.embed_q(encode_q(q))
+        x = F.relu(emb + e_q[:, :, None, None])  # tiled q: (B, H, 1, 1) broadcast
         x = self.trunk(x)  # (B, H, S, S)
         ioc = torch.sigmoid(self.ioc_branch(x))[:, 0]  # (B, S, S)
         reg = self.reg_branch(x).permute(0, 2, 3, 1)  # (B, S, S, 7)
-        return ioc, reg[..., 0], reg[..., 1:]
+        if not self.preset.kinematic_head:
+            return ioc, reg[..., 0], reg[..., 1:]
+        if M is None:
+            return ioc, reg[..., 0], None
+        w = reg[..., 1:]  # (B, S, S, 6) base-frame TCP twist (omega; v) per cell
+        u = (w.flatten(1, 2) @ M.transpose(1, 2)).reshape(w.shape)  # u = M w
+        return ioc, reg[..., 0], u
 
     def head(self, feats: torch.Tensor, q: torch.Tensor):
         """(B, C, S, S), (B, 6) -> (ioc, V, u), see ``head_embedded``."""

@@ -10,7 +10,7 @@ cells must be <= ~53 crop px (grid >= 15). ``tests/train/test_presets.py`` check
   Cells of 59 crop px: with *this* camera a few far mugs fall under two cells; the paper's lab camera
   was closer. For users with a GPU.
 - ``edge``: 128x128 input, 16x16 grid (stride 8, 48 crop px cells), half-width ResNet18, C = 128:
-  every mug covers >= 2.3 cells; ~2 ms inference on 2 CPU cores.
+  every mug covers >= 2.3 cells; ~2 ms inference on 2 CPU cores. Kinematic head (see ``Preset``).
 - ``tiny``: for tests only (64x64, 8x8 grid, a very narrow network).
 """
 
@@ -28,6 +28,10 @@ class Preset:
     fpn_channels: int  # C of the feature pyramid
     head_hidden: int  # width of the 1x1 regression head
     coordconv: bool = True
+    #: Analytic UR5 kinematics in the head (``lyrn_train.kinematic_layer``): the joint embedding sees
+    #: the TCP pose besides [sin q, cos q], and u = M(q) w with M the damped pseudo-inverse of the TCP
+    #: Jacobian and w a predicted base-frame TCP twist. False: the paper's plain tiled-q head.
+    kinematic_head: bool = False
 
     def __post_init__(self):
         if self.input_size % self.grid:
@@ -45,9 +49,23 @@ class Preset:
 
 
 PRESETS = {
-    "tiny": Preset("tiny", input_size=64, grid=8, widths=(8, 16, 32, 64), fpn_channels=32, head_hidden=32),
+    "tiny": Preset(
+        "tiny",
+        input_size=64,
+        grid=8,
+        widths=(8, 16, 32, 64),
+        fpn_channels=32,
+        head_hidden=32,
+        kinematic_head=True,
+    ),
     "edge": Preset(
-        "edge", input_size=128, grid=16, widths=(32, 64, 128, 256), fpn_channels=128, head_hidden=128
+        "edge",
+        input_size=128,
+        grid=16,
+        widths=(32, 64, 128, 256),
+        fpn_channels=128,
+        head_hidden=128,
+        kinematic_head=True,
     ),
     "paper": Preset(
         "paper",

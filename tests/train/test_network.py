@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -119,8 +121,8 @@ def test_paper_preset_grid_13():
 
 
 def test_head_equals_tiling_q_and_concatenating():
-    """The split first layer is the paper's tile-and-concatenate followed by a 1x1 conv."""
-    p = get_preset("tiny")
+    """The split first layer is the paper's tile-and-concatenate followed by a 1x1 conv (plain head)."""
+    p = dataclasses.replace(get_preset("tiny"), kinematic_head=False)
     m = LyrnNet(p).eval()
     f, q = torch.randn(2, p.fpn_channels, p.grid, p.grid), torch.rand(2, 6)
     S = p.grid

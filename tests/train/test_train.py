@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import numpy as np
@@ -13,14 +14,15 @@ from lyrn_train.presets import get_preset
 from lyrn_train.train import TrainConfig, train, train_cmd
 
 
-def test_tiny_model_lowers_its_loss(tiny_data):
+@pytest.mark.parametrize("kinematic_head", [True, False])
+def test_tiny_model_lowers_its_loss(tiny_data, kinematic_head):
     ds = LyrnDataset(tiny_data, "train")
     torch.manual_seed(0)
-    model = LyrnNet(get_preset("tiny"))
+    model = LyrnNet(dataclasses.replace(get_preset("tiny"), kinematic_head=kinematic_head))
     step = TrainStep(model)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     rng, aug, losses = np.random.default_rng(0), Augment(), []
-    for _ in range(40):
+    for _ in range(60):
         batch = ds.batch(np.sort(rng.choice(len(ds), 16, replace=False)), augment=aug, rng=rng)
         total, _ = lyrn_loss(step(batch["image"], batch["q"], 0.05), batch, LossConfig(), 0.05)
         opt.zero_grad()
