@@ -21,7 +21,7 @@ Differences, all deliberate:
   the same and warns); if there are none, ``labels`` are all -1 and ``exemplars`` is empty (as
   scikit-learn). ``affinity_propagation_result`` also reports ``converged`` and ``n_iter``; no warnings.
 
-The per-iteration work is 20 numpy calls on (N, N) arrays with preallocated buffers (see ``_iterate``);
+The per-iteration work is 17 numpy calls on (N, N) arrays with preallocated buffers (see ``_iterate``);
 there is no Python loop over points or clusters.
 """
 
@@ -134,26 +134,26 @@ def _diag_view(M: np.ndarray) -> np.ndarray:
 
 def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int):
     """scikit-learn's damped message passing. For N <= 50 the cost is the number of numpy calls, not the
-    arithmetic, so each iteration is 20 calls on preallocated buffers: flat ``take``/``put`` instead of
-    fancy indexing, strided views of the diagonals instead of copies, and the diagonal special cases of
-    the availability update folded into one masked ``maximum`` and one masked ``minimum``."""
+    arithmetic, so each iteration is 17 numpy calls on preallocated buffers: the row maximum's special case
+    by ``where=`` masks instead of argmax and fancy indexing (a tied maximum, where scikit-learn's second
+    maximum equals the maximum, is detected by one count and mended), strided views of the
+    diagonals instead of copies, and the availability's diagonal cases folded into one masked ``maximum``
+    and one masked ``minimum``. The arithmetic, and its order, is scikit-learn's."""
     n = S.shape[0]
     keep, new = damping, 1.0 - damping
     A, R, tmp = np.zeros((n, n)), np.zeros((n, n)), np.empty((n, n))
-    tmp_flat, S_flat = tmp.reshape(-1), S.reshape(-1)
     A_d, R_d = _diag_view(A), _diag_view(R)
-    row0 = np.arange(n) * n
     # masks: max(R, 0) off the diagonal but R itself on it; min(., 0) off the diagonal, unclipped on it
     floor = np.zeros((n, n))
     np.fill_diagonal(floor, -np.inf)
     ceil = np.zeros((n, n))
     np.fill_diagonal(ceil, np.inf)
-    Y = np.empty((n, 1))  # row max of A + S, as a column for broadcasting
-    Y_flat = Y.reshape(-1)
-    Y2, col, E_val = np.empty(n), np.empty((1, n)), np.empty(n)
-    I = np.empty(n, dtype=np.intp)
+    Y, Y2 = np.empty((n, 1)), np.empty((n, 1))  # row max and second max of A + S, as columns
+    Y_flat, Y2_flat = Y.reshape(-1), Y2.reshape(-1)
+    col, E_val = np.empty((1, n)), np.empty(n)
+    top = np.empty((n, n), dtype=bool)
     add, sub, maximum, minimum, mul, greater = np.add, np.subtract, np.maximum, np.minimum, np.multiply, np.greater
-    argmax, rowmax, col_sum, take_t, put_t = tmp.argmax, tmp.max, np.add.reduce, tmp_flat.take, tmp_flat.put
+    equal, copyto, rowmax, col_sum, count_nonzero = np.equal, np.copyto, tmp.max, np.add.reduce, np.count_nonzero
     E = np.zeros(n, dtype=bool)
     E_prev = b""
     stable = 0  # consecutive iterations with an unchanged exemplar set
@@ -161,14 +161,15 @@ def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int
     for it in range(max_iter):
         # responsibilities: r(i,k) = s(i,k) - max_{k' != k} (a(i,k') + s(i,k'))
         add(A, S, out=tmp)
-        argmax(axis=1, out=I)
-        add(I, row0, out=I)  # flat index of each row's max
-        take_t(I, out=Y_flat)
-        put_t(I, -np.inf)
-        rowmax(axis=1, out=Y2)  # second largest of each row
+        rowmax(axis=1, out=Y_flat)
+        equal(tmp, Y, out=top)  # each row's maximal entries
+        copyto(tmp, -np.inf, where=top)
+        rowmax(axis=1, out=Y2_flat)  # the largest value below each row's maximum
+        if count_nonzero(top) != n:  # a tied maximum: there the second largest is the maximum itself
+            tie = top.sum(axis=1) > 1
+            Y2[tie] = Y[tie]
         sub(S, Y, out=tmp)
-        sub(S_flat.take(I), Y2, out=Y2)
-        put_t(I, Y2)
+        sub(S, Y2, out=tmp, where=top)
         mul(tmp, new, out=tmp)
         mul(R, keep, out=R)
         add(R, tmp, out=R)

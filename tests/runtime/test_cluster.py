@@ -72,3 +72,54 @@ def test_bad_input():
         affinity_propagation(np.zeros(7))
     with pytest.raises(ValueError):
         affinity_propagation(np.zeros((3, 7)), damping=0.2)
+
+
+def _reference_messages(S, damping, max_iter, convergence_iter):
+    """scikit-learn's message passing transcribed (argmax and fancy indexing), without the final step."""
+    n = S.shape[0]
+    A, R = np.zeros((n, n)), np.zeros((n, n))
+    ind = np.arange(n)
+    e = np.zeros((n, convergence_iter))
+    for it in range(max_iter):
+        tmp = A + S
+        I = np.argmax(tmp, axis=1)
+        Y = tmp[ind, I]
+        tmp[ind, I] = -np.inf
+        Y2 = np.max(tmp, axis=1)
+        tmp = S - Y[:, None]
+        tmp[ind, I] = S[ind, I] - Y2
+        R = R * damping + tmp * (1 - damping)
+        tmp = np.maximum(R, 0)
+        tmp.flat[:: n + 1] = R.flat[:: n + 1]
+        tmp -= np.sum(tmp, axis=0)
+        dA = np.diag(tmp).copy()
+        tmp.clip(0, np.inf, tmp)
+        tmp.flat[:: n + 1] = dA
+        A = A * damping - tmp * (1 - damping)
+        E = (np.diag(A) + np.diag(R)) > 0
+        e[:, it % convergence_iter] = E
+        if it >= convergence_iter:
+            se = np.sum(e, axis=1)
+            if np.sum((se == convergence_iter) + (se == 0)) == n and np.sum(E) > 0:
+                break
+    return np.flatnonzero(E), it + 1
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_message_passing_exact_with_tied_maxima(seed):
+    """Integer similarities without tie-breaking noise: rows of A + S tie exactly, the case the masked
+    row-maximum update must mend. Iteration count and result equal the transcribed reference's."""
+    from lyrn_runtime.cluster import _assign, _iterate
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(4, 30))
+    S = -rng.integers(0, 4, (n, n)).astype(np.float64)
+    S = np.minimum(S, S.T)
+    np.fill_diagonal(S, float(np.median(S)))
+    off = S + np.diag(np.full(n, -np.inf))
+    assert np.any(np.sum(off == off.max(axis=1, keepdims=True), axis=1) >= 2)  # ties at iteration 0
+    raw_ref, it_ref = _reference_messages(S.copy(), 0.6, 60, 15)
+    labels, exemplars, _, it = _iterate(S.copy(), 0.6, 60, 15)
+    labels_ref, exemplars_ref = _assign(S, raw_ref)
+    assert it == it_ref
+    assert np.array_equal(labels, labels_ref) and np.array_equal(exemplars, exemplars_ref)
