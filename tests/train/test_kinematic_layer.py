@@ -61,7 +61,7 @@ def test_damped_pinv_matches_solve():
 
 
 def test_features_layout_and_dtype():
-    q = torch.tensor([K.Q_HOME], dtype=torch.float32)
+    q = torch.tensor(K.Q_HOME[None], dtype=torch.float32)
     feats, M = kl.kinematic_features(q)
     assert feats.shape == (1, kl.KIN_FEATURE_DIM) and M.shape == (1, 6, 6)
     assert feats.dtype == torch.float32 and M.dtype == torch.float32
