@@ -38,6 +38,12 @@ class ControlConfig:
     # cLf is at most 2 cm along the approach axis: the fingertips are then >= 3 cm inside the cavity.
     v_converged: float = 1e-4
     k_converged: int = 5  # consecutive converged frames to report ``converged`` (>= 1)
+    # Settled arm: also ``converged`` when V < v_settle and the command's max |qd_i| < qd_settle (rad/s)
+    # for k_settle consecutive frames: a learned u field can bring the arm to rest a little short of
+    # V < v_converged, and waiting there only runs out the clock. v_settle = 0 disables the rule.
+    v_settle: float = 0.0
+    qd_settle: float = 0.01
+    k_settle: int = 25
 
     def __post_init__(self):
         if not 0.0 <= self.eta < 1.0:
@@ -60,6 +66,12 @@ class ControlConfig:
             raise ValueError(f"v_converged must be >= 0 (cLf value), got {self.v_converged}")
         if int(self.k_converged) != self.k_converged or self.k_converged < 1:
             raise ValueError(f"k_converged must be an integer >= 1 (frames), got {self.k_converged}")
+        if not 0.0 <= self.v_settle:
+            raise ValueError(f"v_settle must be >= 0 (cLf value; 0 disables), got {self.v_settle}")
+        if not 0.0 < self.qd_settle < 0.5:
+            raise ValueError(f"qd_settle must be in (0, 0.5) rad/s, got {self.qd_settle}")
+        if int(self.k_settle) != self.k_settle or self.k_settle < 1:
+            raise ValueError(f"k_settle must be an integer >= 1 (frames), got {self.k_settle}")
 
 
 def momentum(u_bar_prev: np.ndarray, u_hat: np.ndarray, eta: float) -> np.ndarray:

@@ -237,6 +237,7 @@ class _ControlState:
         self.u_bar = np.zeros(6)  # (6,) rad/s momentum state
         self.qd_prev = np.zeros(6)  # (6,) rad/s last command
         self.n_below = 0  # consecutive frames with V < v_converged
+        self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
 
     def stop(self, reason: str, **kw) -> Command:
         self.reset()
@@ -245,7 +246,7 @@ class _ControlState:
     def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None, **kw) -> Command:
         cfg = self.control
         if u_hat is None:
-            self.n_below = 0
+            self.n_below = self.n_settled = 0
             qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
             self.qd_prev = qd
             return Command(
@@ -263,6 +264,19 @@ class _ControlState:
                 **kw,
             )
         qd, self.u_bar = command(u_hat, self.u_bar, self.qd_prev, cfg, dt)
+        settled = cfg.v_settle > 0.0 and clf < cfg.v_settle and float(np.max(np.abs(qd))) < cfg.qd_settle
+        self.n_settled = self.n_settled + 1 if settled else 0
+        if self.n_settled >= cfg.k_settle:
+            self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
+            return Command(
+                qd=np.zeros(6),
+                clf=clf,
+                status="converged",
+                u_hat=u_hat,
+                reason=f"settled: V < {cfg.v_settle:g} and max|qd| < {cfg.qd_settle:g} rad/s "
+                f"for {self.n_settled} frames",
+                **kw,
+            )
         self.qd_prev = qd
         return Command(qd=qd, clf=clf, status="tracking", u_hat=u_hat, **kw)
 

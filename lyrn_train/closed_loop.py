@@ -29,6 +29,7 @@ import click
 import numpy as np
 
 from calibration.io import atomic_write_text
+from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.lyapunov import clf_control
 from lyrn_runtime.objects import MUG
 from lyrn_runtime.preprocess import CropResize
@@ -176,8 +177,7 @@ class Evaluator:
     """Runs trajectories with one simulator and one policy (one per worker process)."""
 
     def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
-                 u_source: str = "network", v_converged: float | None = None):
-        from lyrn_runtime.control import ControlConfig
+                 u_source: str = "network", control: dict | None = None):
         from lyrn_runtime.policy import OraclePolicy, Policy
         from lyrn_runtime.run import ORACLE_CONTROL
         from lyrn_runtime.sim.scene import SimScene
@@ -189,8 +189,9 @@ class Evaluator:
             edge = get_preset("edge")  # the oracle sees no image; its cells are labelled at the edge grid
             self.grid, self.input_size = edge.grid, edge.input_size
         else:
-            control = ControlConfig() if v_converged is None else ControlConfig(v_converged=v_converged)
-            self.policy = Policy.load(model, threads=threads, u_source=u_source, control=control)
+            self.policy = Policy.load(
+                model, threads=threads, u_source=u_source, control=ControlConfig(**(control or {}))
+            )
             self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
         crop_w = self.scene.camera.calib.crop[2]
         self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
@@ -374,9 +375,9 @@ def markdown_table(summary: dict, title: str) -> str:
 _W: dict = {}
 
 
-def _init(model, oracle, protocol_dict, threads, u_source, v_converged):
+def _init(model, oracle, protocol_dict, threads, u_source, control):
     protocol = ProtocolConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in protocol_dict.items()})
-    _W["ev"] = Evaluator(model, oracle, protocol, threads, u_source, v_converged)
+    _W["ev"] = Evaluator(model, oracle, protocol, threads, u_source, control)
 
 
 def _run_one(tr_dict) -> dict:
@@ -392,14 +393,17 @@ def evaluate_closed_loop(
     progress: bool = True,
     u_source: str = "network",
     on_result=None,
-    v_converged: float | None = None,
+    control: dict | None = None,
 ) -> dict:
     """Run the protocol's trajectories (the first ``limit``); ``on_result(partial_output)`` is called after
-    each trajectory with the output so far (the command uses it to keep the JSON file current)."""
+    each trajectory with the output so far (the command uses it to keep the JSON file current).
+    ``control``: ``ControlConfig`` field overrides for the network policy (the oracle keeps its own)."""
+    if control and not oracle:
+        ControlConfig(**control)  # fail here, with the field's message, not inside a worker
     trs = trajectories(protocol)
     if limit is not None:
         trs = trs[:limit]
-    args = (model, oracle, asdict(protocol), 1, u_source, v_converged)
+    args = (model, oracle, asdict(protocol), 1, u_source, control)
     t0 = time.monotonic()
     results = []
     sink = None if progress else open("/dev/null", "w")
@@ -420,7 +424,7 @@ def evaluate_closed_loop(
                 bar.update(1)
                 if on_result is not None:
                     on_result(_output(results, protocol, oracle, model, limit, u_source, workers, t0,
-                                      len(trs)))
+                                      len(trs), control))
                 if quiet_tty:  # a log file gets one line per trajectory instead of a progress bar
                     ok = sum(x["success"] for x in results)
                     gss = 100 * ok / len(results)
@@ -430,10 +434,10 @@ def evaluate_closed_loop(
             if pool is not None:
                 pool.terminate()
                 pool.join()
-    return _output(results, protocol, oracle, model, limit, u_source, workers, t0, len(trs))
+    return _output(results, protocol, oracle, model, limit, u_source, workers, t0, len(trs), control)
 
 
-def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_total) -> dict:
+def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_total, control=None) -> dict:
     results = sorted(results, key=lambda r: r["index"])
     return {
         "protocol": asdict(protocol),
@@ -441,12 +445,28 @@ def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_to
         "model": model,
         "limit": limit,
         "u_source": None if oracle else u_source,
+        "control_overrides": None if oracle else dict(control or {}),
         "workers": workers,
         "complete": len(results) == n_total,
         "wall_s": time.monotonic() - t0,
         "summary": aggregate(results),
         "trajectories": results,
     }
+
+
+def parse_control_overrides(items) -> dict:
+    """``["v_settle=1e-3", "k_settle=25"]`` -> ``{"v_settle": 0.001, "k_settle": 25}`` (ints stay ints)."""
+    out = {}
+    for item in items:
+        name, sep, value = str(item).partition("=")
+        if not sep or not name.strip():
+            raise click.UsageError(f"--control expects FIELD=VALUE, got {item!r}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise click.UsageError(f"--control {name}: {value!r} is not a number") from None
+        out[name.strip()] = int(v) if v.is_integer() and "." not in value and "e" not in value.lower() else v
+    return out
 
 
 @click.command("closed-loop")
@@ -482,19 +502,29 @@ def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_to
 )
 @click.option("--v-converged", type=float, default=None,
               help="Override the network policy's threshold on predicted V for convergence "
-              "(default: ControlConfig's).")
-def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path, v_converged):
+              "(default: ControlConfig's); shorthand for --control v_converged=X.")
+@click.option("--control", "control_kv", multiple=True, metavar="FIELD=VALUE",
+              help="Override a ControlConfig field of the network policy, e.g. --control v_settle=1e-3 "
+              "(repeatable; numbers only).")
+def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path, v_converged, control_kv):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
     if limit is not None and limit < 1:
         raise click.UsageError("--limit must be >= 1")
+    control = parse_control_overrides(control_kv)
+    if v_converged is not None:
+        control["v_converged"] = v_converged
+    try:
+        ControlConfig(**control)  # validate names and ranges before any worker starts
+    except (TypeError, ValueError) as e:
+        raise click.UsageError(f"--control: {e}") from None
     def save(out):  # after every trajectory: an interrupted run keeps what it measured
         atomic_write_text(json_path, json.dumps(out, indent=1))
 
     out = evaluate_closed_loop(
         model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit, u_source=u_source, on_result=save,
-        v_converged=v_converged,
+        control=control,
     )
     save(out)
     name = "oracle" if oracle else Path(model).name

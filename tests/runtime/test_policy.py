@@ -46,6 +46,26 @@ def test_postprocess_momentum_and_statuses():
     assert pol.postprocess(*bad).status == "stopped"
 
 
+def test_settled_arm_converges_only_when_enabled():
+    """V between v_converged and v_settle with a command below qd_settle: converged after k_settle
+    frames when the rule is on, tracking forever when it is off, and never while the command is fast."""
+    slow_u = np.full(6, 0.004)  # rad/s
+    low = grid_with_targets([([(1, 1)], 0.003, slow_u)])
+    fast = grid_with_targets([([(1, 1)], 0.003, np.full(6, 0.5))])
+    base = dict(eta=0.0, gain=1.0, v_converged=1e-4, k_converged=2, qdd_max=np.full(6, 1000.0))
+    off = Policy(make_meta(grid=GRID), control=ControlConfig(**base))
+    assert all(off.postprocess(*low).status == "tracking" for _ in range(50))
+    on = Policy(make_meta(grid=GRID), control=ControlConfig(**base, v_settle=0.005, qd_settle=0.01, k_settle=3))
+    assert [on.postprocess(*low).status for _ in range(3)] == ["tracking", "tracking", "converged"]
+    on.reset()
+    assert all(on.postprocess(*fast).status == "tracking" for _ in range(20))
+    high = grid_with_targets([([(1, 1)], 0.006, slow_u)])  # V above v_settle
+    on.reset()
+    assert all(on.postprocess(*high).status == "tracking" for _ in range(20))
+    with pytest.raises(ValueError, match="qd_settle"):
+        ControlConfig(qd_settle=0.0)
+
+
 def test_step_on_onnx_graph(const_model):
     ioc, V, u = grid_with_targets(TWO)
     pol = Policy.load(const_model(ioc, V, u), threads=1)

@@ -77,3 +77,26 @@ def test_two_trajectory_oracle_run_and_scene_reuse():
     tr = trajectories(PROTOCOLS["table3"])[1]
     r1, r2 = ev.run(tr), ev.run(tr)
     assert r1.success and r2.success and r1.frames == r2.frames and r1.protective_stops == 0
+
+
+def test_control_overrides_parse_and_validate(tmp_path):
+    import click
+    from click.testing import CliRunner
+
+    from lyrn_train.closed_loop import closed_loop_cmd, parse_control_overrides
+
+    assert parse_control_overrides(["v_settle=1e-3", "k_settle=25", "qd_settle=0.02"]) == {
+        "v_settle": 1e-3,
+        "k_settle": 25,
+        "qd_settle": 0.02,
+    }
+    assert isinstance(parse_control_overrides(["k_settle=25"])["k_settle"], int)
+    for bad in (["v_settle"], ["=1"], ["v_settle=abc"]):
+        with pytest.raises(click.UsageError):
+            parse_control_overrides(bad)
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"x")
+    for args in (["--control", "nope=1"], ["--control", "qd_settle=-1"]):
+        r = CliRunner().invoke(closed_loop_cmd, ["--model", str(model), "--json", str(tmp_path / "o.json"), *args])
+        assert r.exit_code == 2 and "--control" in r.output, r.output
+    assert not (tmp_path / "o.json").exists()
