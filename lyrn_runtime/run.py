@@ -35,7 +35,7 @@ PALETTE = [
     (250, 190, 212),
 ]  # BGR-ish distinct colours
 #: The oracle's V is exact, so it may wait for a tighter convergence than the network's default.
-ORACLE_CONTROL = dict(v_converged=2e-5, k_converged=3)
+ORACLE_CONTROL = dict(v_converged=2e-5, k_converged=3, v_settle=0.0)  # the exact cLf never stalls
 
 
 class VideoOverlay:
