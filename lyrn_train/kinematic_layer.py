@@ -28,7 +28,8 @@ from lyrn_runtime.kinematics import DH_A, DH_ALPHA, DH_D, T_FLANGE_TCP
 #: leaves M within 10 % of J^-1 where sigma_min(J) >= 0.1.
 PINV_DAMPING = 1e-3
 #: Newton-Schulz iterations: an eigen-direction's residual from X0 = I / trace(A) shrinks as
-#: (1 - lam / trace)^(2^k); with trace(A) <= ~10 and lam >= lam2, 28 iterations reach float32 precision.
+#: (1 - lam / trace)^(2^k); with trace(A) <= ~10 and lam >= lam2 that is below 1e-16 after 19 iterations,
+#: so 28 leave margin (the tests compare with ``np.linalg.solve`` to 1e-9, in float64).
 PINV_ITERATIONS = 28
 #: Length of ``kinematic_features``: [sin q, cos q] 12, tcp position 3, tcp rotation 9.
 KIN_FEATURE_DIM = 24
