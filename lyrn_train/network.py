@@ -22,7 +22,8 @@ H = ``preset.head_hidden``.
   fixed layer maps to joint velocities, ``u = M(q) w`` with ``M`` the damped pseudo-inverse of the TCP
   Jacobian. The graph still takes (image, q) and returns (ioc, V, u); it only no longer has to learn
   forward kinematics and the Jacobian's inverse from data.
-- Only ONNX-friendly ops: conv, batch norm, relu, max/avg pool, nearest resize, add, sigmoid.
+- Only ONNX-friendly ops: conv, batch norm, relu, max/avg pool, nearest resize, add, sigmoid; the kinematic
+  head adds sin, cos, matmul, slice, concat and casts to float64 and back.
 """
 
 from __future__ import annotations
