@@ -243,6 +243,11 @@ class _ControlState:
         self.reset()
         return Command(qd=np.zeros(6), clf=None, status="stopped", reason=reason, **kw)
 
+    def _converged(self, u_hat: np.ndarray, clf: float, reason: str, **kw) -> Command:
+        """Zero command and cleared momentum: the reach is over."""
+        self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
+        return Command(qd=np.zeros(6), clf=clf, status="converged", u_hat=u_hat, reason=reason, **kw)
+
     def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None, **kw) -> Command:
         cfg = self.control
         if u_hat is None:
@@ -254,29 +259,14 @@ class _ControlState:
             )
         self.n_below = self.n_below + 1 if clf < cfg.v_converged else 0
         if self.n_below >= cfg.k_converged:
-            self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
-            return Command(
-                qd=np.zeros(6),
-                clf=clf,
-                status="converged",
-                u_hat=u_hat,
-                reason=f"V < {cfg.v_converged:g} for {self.n_below} frames",
-                **kw,
-            )
+            return self._converged(u_hat, clf, f"V < {cfg.v_converged:g} for {self.n_below} frames", **kw)
         qd, self.u_bar = command(u_hat, self.u_bar, self.qd_prev, cfg, dt)
         settled = cfg.v_settle > 0.0 and clf < cfg.v_settle and float(np.max(np.abs(qd))) < cfg.qd_settle
         self.n_settled = self.n_settled + 1 if settled else 0
         if self.n_settled >= cfg.k_settle:
-            self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
-            return Command(
-                qd=np.zeros(6),
-                clf=clf,
-                status="converged",
-                u_hat=u_hat,
-                reason=f"settled: V < {cfg.v_settle:g} and max|qd| < {cfg.qd_settle:g} rad/s "
-                f"for {self.n_settled} frames",
-                **kw,
-            )
+            reason = (f"settled: V < {cfg.v_settle:g} and max|qd| < {cfg.qd_settle:g} rad/s "
+                      f"for {self.n_settled} frames")
+            return self._converged(u_hat, clf, reason, **kw)
         self.qd_prev = qd
         return Command(qd=qd, clf=clf, status="tracking", u_hat=u_hat, **kw)
 
