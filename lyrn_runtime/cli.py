@@ -11,6 +11,7 @@ import click
 _COMMANDS = {
     "bench": ("lyrn_runtime.bench:bench_cmd", "Latency of every runtime stage and of the clustering."),
     "calibrate": ("calibration.cli:calibrate", "Calibrate camera intrinsics, camera pose and table height."),
+    "dagger": ("lyrn_train.dagger:dagger_cmd", "Label the states a policy visits in closed loop (DAgger)."),
     "datagen": ("lyrn_train.datagen:datagen_cmd", "Generate a labelled dataset in the simulator."),
     "evaluate": ("lyrn_runtime.cli:evaluate", "Offline (Table I) and closed-loop (Table III) evaluation."),
     "export": ("lyrn_train.export:export_cmd", "Export a checkpoint's single-branch network to ONNX."),

@@ -218,27 +218,23 @@ def shard_is_complete(path: Path) -> int | None:
 _WORKER: dict = {}
 
 
-def _worker_init(cfg_dict: dict):
-    _WORKER["sampler"] = SceneSampler(config_from_dict(cfg_dict))
+def _worker_init(sampler_cls, cfg):
+    _WORKER["sampler"] = sampler_cls(cfg)
 
 
 def _worker_shard(args) -> tuple[int, int]:
     i, out = args
-    sampler: SceneSampler = _WORKER["sampler"]
+    sampler = _WORKER["sampler"]
     samples = [s for idx in shard_scenes(sampler.cfg, i) for s in sampler.scene_samples(idx)]
+    if not samples:
+        raise RuntimeError(f"shard {i} produced no sample (scenes {list(shard_scenes(sampler.cfg, i))})")
     write_npz_atomic(Path(out) / shard_name(i), stack_samples(samples))
     return i, len(samples)
 
 
-def config_from_dict(d: dict) -> DatagenConfig:
-    d = dict(d)
-    d["start"] = StartPoseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["start"].items()})
-    d["rollout"] = RolloutConfig(**d["rollout"])
-    d["mugs"] = tuple(d["mugs"])
-    return DatagenConfig(**d)
-
-
-def build_manifest(cfg: DatagenConfig, calib, shards: list[dict], complete: bool) -> dict:
+def build_manifest(cfg, calib, shards: list[dict], complete: bool) -> dict:
+    """The dataset's manifest.json (format in docs/DESIGN.md); ``cfg`` is a ``DatagenConfig`` or any config
+    with the same ``preset``, ``k_max``, ``seed``, ``scenes``, ``val_every``, ``to_dict`` and ``digest``."""
     p = get_preset(cfg.preset)
     n_val_scenes = sum(1 for i in range(cfg.scenes) if i % cfg.val_every == cfg.val_every - 1)
     return {
@@ -262,7 +258,7 @@ def build_manifest(cfg: DatagenConfig, calib, shards: list[dict], complete: bool
         "config_digest": cfg.digest(),
         "seed": cfg.seed,
         "n_scenes": cfg.scenes,
-        "samples_per_scene": cfg.samples_per_scene,
+        "samples_per_scene": getattr(cfg, "samples_per_scene", None),
         "split": {
             "rule": f"scene_index % {cfg.val_every} == {cfg.val_every - 1} -> val",
             "val_scenes": n_val_scenes,
@@ -275,8 +271,19 @@ def build_manifest(cfg: DatagenConfig, calib, shards: list[dict], complete: bool
     }
 
 
-def generate(cfg: DatagenConfig, out: str | os.PathLike, workers: int = 1, progress: bool = True) -> dict:
-    """Generate (or resume) the dataset ``out``; returns the manifest."""
+def generate(
+    cfg: DatagenConfig,
+    out: str | os.PathLike,
+    workers: int = 1,
+    progress: bool = True,
+    sampler_cls=None,
+    label: str = "datagen",
+) -> dict:
+    """Generate (or resume) the dataset ``out``; returns the manifest. ``sampler_cls(cfg)`` builds one
+    worker's sampler, whose ``scene_samples(index)`` lists the samples of scene ``index`` (default
+    ``SceneSampler``; ``lyrn_train.dagger`` passes its closed-loop collector). The progress bar counts
+    scenes."""
+    sampler_cls = SceneSampler if sampler_cls is None else sampler_cls
     from calibration.io import load as load_calibration
 
     out = Path(out)
@@ -307,30 +314,29 @@ def generate(cfg: DatagenConfig, out: str | os.PathLike, workers: int = 1, progr
         ]
 
     atomic_write_text(mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1))
-    total = cfg.scenes * cfg.samples_per_scene
     t0 = time.monotonic()
     produced = 0
     with click.progressbar(
-        length=total,
-        label="datagen",
+        length=cfg.scenes,
+        label=label,
         show_pos=True,
         file=None if progress else open(os.devnull, "w"),
         item_show_func=lambda r: r,
     ) as bar:
-        bar.update(sum(done.values()))
+        bar.update(sum(len(shard_scenes(cfg, i)) for i in done))
         if workers <= 1:
-            _worker_init(cfg.to_dict())
+            _worker_init(sampler_cls, cfg)
             results = (_worker_shard((i, str(out))) for i in todo)
             pool = None
         else:
-            pool = mp.get_context("fork").Pool(workers, initializer=_worker_init, initargs=(cfg.to_dict(),))
+            pool = mp.get_context("fork").Pool(workers, initializer=_worker_init, initargs=(sampler_cls, cfg))
             results = pool.imap_unordered(_worker_shard, [(i, str(out)) for i in todo])
         try:
             for i, n in results:
                 done[i] = n
                 produced += n
                 bar.current_item = f"{produced / max(time.monotonic() - t0, 1e-9):.1f} samples/s"
-                bar.update(n)
+                bar.update(len(shard_scenes(cfg, i)))
                 atomic_write_text(
                     mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1)
                 )

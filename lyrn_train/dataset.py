@@ -61,23 +61,39 @@ def read_manifest(folder: str | Path) -> dict:
 
 class LyrnDataset:
     """All samples of one split in memory: ``image`` (N, S_in, S_in, 3) uint8 RGB, ``q`` (N, 6),
-    ``V`` (N, K), ``u`` (N, K, 6), ``ioc`` (N, S, S), ``owner`` (N, S, S) int8, ``JtQJ`` (N, 6, 6)."""
+    ``V`` (N, K), ``u`` (N, K, 6), ``ioc`` (N, S, S), ``owner`` (N, S, S) int8, ``JtQJ`` (N, 6, 6).
+
+    ``folder`` may be a sequence of dataset folders (e.g. the offline data and a ``lyrn dagger`` folder):
+    their samples are concatenated in the given order; they must share the input size and grid, and K is
+    the largest ``K_max`` among them (NaN-padded, like a scene with fewer mugs). ``manifest`` is the first
+    folder's, ``manifests`` all of them."""
 
     def __init__(
         self,
-        folder: str | Path,
+        folder: str | Path | list | tuple,
         split: str = "train",
         preset: Preset | None = None,
         max_samples: int | None = None,
     ):
         if split not in SPLITS:
             raise DatasetError(f"split must be one of {sorted(SPLITS)}, got {split!r}")
-        self.folder, self.split = Path(folder), split
-        self.manifest = read_manifest(folder)
+        folders = [folder] if isinstance(folder, (str, Path)) else list(folder)
+        if not folders:
+            raise DatasetError("no dataset folder given")
+        self.folders, self.split = [Path(f) for f in folders], split
+        self.folder = self.folders[0]
+        self.manifests = [read_manifest(f) for f in self.folders]
+        self.manifest = self.manifests[0]
         self.input_size, self.grid = int(self.manifest["input_size"]), int(self.manifest["grid"])
+        for f, m in zip(self.folders, self.manifests, strict=True):
+            if (int(m["input_size"]), int(m["grid"])) != (self.input_size, self.grid):
+                raise DatasetError(
+                    f"dataset {f} has input_size {m['input_size']}, grid {m['grid']}; {self.folder} has "
+                    f"{self.input_size}, {self.grid}: datasets for one model must share both"
+                )
         if preset is not None and (preset.input_size, preset.grid) != (self.input_size, self.grid):
             raise DatasetError(
-                f"dataset {folder} has input_size {self.input_size}, grid {self.grid}; "
+                f"dataset {self.folder} has input_size {self.input_size}, grid {self.grid}; "
                 f"preset {preset.name!r} needs {preset.input_size}, {preset.grid}"
             )
         self.arrays = self._load(max_samples)
@@ -86,20 +102,23 @@ class LyrnDataset:
         """Two passes: count this split's samples per shard (reads only ``split``), then fill
         preallocated arrays shard by shard (peak memory = final size + one shard)."""
         code = SPLITS[self.split]
-        shards = [self.folder / sh["name"] for sh in self.manifest["shards"]]
-        missing = [p.name for p in shards if not p.is_file()]
+        pairs = zip(self.folders, self.manifests, strict=True)
+        shards = [f / sh["name"] for f, m in pairs for sh in m["shards"]]
+        missing = [str(p) for p in shards if not p.is_file()]
         if missing:
-            raise DatasetError(f"dataset {self.folder}: shards in manifest.json are missing: {missing[:5]}")
-        keeps, total = [], 0
+            raise DatasetError(f"shards listed in manifest.json are missing: {missing[:5]}")
+        keeps, total, K = [], 0, 0
         for path in shards:
             with np.load(path, allow_pickle=False) as z:
                 keep = np.flatnonzero(z["split"] == code)
+                K = max(K, int(z["V"].shape[1]))
             if max_samples is not None:
                 keep = keep[: max(0, max_samples - total)]
             keeps.append(keep)
             total += keep.size
         if total == 0:
-            raise DatasetError(f"dataset {self.folder} has no {self.split!r} samples")
+            names = ", ".join(str(f) for f in self.folders)
+            raise DatasetError(f"dataset {names} has no {self.split!r} samples")
         out, filled = None, 0
         for path, keep in zip(shards, keeps, strict=True):
             if keep.size == 0:
@@ -108,8 +127,13 @@ class LyrnDataset:
                 chunk = {k: z[k][keep] for k in _ARRAYS}
             if out is None:
                 out = {k: np.empty((total,) + v.shape[1:], v.dtype) for k, v in chunk.items()}
+                out["V"] = np.full((total, K), np.nan, np.float32)
+                out["u"] = np.full((total, K, 6), np.nan, np.float32)
             for k, v in chunk.items():
-                out[k][filled : filled + keep.size] = v
+                if k in ("V", "u"):
+                    out[k][filled : filled + keep.size, : v.shape[1]] = v
+                else:
+                    out[k][filled : filled + keep.size] = v
             filled += keep.size
         return out
 

@@ -19,6 +19,7 @@ from lyrn_runtime.se3 import rotvec_to_matrix
 PURPOSE_TRAIN = 0
 PURPOSE_EVAL = 1
 PURPOSE_DYNAMIC = 2
+PURPOSE_DAGGER = 3  # closed-loop data collection (lyrn_train.dagger): training scenes of their own
 
 #: tool pointing straight down (tcp z = -base z), tcp x = base x
 R_TOOL_DOWN = np.diag([1.0, -1.0, -1.0])

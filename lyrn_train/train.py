@@ -39,7 +39,7 @@ from lyrn_train.presets import get_preset
 @dataclass
 class TrainConfig:
     preset: str = "edge"
-    data: str = ""  # dataset folder
+    data: str | tuple = ""  # dataset folder, or several (concatenated, e.g. offline + ``lyrn dagger`` data)
     out: str = ""  # output folder
     epochs: int = 30
     batch_size: int = 64
@@ -55,9 +55,15 @@ class TrainConfig:
     max_samples_per_epoch: int | None = None
     val_max_samples: int | None = None  # evaluate on the first N validation samples only
     pretrained: str | None = None  # local torchvision resnet18 state dict
+    init: str | None = None  # checkpoint whose weights start this run (fine-tuning); optimiser starts fresh
 
     def __post_init__(self):
         get_preset(self.preset)
+        if isinstance(self.data, (list, tuple)):
+            self.data = str(self.data[0]) if len(self.data) == 1 else tuple(str(d) for d in self.data)
+        if self.init is not None and self.pretrained is not None:
+            raise ValueError("TrainConfig: give init (a lyrn checkpoint) or pretrained (a backbone), "
+                             "not both")
         positive = {
             "epochs": self.epochs,
             "batch_size": self.batch_size,
@@ -144,6 +150,16 @@ class _Dist:
 def build_model(cfg: TrainConfig) -> LyrnNet:
     torch.manual_seed(cfg.seed)
     model = LyrnNet(get_preset(cfg.preset))
+    if cfg.init:
+        ck = torch.load(cfg.init, map_location="cpu", weights_only=True)
+        preset = ck.get("config", {}).get("preset", {})
+        if preset != model.preset.to_dict():
+            raise click.ClickException(
+                f"--init {cfg.init} holds a {preset.get('name', '?')!r} model whose preset differs from "
+                f"{cfg.preset!r} ({preset} against {model.preset.to_dict()})"
+            )
+        model.load_state_dict(ck["model"])
+        click.echo(f"init: weights of {cfg.init} (epoch {ck.get('epoch')})", err=True)
     if cfg.pretrained:
         rep = load_pretrained_backbone(model, cfg.pretrained)
         click.echo(
@@ -156,7 +172,8 @@ def build_model(cfg: TrainConfig) -> LyrnNet:
 
 
 def make_checkpoint(
-    model, opt, cfg: TrainConfig, epoch: int, step: int, metrics: dict, best: float, manifest
+    model, opt, cfg: TrainConfig, epoch: int, step: int, metrics: dict, best: float, manifest,
+    extra_manifests=(),
 ):
     keep = ("version", "preset", "input_size", "grid", "seed", "n_scenes", "counts", "crop", "full_size",
             "clf", "config_digest")
@@ -165,6 +182,7 @@ def make_checkpoint(
         "train": asdict(cfg),
         "loss": asdict(cfg.loss_config()),
         "dataset": {k: manifest[k] for k in keep if k in manifest},
+        "extra_datasets": [{k: m[k] for k in keep if k in m} for m in extra_manifests],
     }
     return {
         "model": model.state_dict(),
@@ -257,7 +275,8 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
             metrics = offline_metrics(model, val_ds, batch_size=cfg.batch_size, device=dist.device)
             best_now = metrics["score"] < best
             best = min(best, metrics["score"])
-            ck = make_checkpoint(model, opt, cfg, epoch, step, metrics, best, train_ds.manifest)
+            ck = make_checkpoint(model, opt, cfg, epoch, step, metrics, best, train_ds.manifest,
+                                 train_ds.manifests[1:])
             save_checkpoint(out / "last.pt", ck)
             if best_now:
                 save_checkpoint(out / "best.pt", ck)
@@ -309,8 +328,9 @@ def _default(name: str):
 @click.option(
     "--data",
     type=click.Path(file_okay=False),
-    default=None,
-    help="Dataset folder written by 'lyrn datagen' (required unless --resume).",
+    multiple=True,
+    help="Dataset folder written by 'lyrn datagen' or 'lyrn dagger' (required unless --resume); repeat "
+    "it to train on the union.",
 )
 @click.option(
     "--out",
@@ -374,6 +394,12 @@ def _default(name: str):
     default=None,
     help="Local torchvision resnet18 state dict (.pth) for the backbone; nothing is downloaded.",
 )
+@click.option(
+    "--init",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="Start from this checkpoint's weights (fine-tuning, e.g. on DAgger data); a fresh optimiser.",
+)
 @click.option("--no-augment", is_flag=True, default=False, help="Disable the paper IV-C augmentation.")
 @click.option(
     "--max-minutes",
@@ -395,7 +421,7 @@ def _default(name: str):
 )
 def train_cmd(out, resume, no_augment, **opts):
     """Train a LyRN network (paper IV-C) on a dataset; writes OUT/log.jsonl, OUT/last.pt, OUT/best.pt."""
-    given = {k: v for k, v in opts.items() if v is not None}
+    given = {k: v for k, v in opts.items() if v is not None and v != ()}
     if no_augment:
         given["augment"] = False
     if resume:

@@ -54,7 +54,7 @@ def synth_samples(n: int, preset_name: str = "tiny", seed: int = 0, K: int = 3) 
             w = int(rng.integers(2 * st, 3 * st))
             x0, y0 = rng.integers(0, size - w, size=2)
             box = (x0, y0, x0 + w, y0 + w)
-            d["image"][i, y0 : y0 + w, x0 : x0 + w] = colours[k]
+            d["image"][i, y0 : y0 + w, x0 : x0 + w] = colours[k % len(colours)]
             c = np.array([x0 + w / 2, y0 + w / 2]) / size
             d["V"][i, k] = 0.5 * (c[0] ** 2 + c[1]) + 0.1 * np.sin(d["q"][i, 0])
             d["u"][i, k] = np.concatenate([c - 0.5, 0.3 * np.cos(d["q"][i, :4])])
@@ -66,11 +66,11 @@ def synth_samples(n: int, preset_name: str = "tiny", seed: int = 0, K: int = 3) 
 
 
 def write_dataset(
-    folder, n: int = 40, preset_name: str = "tiny", seed: int = 0, shard_size: int = 16
+    folder, n: int = 40, preset_name: str = "tiny", seed: int = 0, shard_size: int = 16, K: int = 3
 ) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     p = get_preset(preset_name)
-    d = synth_samples(n, preset_name, seed)
+    d = synth_samples(n, preset_name, seed, K=K)
     shards = []
     for j, i0 in enumerate(range(0, n, shard_size)):
         name = f"shard-{j:05d}.npz"
@@ -83,7 +83,7 @@ def write_dataset(
         "preset": preset_name,
         "input_size": p.input_size,
         "grid": p.grid,
-        "K_max": 3,
+        "K_max": K,
         "channel_order": "RGB",
         "seed": seed,
         "n_scenes": n,

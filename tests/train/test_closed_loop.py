@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lyrn_train.closed_loop import PROTOCOLS, aggregate, markdown_table, trajectories
-from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
+from lyrn_train.sampling import PURPOSE_DAGGER, PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
 
 
 def test_table3_has_400_trajectories_10_scenes_per_count():
@@ -27,6 +27,7 @@ def test_evaluation_seeds_never_meet_training_seeds():
     eval_seeds = {t.scene_seed for t in trajectories(PROTOCOLS["table3"])}
     eval_seeds |= {t.scene_seed for t in trajectories(PROTOCOLS["dynamic"])}
     train = {scene_seed(base, i, PURPOSE_TRAIN) for base in range(3) for i in range(20000)}
+    train |= {scene_seed(base, i, PURPOSE_DAGGER) for base in range(3) for i in range(5000)}  # lyrn dagger
     assert not eval_seeds & train
 
 

@@ -104,3 +104,25 @@ def test_fused_colour_jitter_equals_step_by_step():
         R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
         z = np.tensordot(np.linalg.inv(yiq) @ R @ yiq, z, 1)
         np.testing.assert_allclose(y[b].numpy(), np.clip(z, 0, 1), atol=1e-5)
+
+
+def test_several_folders_concatenate_in_order_with_nan_padded_instances(tmp_path, dataset_writer):
+    a = dataset_writer(tmp_path / "a", n=20, seed=1, K=3)
+    b = dataset_writer(tmp_path / "b", n=10, seed=2, K=4)
+    ds = LyrnDataset([tmp_path / "a", tmp_path / "b"], "train")
+    na, nb = int((a["split"] == 0).sum()), int((b["split"] == 0).sum())
+    assert len(ds) == na + nb and ds.arrays["V"].shape == (na + nb, 4)
+    np.testing.assert_array_equal(ds.arrays["q"][:na], a["q"][a["split"] == 0])
+    np.testing.assert_array_equal(ds.arrays["q"][na:], b["q"][b["split"] == 0])
+    np.testing.assert_array_equal(ds.arrays["V"][:na, :3], a["V"][a["split"] == 0])
+    assert np.isnan(ds.arrays["V"][:na, 3]).all() and np.isnan(ds.arrays["u"][:na, 3]).all()
+    np.testing.assert_array_equal(ds.arrays["u"][na:], b["u"][b["split"] == 0])
+    assert [m["seed"] for m in ds.manifests] == [1, 2] and ds.manifest["seed"] == 1
+    assert torch.isfinite(ds.batch(np.arange(len(ds)))["V_cell"]).all()
+
+
+def test_folders_of_different_grids_are_refused(tmp_path, dataset_writer):
+    dataset_writer(tmp_path / "a", n=8)
+    dataset_writer(tmp_path / "b", n=8, preset_name="edge")
+    with pytest.raises(DatasetError, match="must share both"):
+        LyrnDataset([tmp_path / "a", tmp_path / "b"])

@@ -1,6 +1,7 @@
 import dataclasses
 import json
 
+import click
 import numpy as np
 import pytest
 import torch
@@ -119,3 +120,36 @@ def test_cli_train_then_evaluate(tiny_data, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert torch.load(tmp_path / "o" / "last.pt", weights_only=True)["config"]["train"]["seed"] == 3
+
+
+def test_init_starts_from_a_checkpoint_and_refuses_another_preset(tiny_data, tmp_path):
+    from lyrn_train.train import build_model
+
+    train(_cfg(tiny_data, tmp_path / "a", epochs=1), show_progress=False)
+    ck = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
+    fresh = build_model(_cfg(tiny_data, tmp_path / "b", seed=5))
+    assert any(not torch.equal(v, fresh.state_dict()[k]) for k, v in ck["model"].items())
+    init = build_model(_cfg(tiny_data, tmp_path / "b", seed=5, init=str(tmp_path / "a" / "last.pt")))
+    for k, v in ck["model"].items():
+        assert torch.equal(v, init.state_dict()[k]), k
+    other = _cfg(tiny_data, tmp_path / "c", preset="edge", init=str(tmp_path / "a" / "last.pt"))
+    with pytest.raises(click.ClickException, match="preset differs"):
+        build_model(other)
+    with pytest.raises(ValueError, match="not both"):
+        TrainConfig(init="x.pt", pretrained="y.pth")
+
+
+def test_cli_trains_on_two_folders_from_an_init(tiny_data, tmp_path, dataset_writer):
+    dataset_writer(tmp_path / "extra", n=20, seed=7)
+    train(_cfg(tiny_data, tmp_path / "a", epochs=1), show_progress=False)
+    args = ["--preset", "tiny", "--data", str(tiny_data), "--data", str(tmp_path / "extra"),
+            "--out", str(tmp_path / "ft"), "--epochs", "1", "--batch-size", "8", "--threads", "1",
+            "--init", str(tmp_path / "a" / "last.pt")]
+    r = CliRunner().invoke(train_cmd, args)
+    assert r.exit_code == 0, r.output
+    ck = torch.load(tmp_path / "ft" / "last.pt", weights_only=True)
+    assert ck["config"]["train"]["data"] == (str(tiny_data), str(tmp_path / "extra"))
+    assert ck["config"]["train"]["init"] == str(tmp_path / "a" / "last.pt")
+    assert [d["seed"] for d in ck["config"]["extra_datasets"]] == [7]
+    row = json.loads((tmp_path / "ft" / "log.jsonl").read_text().splitlines()[0])
+    assert row["samples"] == 32 + 16  # both training splits

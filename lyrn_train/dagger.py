@@ -1,0 +1,246 @@
+"""Closed-loop data aggregation (DAgger; Ross, Gordon and Bagnell, AISTATS 2011) for the reaching policy.
+
+Why: ``lyrn datagen`` places every sample on a rollout of the *ground-truth* cLf controller. In closed
+loop the network's own errors take the arm off those rollouts, into states the data never showed: the
+shipped model's V_hat reads 3-10x low a few centimetres from the goal, so the arm stops or crawls there
+(exports/lyrn-edge.md, failure modes). DAgger closes that gap: run the trained policy, record the states
+*it* visits, label them with the exact cLf (the expert), add them to the data and train again.
+
+What one scene does (seeded by ``scene_seed(seed, index, PURPOSE_DAGGER)``, a stream disjoint from the
+offline data and from both evaluation protocols): 1-3 mugs and clutter from the simulator's scene sampler;
+``starts_per_scene`` start poses from the data generator's sampler; from each, the ONNX ``Policy`` is run
+closed loop at ``1 / dt`` Hz on the rendered camera frames (the frame through the runtime's own
+preprocessing is what is stored) and its command is integrated kinematically, ``q += dt * qd`` (the data
+generator's rollout model). Every ``record_every`` frames the state is recorded, unless the arm has moved
+less than ``min_dq`` rad (any joint) since the last record; the last state of a trajectory (converged,
+stopped, in collision next, or the time limit) is always recorded, because a false convergence is the
+state that most needs a label. Labels are ``datagen.instance_labels`` for every instance, the same
+IoC/owner maps and ``J^T Q J`` as the offline data: the output folder is a regular dataset
+(``lyrn train --data OFFLINE --data THIS --init CKPT`` fine-tunes on the union).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import click
+import numpy as np
+
+from lyrn_runtime.lyapunov import jtqj
+from lyrn_runtime.preprocess import CropResize, preprocess
+from lyrn_train.datagen import generate, instance_labels
+from lyrn_train.labels import ioc_and_owner, mug_box_input
+from lyrn_train.presets import get_preset
+from lyrn_train.sampling import PURPOSE_DAGGER, StartPoseConfig, sample_start_q, scene_seed
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """Closed-loop collection with a trained ONNX policy (units: s, rad)."""
+
+    model: str  # ONNX file from ``lyrn export``
+    preset: str  # the model's preset (its metadata's lyrn.preset): the dataset's input size and grid
+    model_sha256: str = ""  # provenance; part of the digest, so a resume with another model is refused
+    scenes: int = 200
+    starts_per_scene: int = 2
+    seed: int = 0
+    mugs: tuple = (1, 3)  # instances per scene, inclusive (the offline data's range)
+    max_time: float = 10.0  # s of closed loop per trajectory
+    dt: float = 0.02  # s, frame period (the evaluation's 50 Hz)
+    record_every: int = 10  # frames between records (5 Hz at 50 Hz)
+    min_dq: float = 0.005  # rad: a record needs the arm to have moved this much (max over joints)
+    scenes_per_shard: int = 10
+    val_every: int = 10  # scene i is validation when i % val_every == val_every - 1
+    threads: int = 1  # onnxruntime threads per worker
+    start: StartPoseConfig = field(default_factory=StartPoseConfig)
+
+    def __post_init__(self):
+        get_preset(self.preset)
+        if self.scenes < 1 or self.starts_per_scene < 1 or self.scenes_per_shard < 1:
+            raise ValueError(
+                f"scenes, starts_per_scene and scenes_per_shard must be >= 1, got "
+                f"{self.scenes}, {self.starts_per_scene}, {self.scenes_per_shard}"
+            )
+        if not (1 <= self.mugs[0] <= self.mugs[1] <= 4):
+            raise ValueError(f"mugs must be (lo, hi) with 1 <= lo <= hi <= 4, got {self.mugs}")
+        if not (0 < self.dt <= 0.2) or self.max_time < self.dt:
+            raise ValueError(
+                f"need 0 < dt <= 0.2 s and max_time >= dt, got dt={self.dt}, max_time={self.max_time}"
+            )
+        if self.record_every < 1 or self.min_dq < 0 or self.threads < 1:
+            raise ValueError(
+                f"need record_every >= 1, min_dq >= 0, threads >= 1; got "
+                f"{self.record_every}, {self.min_dq}, {self.threads}"
+            )
+
+    @property
+    def k_max(self) -> int:
+        return self.mugs[1]
+
+    @property
+    def n_shards(self) -> int:
+        return -(-self.scenes // self.scenes_per_shard)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+    def digest(self) -> str:
+        d = self.to_dict()
+        d.pop("model")  # the file's content counts, not where it lies
+        d.pop("threads")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def followed_instance(cmd, owner: np.ndarray, V_true: np.ndarray) -> int:
+    """The instance under the chosen cluster (majority owner of its cells), else the one with least V."""
+    if cmd.chosen is not None and cmd.cells.shape[0]:
+        cells = cmd.cells[cmd.labels == cmd.chosen]
+        own = owner[cells[:, 0], cells[:, 1]]
+        own = own[own >= 0]
+        if own.size:
+            return int(np.bincount(own).argmax())
+    return int(np.nanargmin(V_true))
+
+
+class DaggerSampler:
+    """One worker's simulator and policy; ``scene_samples(index)`` runs that scene's trajectories."""
+
+    def __init__(self, cfg: DaggerConfig, scene=None, policy=None):
+        from lyrn_runtime.policy import Policy
+        from lyrn_runtime.sim.scene import SimScene
+
+        self.cfg = cfg
+        self.preset = get_preset(cfg.preset)
+        self.scene = scene if scene is not None else SimScene()
+        self.policy = policy if policy is not None else Policy.load(cfg.model, threads=cfg.threads)
+        if (self.policy.meta.input_size, self.policy.meta.grid) != (self.preset.input_size, self.preset.grid):
+            raise ValueError(
+                f"model {cfg.model} has input {self.policy.meta.input_size}, grid {self.policy.meta.grid}; "
+                f"preset {cfg.preset!r} needs {self.preset.input_size}, {self.preset.grid}"
+            )
+        crop_w = self.scene.camera.calib.crop[2]
+        # the closed-loop evaluation's render scale: the frames the policy sees there
+        self.render_scale = min(1.0, max(0.1, 1.05 * self.preset.input_size / crop_w))
+        self.stats = {"trajectories": 0, "frames": 0, "records": 0, "ends": {}}
+
+    def _collides(self, q) -> bool:
+        self.scene.set_q(q)
+        return bool(self.scene.in_collision())
+
+    def scene_samples(self, index: int) -> list[dict]:
+        cfg, p = self.cfg, self.preset
+        seed = scene_seed(cfg.seed, index, PURPOSE_DAGGER)
+        rng = np.random.default_rng(seed)
+        n_mugs = int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1))
+        self.scene.reset(seed, n_mugs=n_mugs)
+        calib = self.scene.camera.calib
+        cr = CropResize(calib.crop, calib.image_size, p.input_size)
+        goals = self.scene.mug_goals()
+        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, cr) for T in self.scene.mug_poses()])
+        ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
+        ctx = dict(index=index, n_mugs=n_mugs, goals=goals, ioc=ioc, owner=owner, cr=cr)
+        out = []
+        for _ in range(cfg.starts_per_scene):
+            q0 = sample_start_q(rng, cfg.start, self._collides, calib.table_height)
+            if q0 is not None:
+                out.extend(self.trajectory(q0, **ctx))
+        return out
+
+    def trajectory(self, q0, index, n_mugs, goals, ioc, owner, cr) -> list[dict]:
+        """Run the policy from ``q0``; the recorded samples (see the module doc for the rule)."""
+        cfg = self.cfg
+        self.policy.reset()
+        q, q_last = np.array(q0, float), None
+        n_frames = int(round(cfg.max_time / cfg.dt))
+        out, end = [], "timeout"
+        for f in range(n_frames):
+            self.scene.set_q(q)
+            frame = self.scene.render(self.render_scale)
+            cmd = self.policy.step(frame, q, cfg.dt)
+            q_next = q + cfg.dt * np.asarray(cmd.qd, float)
+            final = f == n_frames - 1 or cmd.status in ("converged", "stopped")
+            collided = not final and self._collides(q_next)
+            final = final or collided
+            moved = q_last is None or float(np.max(np.abs(q - q_last))) >= cfg.min_dq
+            if final or (f % cfg.record_every == 0 and moved):
+                s = instance_labels(q, goals, cfg.k_max)
+                s.update(
+                    image=preprocess(frame, cr),
+                    q=q.astype(np.float32),
+                    n_instances=np.int8(n_mugs),
+                    ioc=ioc,
+                    owner=owner,
+                    JtQJ=jtqj(q).astype(np.float32),
+                    followed=np.int8(followed_instance(cmd, owner, s["V"])),
+                    scene_id=np.int64(index),
+                    split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
+                )
+                out.append(s)
+                q_last = q.copy()
+            self.stats["frames"] += 1
+            if final:
+                end = "collision" if collided else (cmd.status if cmd.status != "tracking" else "timeout")
+                break
+            q = q_next
+        self.stats["trajectories"] += 1
+        self.stats["records"] += len(out)
+        self.stats["ends"][end] = self.stats["ends"].get(end, 0) + 1
+        return out
+
+
+def collect(cfg: DaggerConfig, out: str | Path, workers: int = 1, progress: bool = True) -> dict:
+    """Collect (or resume) the closed-loop dataset ``out``; returns its manifest."""
+    m = generate(cfg, out, workers=workers, progress=progress, sampler_cls=DaggerSampler, label="dagger")
+    m["dagger"] = {"model": cfg.model, "model_sha256": cfg.model_sha256, "purpose": PURPOSE_DAGGER}
+    from calibration.io import atomic_write_text
+
+    atomic_write_text(Path(out) / "manifest.json", json.dumps(m, indent=1))
+    return m
+
+
+@click.command("dagger")
+@click.option("--model", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="ONNX policy to run closed loop (from 'lyrn export').")
+@click.option("--scenes", type=int, default=DaggerConfig.scenes, show_default=True, help="Number of scenes.")
+@click.option("--starts-per-scene", type=int, default=DaggerConfig.starts_per_scene, show_default=True,
+              help="Closed-loop trajectories per scene.")
+@click.option("--max-time", type=float, default=DaggerConfig.max_time, show_default=True,
+              help="Seconds of closed loop per trajectory.")
+@click.option("--record-every", type=int, default=DaggerConfig.record_every, show_default=True,
+              help="Frames between recorded states (50 Hz frames).")
+@click.option("--seed", type=int, default=DaggerConfig.seed, show_default=True,
+              help="Base seed of the scenes (stream PURPOSE_DAGGER, disjoint from datagen and evaluation).")
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@click.option("--out", type=click.Path(file_okay=False), required=True,
+              help="Dataset folder (created; resumed if it exists).")
+def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, workers, out):
+    """Run a trained policy closed loop and label the states it visits with the exact cLf (DAgger)."""
+    from lyrn_runtime.policy import Policy, PolicyLoadError
+
+    try:
+        meta = Policy.load(model, threads=1).meta
+    except PolicyLoadError as e:
+        raise click.ClickException(str(e)) from None
+    try:
+        cfg = DaggerConfig(model=str(model), preset=meta.preset, model_sha256=file_sha256(model),
+                           scenes=scenes, starts_per_scene=starts_per_scene, max_time=max_time,
+                           record_every=record_every, seed=seed)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
+    m = collect(cfg, out, workers=workers)
+    g = m["generation"]
+    click.echo(
+        f"{m['counts']['samples']} closed-loop samples from {cfg.scenes * cfg.starts_per_scene} trajectories "
+        f"in {g['seconds']:.0f} s ({workers} workers) -> {out}"
+    )

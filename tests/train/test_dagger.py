@@ -1,0 +1,109 @@
+"""Closed-loop data aggregation: a policy's visited states become a regular, correctly labelled dataset."""
+
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+pytest.importorskip("onnxruntime")
+
+from lyrn_runtime.lyapunov import clf_control, jtqj  # noqa: E402
+from lyrn_train.dagger import DaggerConfig, DaggerSampler, collect, file_sha256  # noqa: E402
+from lyrn_train.dataset import LyrnDataset  # noqa: E402
+from lyrn_train.sampling import PURPOSE_DAGGER, PURPOSE_EVAL, PURPOSE_TRAIN, scene_seed  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    from lyrn_train.export import random_model_onnx
+
+    path = tmp_path_factory.mktemp("dagger") / "tiny.onnx"
+    random_model_onnx("tiny", path)
+    return path
+
+
+def _cfg(model, **kw):
+    base = dict(model=str(model), preset="tiny", model_sha256=file_sha256(model), scenes=2,
+                starts_per_scene=1, max_time=0.3, record_every=5, min_dq=0.0, scenes_per_shard=1, val_every=2)
+    return DaggerConfig(**{**base, **kw})
+
+
+def test_dagger_seeds_are_their_own_stream():
+    dag = {scene_seed(b, i, PURPOSE_DAGGER) for b in range(3) for i in range(5000)}
+    other = {scene_seed(b, i, p) for p in (PURPOSE_TRAIN, PURPOSE_EVAL) for b in range(3)
+             for i in range(5000)}
+    assert not dag & other
+
+
+def test_collected_states_carry_exact_labels_and_load_as_a_dataset(tiny_model, tmp_path):
+    cfg = _cfg(tiny_model)
+    m = collect(cfg, tmp_path / "d", workers=1, progress=False)
+    assert m["complete"] and m["counts"]["samples"] == sum(s["n"] for s in m["shards"]) >= 2 * 3
+    assert m["dagger"]["model_sha256"] == cfg.model_sha256 and m["input_size"] == 64 and m["grid"] == 8
+    z = np.load(tmp_path / "d" / "shard-00000.npz")
+    n = z["q"].shape[0]
+    assert n == 4  # frames 0, 5 and 10 of 15, and the last frame (14), which closes the trajectory
+    # labels are the exact cLf of every instance at the recorded q
+    k_n = int(z["n_instances"][0])
+    for i in range(n):
+        q = z["q"][i].astype(float)
+        for k in range(k_n):
+            V, u = clf_control(q, z["T_base_goal"][i, k].astype(float))
+            assert z["V"][i, k] == pytest.approx(V, rel=1e-4, abs=1e-7)
+            np.testing.assert_allclose(z["u"][i, k], u, rtol=1e-4, atol=1e-6)
+        assert np.isnan(z["V"][i, k_n:]).all()
+        np.testing.assert_allclose(z["JtQJ"][i], jtqj(q), rtol=1e-4, atol=1e-6)
+    assert z["image"].shape == (n, 64, 64, 3) and z["image"].dtype == np.uint8 and z["image"].std() > 1
+    assert (z["ioc"] > 0.6).any() and 0 <= int(z["followed"][0]) < k_n
+    # a regular dataset: scene 1 of 2 is validation (val_every=2)
+    assert len(LyrnDataset(tmp_path / "d", "train")) == n and len(LyrnDataset(tmp_path / "d", "val")) >= 1
+    # resume is a no-op; another model (digest) is refused
+    assert collect(cfg, tmp_path / "d", workers=1, progress=False)["counts"] == m["counts"]
+    import click
+
+    with pytest.raises(click.ClickException, match="another config"):
+        collect(_cfg(tiny_model, model_sha256="0" * 64), tmp_path / "d", workers=1, progress=False)
+
+
+class _ConstantPolicy:
+    """A policy stub commanding a constant joint velocity."""
+
+    def __init__(self, meta, qd):
+        self.meta, self.qd = meta, np.asarray(qd, float)
+
+    def reset(self):
+        pass
+
+    def step(self, frame, q, dt):
+        from lyrn_runtime.policy import Command
+
+        assert frame.ndim == 3 and frame.dtype == np.uint8
+        moving = bool(np.any(self.qd))
+        status = "tracking" if moving else "no_target"
+        return Command(qd=self.qd.copy(), clf=0.1 if moving else None, status=status)
+
+
+def _run_stub(model, qd, **kw):
+    from lyrn_runtime.policy import Policy
+
+    cfg = _cfg(model, scenes=1, **kw)
+    s = DaggerSampler(cfg, policy=_ConstantPolicy(Policy.load(model, threads=1).meta, qd))
+    try:
+        return s.scene_samples(0), s.stats
+    finally:
+        s.scene.close()
+
+
+def test_command_is_integrated_kinematically(tiny_model):
+    qd = np.array([0.05, 0.0, 0.0, 0.0, 0.0, -0.05])
+    out, stats = _run_stub(tiny_model, qd, max_time=0.4, record_every=5)
+    assert len(out) == 5 and stats["frames"] == 20  # frames 0, 5, 10, 15 and the last (19)
+    steps = np.array([5, 5, 5, 4]) * 0.02  # s between records
+    np.testing.assert_allclose(np.diff([o["q"] for o in out], axis=0), steps[:, None] * qd, atol=1e-6)
+
+
+def test_still_arm_is_recorded_once_plus_its_last_state(tiny_model):
+    """min_dq: a policy whose command is zero produces the first and the last state only."""
+    out, stats = _run_stub(tiny_model, np.zeros(6), max_time=0.4, record_every=2, min_dq=1e-3)
+    assert len(out) == 2 and stats["ends"] == {"no_target": 1}
+    np.testing.assert_array_equal(out[0]["q"], out[1]["q"])
