@@ -7,7 +7,10 @@ cells the runtime would keep, target ``ioc > 0.6``):
 - ``diff_error``: mean |eq. 6 residual| over object cells and joints, without lambda_diff, at the
   perturbation ``delta`` (default the schedule's floor, 0.003 rad, so epochs and runs compare);
 - ``ioc_precision``, ``ioc_recall``: predicted ``ioc^ > 0.6`` against target ``ioc > 0.6``; ``ioc_mae``;
-- ``n_samples``, ``n_object_cells``, ``score`` = 0.2 V_mae + u_mae (the ``best.pt`` criterion: eq. 4 weights).
+- ``n_samples``, ``n_object_cells``, ``score`` = 0.2 V_mae + u_mae (the ``best.pt`` criterion: eq. 4 weights);
+- ``V_by_bin``: on the kept cells (target ``ioc > 0.6``), binned by the target V (edges ``V_BIN_EDGES``):
+  cells, mean target V, mean predicted V, their ratio (``bias`` < 1: V predicted low, the failure that
+  makes the policy stop short) and the MAE (``offline_metrics(..., bins=False)`` skips it).
 """
 
 from __future__ import annotations
@@ -21,16 +24,32 @@ from lyrn_train.loss import DELTA_MIN, LossConfig, TrainStep, differential_resid
 
 IOC_THRESHOLD = 0.6  # the runtime's threshold (ONNX metadata lyrn.ioc_threshold)
 MRE_EPS = 1e-3
+#: target-V bin edges of ``V_by_bin`` (the shaped cLf: 1e-4 ~ the convergence test, 1e-2 ~ 5-8 cm out)
+V_BIN_EDGES = (0.0, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1, float("inf"))
 
 
-def _batch_sums(out: dict, batch: dict, delta: float) -> dict:
+def _binned_V(V_hat: torch.Tensor, V: torch.Tensor) -> dict:
+    """Per-bin sums over cells: count, target V, predicted V, |error| (each (n_bins,) float64)."""
+    edges = torch.tensor(V_BIN_EDGES[1:-1], dtype=V.dtype, device=V.device)
+    b = torch.bucketize(V, edges, right=True)
+    nb = len(V_BIN_EDGES) - 1
+
+    def sums(x):
+        return torch.bincount(b, weights=x.double(), minlength=nb).cpu().numpy()
+
+    return {"bin_n": sums(torch.ones_like(V)), "bin_V": sums(V), "bin_V_hat": sums(V_hat),
+            "bin_ae": sums((V_hat - V).abs())}
+
+
+def _batch_sums(out: dict, batch: dict, delta: float, bins: bool = True) -> dict:
     obj = batch["ioc"] > 0
     conf = batch["ioc"] > IOC_THRESHOLD
     eV = (out["V"] - batch["V_cell"]).abs()  # (B, S, S)
     eu = (out["u"] - batch["u_cell"]).abs()  # (B, S, S, 6)
     r = differential_residuals(out["u"], out["V"], out["V_perturbed"], batch["JtQJ"], delta).abs()
     pred = out["ioc"] > IOC_THRESHOLD
-    return {
+    binned = _binned_V(out["V"][conf], batch["V_cell"][conf]) if bins else {}
+    return binned | {
         "n_obj": obj.sum(),
         "n_conf": conf.sum(),
         "V_ae": eV[obj].sum(),
@@ -55,6 +74,7 @@ def offline_metrics(
     delta: float = DELTA_MIN,
     max_samples: int | None = None,
     device: str = "cpu",
+    bins: bool = True,
 ) -> dict:
     """Table I metrics of ``model`` on every sample of ``dataset`` (no augmentation); see module doc."""
     was_training = model.training
@@ -65,9 +85,9 @@ def offline_metrics(
     for i in range(0, n, batch_size):
         batch = dataset.batch(np.arange(i, min(n, i + batch_size)), device=device)
         for k, v in _batch_sums(
-            step(batch["image"], batch["q"], delta, batch["ioc"] > 0), batch, delta
+            step(batch["image"], batch["q"], delta, batch["ioc"] > 0), batch, delta, bins
         ).items():
-            acc[k] = acc.get(k, 0.0) + float(v)
+            acc[k] = acc.get(k, 0.0) + (v if isinstance(v, np.ndarray) else float(v))
     model.train(was_training)
     return _finish(acc, n)
 
@@ -90,6 +110,19 @@ def _finish(a: dict, n: int) -> dict:
     }
     cfg = LossConfig()
     m["score"] = cfg.lambda_V * m["V_mae"] + cfg.lambda_u * m["u_mae"]
+    if "bin_n" in a:
+        m["V_by_bin"] = [
+            {
+                "V_range": [lo, hi],
+                "cells": int(c),
+                "V_mean": float(v / c) if c else None,
+                "V_hat_mean": float(vh / c) if c else None,
+                "bias": float(vh / v) if c and v > 0 else None,
+                "V_mae": float(e / c) if c else None,
+            }
+            for lo, hi, c, v, vh, e in zip(V_BIN_EDGES[:-1], V_BIN_EDGES[1:], a["bin_n"], a["bin_V"],
+                                           a["bin_V_hat"], a["bin_ae"], strict=True)
+        ]
     return m
 
 
@@ -148,5 +181,10 @@ def offline_cmd(ckpt, data, split, json_path, batch_size, delta, max_samples, th
     )
     for k in ("V_mae", "V_mre", "u_mae", "u_mre", "diff_error", "ioc_precision", "ioc_recall"):
         click.echo(f"{k:>14s}: {m[k]:.5f}")
+    click.echo("V on kept cells, by target V:  range | cells | mean V | mean V_hat | V_hat/V | MAE")
+    for r in m["V_by_bin"]:
+        if r["cells"]:
+            click.echo(f"  [{r['V_range'][0]:g}, {r['V_range'][1]:g}) | {r['cells']} | {r['V_mean']:.4f} | "
+                       f"{r['V_hat_mean']:.4f} | {r['bias']:.2f} | {r['V_mae']:.4f}")
     if json_path:
         atomic_write_text(json_path, json.dumps(m, indent=2))
