@@ -152,8 +152,9 @@ def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int
     Y_flat, Y2_flat = Y.reshape(-1), Y2.reshape(-1)
     col, E_val = np.empty((1, n)), np.empty(n)
     top = np.empty((n, n), dtype=bool)
-    add, sub, maximum, minimum, mul, greater = np.add, np.subtract, np.maximum, np.minimum, np.multiply, np.greater
-    equal, copyto, rowmax, col_sum, count_nonzero = np.equal, np.copyto, tmp.max, np.add.reduce, np.count_nonzero
+    add, sub, maximum, minimum = np.add, np.subtract, np.maximum, np.minimum
+    mul, greater, equal, copyto = np.multiply, np.greater, np.equal, np.copyto
+    rowmax, col_sum, count_nonzero = tmp.max, np.add.reduce, np.count_nonzero
     E = np.zeros(n, dtype=bool)
     E_prev = b""
     stable = 0  # consecutive iterations with an unchanged exemplar set

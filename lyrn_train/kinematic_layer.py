@@ -92,7 +92,9 @@ def tcp_jacobian(q: torch.Tensor) -> torch.Tensor:
     return _jacobian(frames, _tcp(frames)[:, :3, 3])
 
 
-def damped_pinv(J: torch.Tensor, lam2: float = PINV_DAMPING, iterations: int = PINV_ITERATIONS) -> torch.Tensor:
+def damped_pinv(
+    J: torch.Tensor, lam2: float = PINV_DAMPING, iterations: int = PINV_ITERATIONS
+) -> torch.Tensor:
     """(B, 6, 6) -> ``(J^T J + lam2 I)^-1 J^T`` by Newton-Schulz on the SPD normal matrix."""
     eye = torch.eye(J.shape[-1], dtype=J.dtype, device=J.device)
     A = J.transpose(1, 2) @ J + lam2 * eye  # (B, 6, 6) SPD

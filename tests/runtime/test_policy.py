@@ -55,7 +55,8 @@ def test_settled_arm_converges_only_when_enabled():
     base = dict(eta=0.0, gain=1.0, v_converged=1e-4, k_converged=2, qdd_max=np.full(6, 1000.0))
     off = Policy(make_meta(grid=GRID), control=ControlConfig(**base))
     assert all(off.postprocess(*low).status == "tracking" for _ in range(50))
-    on = Policy(make_meta(grid=GRID), control=ControlConfig(**base, v_settle=0.005, qd_settle=0.01, k_settle=3))
+    settle = dict(v_settle=0.005, qd_settle=0.01, k_settle=3)
+    on = Policy(make_meta(grid=GRID), control=ControlConfig(**base, **settle))
     assert [on.postprocess(*low).status for _ in range(3)] == ["tracking", "tracking", "converged"]
     on.reset()
     assert all(on.postprocess(*fast).status == "tracking" for _ in range(20))

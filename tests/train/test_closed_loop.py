@@ -98,6 +98,7 @@ def test_control_overrides_parse_and_validate(tmp_path):
     model = tmp_path / "m.onnx"
     model.write_bytes(b"x")
     for args in (["--control", "nope=1"], ["--control", "qd_settle=-1"]):
-        r = CliRunner().invoke(closed_loop_cmd, ["--model", str(model), "--json", str(tmp_path / "o.json"), *args])
+        argv = ["--model", str(model), "--json", str(tmp_path / "o.json"), *args]
+        r = CliRunner().invoke(closed_loop_cmd, argv)
         assert r.exit_code == 2 and "--control" in r.output, r.output
     assert not (tmp_path / "o.json").exists()
