@@ -107,3 +107,18 @@ def test_still_arm_is_recorded_once_plus_its_last_state(tiny_model):
     out, stats = _run_stub(tiny_model, np.zeros(6), max_time=0.4, record_every=2, min_dq=1e-3)
     assert len(out) == 2 and stats["ends"] == {"no_target": 1}
     np.testing.assert_array_equal(out[0]["q"], out[1]["q"])
+
+
+def test_bad_config_and_corrupt_model_give_clear_errors(tmp_path):
+    from click.testing import CliRunner
+
+    from lyrn_train.dagger import dagger_cmd
+
+    with pytest.raises(ValueError, match="record_every >= 1"):
+        DaggerConfig(model="m.onnx", preset="edge", record_every=0)
+    with pytest.raises(ValueError, match="unknown preset"):
+        DaggerConfig(model="m.onnx", preset="huge")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    r = CliRunner().invoke(dagger_cmd, ["--model", str(bad), "--out", str(tmp_path / "d")])
+    assert r.exit_code == 1 and "cannot load" in r.output and not (tmp_path / "d").exists()
