@@ -10,6 +10,10 @@ table after the hold.
 ``dynamic``: 40 trajectories (10 per mug count) in which the followed mug is moved 10-20 cm to a free place
 at a random time mid-reach; reports success and the frames the policy took to re-target.
 
+``dev``: table3's 40-scene shape with 2 starts per scene (80 trajectories) on scenes of their own
+(``sampling.PURPOSE_DEV``): where deployment settings such as ``--control`` are chosen, so that the table3
+figures stay a held-out measurement.
+
 Along each trajectory the followed instance is the mug whose projected box owns most of the chosen
 cluster's cells (the same IoC geometry as the labels); the MAE/MRE of the chosen cluster's (V, u) are taken
 against the ground-truth cLf of that instance at the current q. ``--oracle`` runs the ground-truth cLf
@@ -35,7 +39,14 @@ from lyrn_runtime.objects import MUG
 from lyrn_runtime.preprocess import CropResize
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
-from lyrn_train.sampling import PURPOSE_DYNAMIC, PURPOSE_EVAL, StartPoseConfig, sample_start_q, scene_seed
+from lyrn_train.sampling import (
+    PURPOSE_DEV,
+    PURPOSE_DYNAMIC,
+    PURPOSE_EVAL,
+    StartPoseConfig,
+    sample_start_q,
+    scene_seed,
+)
 
 MRE_EPS = 1e-3  # paper IV-C
 
@@ -52,8 +63,8 @@ class ProtocolConfig:
     move_time: tuple = (0.4, 1.6)  # s after the start (dynamic): mid-reach (the oracle converges in ~3.5 s)
 
     def __post_init__(self):
-        if self.name not in ("table3", "dynamic"):
-            raise ValueError(f"protocol must be 'table3' or 'dynamic', got {self.name!r}")
+        if self.name not in ("table3", "dynamic", "dev"):
+            raise ValueError(f"protocol must be 'table3', 'dynamic' or 'dev', got {self.name!r}")
         if not all(1 <= n <= 4 for n in self.mug_counts):
             raise ValueError(f"mug counts must lie in 1..4, got {self.mug_counts}")
         if self.scenes_per_count < 1 or self.starts_per_scene < 1 or self.max_time <= 0:
@@ -63,6 +74,9 @@ class ProtocolConfig:
 PROTOCOLS = {
     "table3": ProtocolConfig(),
     "dynamic": ProtocolConfig(name="dynamic", starts_per_scene=1),
+    # table3's shape (40 scenes, 10 per mug count) on scenes of their own, 2 starts each: for choosing
+    # deployment settings (``--control``) without looking at the scenes that are reported
+    "dev": ProtocolConfig(name="dev", starts_per_scene=2),
 }
 
 
@@ -78,7 +92,7 @@ class Trajectory:
 def trajectories(cfg: ProtocolConfig) -> list[Trajectory]:
     """The protocol's trajectories in a fixed order (scene-major; mug counts interleaved so that
     ``--limit N`` covers every count)."""
-    purpose = PURPOSE_EVAL if cfg.name == "table3" else PURPOSE_DYNAMIC
+    purpose = {"table3": PURPOSE_EVAL, "dynamic": PURPOSE_DYNAMIC, "dev": PURPOSE_DEV}[cfg.name]
     out = []
     scene = 0
     for _ in range(cfg.scenes_per_count):
@@ -479,7 +493,8 @@ def parse_control_overrides(items) -> dict:
     type=click.Choice(sorted(PROTOCOLS)),
     default="table3",
     show_default=True,
-    help="table3: 40 scenes x 10 starts; dynamic: 40 trajectories with a mug moved mid-reach.",
+    help="table3: 40 scenes x 10 starts; dynamic: 40 trajectories with a mug moved mid-reach; dev: 40 other "
+    "scenes x 2 starts, for tuning settings.",
 )
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
 @click.option(

@@ -26,9 +26,11 @@ def test_prefix_is_balanced_over_mug_counts():
 def test_evaluation_seeds_never_meet_training_seeds():
     eval_seeds = {t.scene_seed for t in trajectories(PROTOCOLS["table3"])}
     eval_seeds |= {t.scene_seed for t in trajectories(PROTOCOLS["dynamic"])}
+    dev_seeds = {t.scene_seed for t in trajectories(PROTOCOLS["dev"])}
+    assert len(dev_seeds) == 40 and not dev_seeds & eval_seeds
     train = {scene_seed(base, i, PURPOSE_TRAIN) for base in range(3) for i in range(20000)}
     train |= {scene_seed(base, i, PURPOSE_DAGGER) for base in range(3) for i in range(5000)}  # lyrn dagger
-    assert not eval_seeds & train
+    assert not eval_seeds & train and not dev_seeds & train
 
 
 def test_start_poses_are_reproducible():
