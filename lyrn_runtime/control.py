@@ -34,15 +34,20 @@ class ControlConfig:
     dt: float = 0.02  # s, nominal time between two policy steps (camera frame period, 50 Hz)
     decay: float = 0.5  # per-step factor on the command without a target, in [0, 1)
     zero_below: float = 1e-3  # rad/s: a decaying command below this (max |qd_i|) is set to exactly zero
-    # cLf value below which a frame counts as converged (V units: m^2-like, >= 0). 1e-4 with the shaped
-    # cLf is at most 2 cm along the approach axis: the fingertips are then >= 3 cm inside the cavity.
-    v_converged: float = 1e-4
+    # The paper's test: ``converged`` after k_converged frames with V < v_converged (V units: m^2-like).
+    # 1e-4 with the shaped cLf is at most 2 cm along the approach axis: the fingertips are then >= 3 cm
+    # inside the cavity. The oracle uses it (``run.ORACLE_CONTROL``). v_converged = 0 disables it, the
+    # network policy's default: a learned V_hat scatters by ~+-0.002 between cells a few centimetres out
+    # (it dips below 0), so the min-V cluster can pass 1e-4 while the arm still moves at 0.2 rad/s, 5-9 cm
+    # short. On the 80 'dev' trajectories (not the reported scenes) turning it off lifted the DAgger model
+    # from 78.8 % to 86.2 % grasp success; convergence is then the settled-arm rule below.
+    v_converged: float = 0.0
     k_converged: int = 5  # consecutive converged frames to report ``converged`` (>= 1)
     # Settled arm: also ``converged`` when V < v_settle and the command's max |qd_i| < qd_settle (rad/s)
     # for k_settle consecutive frames (0.5 s at 50 Hz): a learned u field can bring the arm to rest a
     # little short of V < v_converged, and waiting there only runs out the clock. On the first 40 Table III
-    # trajectories it lifted the shipped model from 20 % to 40 % (v_converged 1e-3 alone: 30 %, with more
-    # grasps opened while still moving). v_settle = 0 disables the rule.
+    # trajectories it lifted the pre-DAgger model from 20 % to 40 % (v_converged 1e-3 alone: 30 %, with
+    # more grasps opened while still moving). v_settle = 0 disables the rule.
     v_settle: float = 1e-3
     qd_settle: float = 0.01
     k_settle: int = 25
@@ -65,7 +70,9 @@ class ControlConfig:
         if not 0.0 <= self.zero_below < 0.1:
             raise ValueError(f"zero_below must be in [0, 0.1) rad/s, got {self.zero_below}")
         if not 0.0 <= self.v_converged:
-            raise ValueError(f"v_converged must be >= 0 (cLf value), got {self.v_converged}")
+            raise ValueError(f"v_converged must be >= 0 (cLf value; 0 disables), got {self.v_converged}")
+        if self.v_converged == 0.0 and self.v_settle == 0.0:
+            raise ValueError("v_converged and v_settle are both 0: no convergence test is left")
         if int(self.k_converged) != self.k_converged or self.k_converged < 1:
             raise ValueError(f"k_converged must be an integer >= 1 (frames), got {self.k_converged}")
         if not 0.0 <= self.v_settle:

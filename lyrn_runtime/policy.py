@@ -257,7 +257,7 @@ class _ControlState:
             return Command(
                 qd=qd, clf=None, status="no_target", reason="no cell above the IoC threshold", **kw
             )
-        self.n_below = self.n_below + 1 if clf < cfg.v_converged else 0
+        self.n_below = self.n_below + 1 if cfg.v_converged > 0.0 and clf < cfg.v_converged else 0
         if self.n_below >= cfg.k_converged:
             return self._converged(u_hat, clf, f"V < {cfg.v_converged:g} for {self.n_below} frames", **kw)
         qd, self.u_bar = command(u_hat, self.u_bar, self.qd_prev, cfg, dt)

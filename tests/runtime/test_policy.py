@@ -157,3 +157,20 @@ def test_gradient_u_source_uses_the_chosen_cluster_value_slope():
     np.testing.assert_allclose(cmd_b.u_hat, 0.5 * (expected + U_B), rtol=1e-6, atol=1e-9)
     with pytest.raises(ValueError, match="u_source"):
         Policy(make_meta(grid=GRID), u_source="magic")
+
+
+def test_paper_rule_is_off_by_default_and_on_for_the_oracle():
+    """v_converged = 0 (the network default) never converges on a low or negative V while the arm moves;
+    v_converged > 0 (the oracle's setting) does; both tests off is refused."""
+    from lyrn_runtime.run import ORACLE_CONTROL
+
+    negative = grid_with_targets([([(1, 1)], -0.01, np.full(6, 0.5))])
+    fast = dict(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0))
+    default = Policy(make_meta(grid=GRID), control=ControlConfig(**fast))
+    assert ControlConfig().v_converged == 0.0
+    assert all(default.postprocess(*negative).status == "tracking" for _ in range(30))
+    paper = Policy(make_meta(grid=GRID), control=ControlConfig(**fast, v_converged=1e-4, k_converged=3))
+    assert [paper.postprocess(*negative).status for _ in range(3)] == ["tracking", "tracking", "converged"]
+    assert ControlConfig(**ORACLE_CONTROL).v_converged > 0
+    with pytest.raises(ValueError, match="no convergence test"):
+        ControlConfig(v_converged=0.0, v_settle=0.0)
