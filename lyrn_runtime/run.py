@@ -230,8 +230,8 @@ def summary_line(d: dict) -> str:
     v_txt = "n/a" if v is None else f"{v:.2e}"
     return (
         f"{'SUCCESS' if d.get('success') else 'FAIL'} ({d['status']}{why})  time {d['time_s']:.2f} s"
-        f"  final error {err}  final V {v_txt}  loop {d['loop_hz']:.0f} Hz  policy {d['policy_hz']:.0f} Hz"
-        f"  frames {d['frames']}"
+        f"  final error {err}  final V {v_txt}  frames {d['frames']}  wall-clock rates (simulation and "
+        f"rendering included): loop {d['loop_hz']:.0f} Hz, frames {d['policy_hz']:.0f} Hz"
     )
 
 

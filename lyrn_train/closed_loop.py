@@ -167,11 +167,14 @@ class FollowedInstance:
 
 
 def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarray | None:
-    """A new pose for mug i, 10-20 cm away, inside the workspace and clear of the other mugs."""
+    """A new pose for mug i, 10-20 cm away, inside the workspace, clear of the other mugs and of the
+    distractors (a mug teleported into a distractor is thrown off the table by the contact solver), and
+    not touching the arm. Moves the mug there; returns the pose, or None (mug left in place)."""
     cfg = scene.config
     poses = scene.mug_poses()
     T0 = poses[i]
-    r_clear = 2.0 * (MUG.outer_radius + MUG.handle_reach) + 0.01  # m, centre distance with 1 cm of gap
+    r_mug = MUG.outer_radius + MUG.handle_reach  # m, footprint radius including the handle
+    clutter = scene.clutter_footprints()
     for _ in range(200):
         a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*dist)
         x, y = T0[0, 3] + d * np.cos(a), T0[1, 3] + d * np.sin(a)
@@ -179,10 +182,17 @@ def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarr
             cfg.workspace_x[0] <= x <= cfg.workspace_x[1] and cfg.workspace_y[0] <= y <= cfg.workspace_y[1]
         ):
             continue
-        if any(np.hypot(x - P[0, 3], y - P[1, 3]) < r_clear for k, P in enumerate(poses) if k != i):
+        others = (P for k, P in enumerate(poses) if k != i)
+        if any(np.hypot(x - P[0, 3], y - P[1, 3]) < 2.0 * r_mug + 0.01 for P in others):
+            continue
+        if any(np.hypot(x - c[0], y - c[1]) < r_mug + rc + 0.01 for c, rc in clutter):
             continue
         T = T0.copy()
         T[0, 3], T[1, 3] = x, y
+        scene.move_mug(i, T)
+        if f"mug{i}" in scene.collisions():  # under the arm or the gripper: try elsewhere
+            scene.move_mug(i, T0)
+            continue
         return T
     return None
 
@@ -295,9 +305,8 @@ class Evaluator:
     def _dynamic_step(self, dyn: dict, cmd, k: int | None, t: float, rng) -> None:
         if not dyn["moved"]:
             if t >= dyn["t_move"] and k is not None:
-                T = _free_spot(self.scene, k, rng, self.protocol.move_distance)
+                T = _free_spot(self.scene, k, rng, self.protocol.move_distance)  # moves the mug
                 if T is not None:
-                    self.scene.move_mug(k, T)
                     self._follow.refresh()
                     dyn.update(moved=True, moved_mug=k)
             return

@@ -420,6 +420,14 @@ class SimScene:
         """``T_base_goal`` (4,4) of every active mug (``objects.mug_goal``)."""
         return [mug_goal(T) for T in self.mug_poses()]
 
+    def clutter_footprints(self) -> list[tuple[np.ndarray, float]]:
+        """``(xy (2,) m, radius m)`` of every active distractor where it stands now (base frame)."""
+        out = []
+        for cl in self.active_clutter:
+            pos, _ = self.p.getBasePositionAndOrientation(cl.body, physicsClientId=self.client)
+            out.append((np.array(pos[:2], float), float(cl.radius)))
+        return out
+
     def move_mug(self, i: int, T_base_mug: np.ndarray) -> None:
         """Teleport active mug ``i`` to ``T_base_mug`` (velocity zeroed)."""
         if not (0 <= i < len(self.active_mugs)):

@@ -104,3 +104,32 @@ def test_control_overrides_parse_and_validate(tmp_path):
         r = CliRunner().invoke(closed_loop_cmd, argv)
         assert r.exit_code == 2 and "--control" in r.output, r.output
     assert not (tmp_path / "o.json").exists()
+
+
+def test_dynamic_move_keeps_clear_of_mugs_distractors_and_the_arm():
+    """The dynamic protocol's move: 10-20 cm, inside the workspace, clear of the other mugs and of every
+    distractor (a mug teleported into one was thrown off the table), and the mug is really moved."""
+    pytest.importorskip("pybullet")
+    from lyrn_runtime.objects import MUG
+    from lyrn_runtime.sim.scene import SimScene
+    from lyrn_train.closed_loop import _free_spot
+
+    r_mug = MUG.outer_radius + MUG.handle_reach
+    with SimScene() as scene:
+        moved = 0
+        for seed in range(10):
+            scene.reset(seed, n_mugs=2, n_clutter=4)
+            before = scene.mug_poses()
+            T = _free_spot(scene, 0, np.random.default_rng(seed), (0.10, 0.20))
+            if T is None:
+                np.testing.assert_allclose(scene.mug_poses()[0][:3, 3], before[0][:3, 3], atol=1e-6)
+                continue
+            moved += 1
+            np.testing.assert_allclose(scene.mug_poses()[0][:2, 3], T[:2, 3], atol=1e-6)
+            assert 0.10 - 1e-9 <= np.hypot(*(T[:2, 3] - before[0][:2, 3])) <= 0.20 + 1e-9
+            for P in before[1:]:
+                assert np.hypot(*(T[:2, 3] - P[:2, 3])) >= 2 * r_mug + 0.01 - 1e-9
+            for c, rc in scene.clutter_footprints():
+                assert np.hypot(*(T[:2, 3] - c)) >= r_mug + rc + 0.01 - 1e-9
+            assert "mug0" not in scene.collisions()
+        assert moved >= 3
