@@ -156,14 +156,19 @@ class FollowedInstance:
         self.ioc, self.owner = ioc_and_owner(boxes, self.input_size, self.grid)
 
     def of(self, cmd) -> int | None:
-        if cmd.chosen is None or cmd.cells.shape[0] == 0:
-            return None
-        cells = cmd.cells[cmd.labels == cmd.chosen]
-        owners = self.owner[cells[:, 0], cells[:, 1]]
-        owners = owners[owners >= 0]
-        if owners.size == 0:
-            return None
-        return int(np.bincount(owners).argmax())
+        return majority_owner(cmd, self.owner)
+
+
+def majority_owner(cmd, owner: np.ndarray) -> int | None:
+    """The instance owning most cells of the command's chosen cluster on the ``owner`` map, or None."""
+    if cmd.chosen is None or cmd.cells.shape[0] == 0:
+        return None
+    cells = cmd.cells[cmd.labels == cmd.chosen]
+    owners = owner[cells[:, 0], cells[:, 1]]
+    owners = owners[owners >= 0]
+    if owners.size == 0:
+        return None
+    return int(np.bincount(owners).argmax())
 
 
 def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarray | None:

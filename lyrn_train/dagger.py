@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
@@ -31,7 +31,7 @@ import numpy as np
 
 from lyrn_runtime.lyapunov import jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
-from lyrn_train.datagen import generate, instance_labels
+from lyrn_train.datagen import ShardedConfig, generate, instance_labels
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
 from lyrn_train.sampling import PURPOSE_DAGGER, StartPoseConfig, sample_start_q, scene_seed
@@ -46,8 +46,11 @@ def file_sha256(path: str | Path) -> str:
 
 
 @dataclass(frozen=True)
-class DaggerConfig:
-    """Closed-loop collection with a trained ONNX policy (units: s, rad)."""
+class DaggerConfig(ShardedConfig):
+    """Closed-loop collection with a trained ONNX policy (units: s, rad). The digest skips the model's
+    path and the thread count: the model's content (``model_sha256``) counts."""
+
+    DIGEST_SKIP = ("model", "threads")
 
     model: str  # ONNX file from ``lyrn export``
     preset: str  # the model's preset (its metadata's lyrn.preset): the dataset's input size and grid
@@ -84,33 +87,13 @@ class DaggerConfig:
                 f"{self.record_every}, {self.min_dq}, {self.threads}"
             )
 
-    @property
-    def k_max(self) -> int:
-        return self.mugs[1]
-
-    @property
-    def n_shards(self) -> int:
-        return -(-self.scenes // self.scenes_per_shard)
-
-    def to_dict(self) -> dict:
-        return json.loads(json.dumps(asdict(self)))
-
-    def digest(self) -> str:
-        d = self.to_dict()
-        d.pop("model")  # the file's content counts, not where it lies
-        d.pop("threads")
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
-
 
 def followed_instance(cmd, owner: np.ndarray, V_true: np.ndarray) -> int:
     """The instance under the chosen cluster (majority owner of its cells), else the one with least V."""
-    if cmd.chosen is not None and cmd.cells.shape[0]:
-        cells = cmd.cells[cmd.labels == cmd.chosen]
-        own = owner[cells[:, 0], cells[:, 1]]
-        own = own[own >= 0]
-        if own.size:
-            return int(np.bincount(own).argmax())
-    return int(np.nanargmin(V_true))
+    from lyrn_train.closed_loop import majority_owner
+
+    k = majority_owner(cmd, owner)
+    return int(np.nanargmin(V_true)) if k is None else k
 
 
 class DaggerSampler:

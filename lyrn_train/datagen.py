@@ -51,8 +51,31 @@ class RolloutConfig:
             raise ValueError(f"gain must be > 0 and t_max >= 0, got gain={self.gain}, t_max={self.t_max}")
 
 
+class ShardedConfig:
+    """What ``generate`` and ``build_manifest`` need of a dataset config (a dataclass with ``mugs``,
+    ``scenes`` and ``scenes_per_shard``): instance count, shard count, JSON form and its digest."""
+
+    #: fields left out of the digest (where a file lies, how many threads): they do not change the data
+    DIGEST_SKIP: tuple = ()
+
+    @property
+    def k_max(self) -> int:
+        return self.mugs[1]
+
+    @property
+    def n_shards(self) -> int:
+        return -(-self.scenes // self.scenes_per_shard)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+    def digest(self) -> str:
+        d = {k: v for k, v in self.to_dict().items() if k not in self.DIGEST_SKIP}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
 @dataclass(frozen=True)
-class DatagenConfig:
+class DatagenConfig(ShardedConfig):
     preset: str = "edge"
     scenes: int = 100
     samples_per_scene: int = 5
@@ -73,20 +96,6 @@ class DatagenConfig:
             )
         if not (1 <= self.mugs[0] <= self.mugs[1] <= 4):
             raise ValueError(f"mugs must be (lo, hi) with 1 <= lo <= hi <= 4, got {self.mugs}")
-
-    @property
-    def k_max(self) -> int:
-        return self.mugs[1]
-
-    @property
-    def n_shards(self) -> int:
-        return -(-self.scenes // self.scenes_per_shard)
-
-    def to_dict(self) -> dict:
-        return json.loads(json.dumps(asdict(self)))
-
-    def digest(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def rollout(q0: np.ndarray, T_base_goal: np.ndarray, duration: float, cfg: RolloutConfig) -> np.ndarray:
@@ -232,9 +241,9 @@ def _worker_shard(args) -> tuple[int, int]:
     return i, len(samples)
 
 
-def build_manifest(cfg, calib, shards: list[dict], complete: bool) -> dict:
-    """The dataset's manifest.json (format in docs/DESIGN.md); ``cfg`` is a ``DatagenConfig`` or any config
-    with the same ``preset``, ``k_max``, ``seed``, ``scenes``, ``val_every``, ``to_dict`` and ``digest``."""
+def build_manifest(cfg: ShardedConfig, calib, shards: list[dict], complete: bool) -> dict:
+    """The dataset's manifest.json (format in docs/DESIGN.md); ``cfg`` also has ``preset``, ``seed`` and
+    ``val_every`` (``DatagenConfig``, ``dagger.DaggerConfig``)."""
     p = get_preset(cfg.preset)
     n_val_scenes = sum(1 for i in range(cfg.scenes) if i % cfg.val_every == cfg.val_every - 1)
     return {
