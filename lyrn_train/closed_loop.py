@@ -171,7 +171,7 @@ def majority_owner(cmd, owner: np.ndarray) -> int | None:
     return int(np.bincount(owners).argmax())
 
 
-def _free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarray | None:
+def free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarray | None:
     """A new pose for mug i, 10-20 cm away, inside the workspace, clear of the other mugs and of the
     distractors (a mug teleported into a distractor is thrown off the table by the contact solver), and
     not touching the arm. Moves the mug there; returns the pose, or None (mug left in place)."""
@@ -310,7 +310,7 @@ class Evaluator:
     def _dynamic_step(self, dyn: dict, cmd, k: int | None, t: float, rng) -> None:
         if not dyn["moved"]:
             if t >= dyn["t_move"] and k is not None:
-                T = _free_spot(self.scene, k, rng, self.protocol.move_distance)  # moves the mug
+                T = free_spot(self.scene, k, rng, self.protocol.move_distance)  # moves the mug
                 if T is not None:
                     self._follow.refresh()
                     dyn.update(moved=True, moved_mug=k)

@@ -31,6 +31,7 @@ import numpy as np
 
 from lyrn_runtime.lyapunov import jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
+from lyrn_train.closed_loop import free_spot, majority_owner
 from lyrn_train.datagen import ShardedConfig, generate, instance_labels
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
@@ -67,6 +68,19 @@ class DaggerConfig(ShardedConfig):
     val_every: int = 10  # scene i is validation when i % val_every == val_every - 1
     threads: int = 1  # onnxruntime threads per worker
     start: StartPoseConfig = field(default_factory=StartPoseConfig)
+    # The dynamic protocol's perturbation: with probability move_prob a trajectory has its followed mug
+    # moved move_distance m to a free place at move_time s. The states after a move (the arm low and
+    # committed, the mug suddenly elsewhere) are the ones a reach from a start pose never visits.
+    move_prob: float = 0.0
+    move_distance: tuple = (0.10, 0.20)  # m
+    move_time: tuple = (0.4, 1.6)  # s after the start
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        if self.move_prob == 0.0:  # datasets collected before moves existed keep their digest
+            for k in ("move_prob", "move_distance", "move_time"):
+                d.pop(k)
+        return d
 
     def __post_init__(self):
         get_preset(self.preset)
@@ -81,6 +95,13 @@ class DaggerConfig(ShardedConfig):
             raise ValueError(
                 f"need 0 < dt <= 0.2 s and max_time >= dt, got dt={self.dt}, max_time={self.max_time}"
             )
+        if not 0.0 <= self.move_prob <= 1.0:
+            raise ValueError(f"move_prob must be in [0, 1], got {self.move_prob}")
+        if not (0 < self.move_distance[0] <= self.move_distance[1] and 0 <= self.move_time[0] <= self.move_time[1]):
+            raise ValueError(
+                f"need 0 < move_distance lo <= hi (m) and 0 <= move_time lo <= hi (s), got "
+                f"{self.move_distance}, {self.move_time}"
+            )
         if self.record_every < 1 or self.min_dq < 0 or self.threads < 1:
             raise ValueError(
                 f"need record_every >= 1, min_dq >= 0, threads >= 1; got "
@@ -90,8 +111,6 @@ class DaggerConfig(ShardedConfig):
 
 def followed_instance(cmd, owner: np.ndarray, V_true: np.ndarray) -> int:
     """The instance under the chosen cluster (majority owner of its cells), else the one with least V."""
-    from lyrn_train.closed_loop import majority_owner
-
     k = majority_owner(cmd, owner)
     return int(np.nanargmin(V_true)) if k is None else k
 
@@ -134,21 +153,47 @@ class DaggerSampler:
         ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
         ctx = dict(index=index, n_mugs=n_mugs, goals=goals, ioc=ioc, owner=owner, cr=cr)
         out = []
+        home = self.scene.mug_poses()
         for _ in range(cfg.starts_per_scene):
             q0 = sample_start_q(rng, cfg.start, self._collides, calib.table_height)
-            if q0 is not None:
-                out.extend(self.trajectory(q0, **ctx))
+            if q0 is None:
+                continue
+            move = None
+            if cfg.move_prob > 0.0 and rng.uniform() < cfg.move_prob:
+                move = {"t": float(rng.uniform(*cfg.move_time)), "rng": np.random.default_rng(rng.integers(2**63))}
+            out.extend(self.trajectory(q0, move=move, **ctx))
+            if move is not None and move.get("done"):  # put the scene back for the next start
+                for i, T in enumerate(home):
+                    self.scene.move_mug(i, T)
         return out
 
-    def trajectory(self, q0, index, n_mugs, goals, ioc, owner, cr) -> list[dict]:
-        """Run the policy from ``q0``; the recorded samples (see the module doc for the rule)."""
+    def _relabel(self, ctx: dict) -> None:
+        """Goals and the IoC/owner maps at the mugs' current places (after a move)."""
+        calib, p = self.scene.camera.calib, self.preset
+        ctx["goals"] = self.scene.mug_goals()
+        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, ctx["cr"]) for T in self.scene.mug_poses()])
+        ctx["ioc"], ctx["owner"] = ioc_and_owner(boxes, p.input_size, p.grid)
+
+    def trajectory(self, q0, index, n_mugs, goals, ioc, owner, cr, move: dict | None = None) -> list[dict]:
+        """Run the policy from ``q0``; the recorded samples (see the module doc for the rule). ``move``:
+        ``{"t": s, "rng": Generator}`` moves the followed mug at time t (``done`` is set once moved)."""
         cfg = self.cfg
         self.policy.reset()
+        ctx = dict(goals=goals, ioc=ioc, owner=owner, cr=cr)
         q, q_last = np.array(q0, float), None
+        self._last_followed = None
         n_frames = int(round(cfg.max_time / cfg.dt))
         out, end = [], "timeout"
         for f in range(n_frames):
             self.scene.set_q(q)
+            if move is not None and not move.get("done") and f * cfg.dt >= move["t"]:
+                k = self._last_followed if f > 0 else None
+                if k is not None and free_spot(self.scene, k, move["rng"], cfg.move_distance) is not None:
+                    move["done"] = True
+                    self._relabel(ctx)
+                    self.stats["moves"] = self.stats.get("moves", 0) + 1
+                    self.scene.set_q(q)
+            goals, ioc, owner = ctx["goals"], ctx["ioc"], ctx["owner"]
             frame = self.scene.render(self.render_scale)
             cmd = self.policy.step(frame, q, cfg.dt)
             q_next = q + cfg.dt * np.asarray(cmd.qd, float)
@@ -156,6 +201,7 @@ class DaggerSampler:
             collided = not final and self._collides(q_next)
             final = final or collided
             moved = q_last is None or float(np.max(np.abs(q - q_last))) >= cfg.min_dq
+            self._last_followed = majority_owner(cmd, owner)
             if final or (f % cfg.record_every == 0 and moved):
                 s = instance_labels(q, goals, cfg.k_max)
                 s.update(
@@ -204,10 +250,15 @@ def collect(cfg: DaggerConfig, out: str | Path, workers: int = 1, progress: bool
               help="Frames between recorded states (50 Hz frames).")
 @click.option("--seed", type=int, default=DaggerConfig.seed, show_default=True,
               help="Base seed of the scenes (stream PURPOSE_DAGGER, disjoint from datagen and evaluation).")
+@click.option("--mugs", type=(int, int), default=DaggerConfig.mugs, show_default=True,
+              help="Mugs per scene, LO HI inclusive (1..4).")
+@click.option("--move-prob", type=float, default=DaggerConfig.move_prob, show_default=True,
+              help="Probability that a trajectory has its followed mug moved 10-20 cm mid-reach "
+              "(the dynamic protocol's perturbation).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
 @click.option("--out", type=click.Path(file_okay=False), required=True,
               help="Dataset folder (created; resumed if it exists).")
-def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, workers, out):
+def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mugs, move_prob, workers, out):
     """Run a trained policy closed loop and label the states it visits with the exact cLf (DAgger)."""
     from lyrn_runtime.policy import Policy, PolicyLoadError
 
@@ -218,7 +269,7 @@ def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, wo
     try:
         cfg = DaggerConfig(model=str(model), preset=meta.preset, model_sha256=file_sha256(model),
                            scenes=scenes, starts_per_scene=starts_per_scene, max_time=max_time,
-                           record_every=record_every, seed=seed)
+                           record_every=record_every, seed=seed, mugs=tuple(mugs), move_prob=move_prob)
     except ValueError as e:
         raise click.UsageError(str(e)) from None
     m = collect(cfg, out, workers=workers)

@@ -112,7 +112,7 @@ def test_dynamic_move_keeps_clear_of_mugs_distractors_and_the_arm():
     pytest.importorskip("pybullet")
     from lyrn_runtime.objects import MUG
     from lyrn_runtime.sim.scene import SimScene
-    from lyrn_train.closed_loop import _free_spot
+    from lyrn_train.closed_loop import free_spot
 
     r_mug = MUG.outer_radius + MUG.handle_reach
     with SimScene() as scene:
@@ -120,7 +120,7 @@ def test_dynamic_move_keeps_clear_of_mugs_distractors_and_the_arm():
         for seed in range(10):
             scene.reset(seed, n_mugs=2, n_clutter=4)
             before = scene.mug_poses()
-            T = _free_spot(scene, 0, np.random.default_rng(seed), (0.10, 0.20))
+            T = free_spot(scene, 0, np.random.default_rng(seed), (0.10, 0.20))
             if T is None:
                 np.testing.assert_allclose(scene.mug_poses()[0][:3, 3], before[0][:3, 3], atol=1e-6)
                 continue

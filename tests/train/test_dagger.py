@@ -122,3 +122,46 @@ def test_bad_config_and_corrupt_model_give_clear_errors(tmp_path):
     bad.write_bytes(b"not a model")
     r = CliRunner().invoke(dagger_cmd, ["--model", str(bad), "--out", str(tmp_path / "d")])
     assert r.exit_code == 1 and "cannot load" in r.output and not (tmp_path / "d").exists()
+
+
+class _AllCellsPolicy(_ConstantPolicy):
+    """A stub whose chosen cluster is every cell of the grid: it follows the mug owning most cells."""
+
+    def step(self, frame, q, dt):
+        from lyrn_runtime.policy import Command
+
+        S = self.meta.grid
+        cells = np.stack(np.meshgrid(np.arange(S), np.arange(S), indexing="ij"), -1).reshape(-1, 2)
+        return Command(qd=self.qd.copy(), clf=0.1, status="tracking", chosen=0, cells=cells,
+                       labels=np.zeros(len(cells), np.int64))
+
+
+def test_move_relabels_the_moved_mug_and_restores_the_scene(tiny_model):
+    """move_prob = 1: the followed mug is moved 10-20 cm at move_time; the states after the move carry
+    the new goal and IoC map, and the next start of the scene sees the mug back in place."""
+    from lyrn_runtime.policy import Policy
+
+    cfg = _cfg(tiny_model, scenes=1, starts_per_scene=2, mugs=(1, 1), max_time=0.4, record_every=5,
+               move_prob=1.0, move_time=(0.15, 0.15))
+    assert cfg.digest() != _cfg(tiny_model, scenes=1, starts_per_scene=2, mugs=(1, 1), max_time=0.4,
+                                record_every=5).digest()
+    s = DaggerSampler(cfg, policy=_AllCellsPolicy(Policy.load(tiny_model, threads=1).meta, np.zeros(6)))
+    try:
+        out = s.scene_samples(0)
+    finally:
+        s.scene.close()
+    assert s.stats["moves"] == 2 and len(out) == 2 * 5  # frames 0 5 10 15 19, twice (min_dq = 0)
+    for traj in (out[:5], out[5:]):
+        g = [o["T_base_goal"][0] for o in traj]
+        np.testing.assert_array_equal(g[0], g[1])  # frames 0 and 5: before the move at 0.15 s (frame 8)
+        d = np.hypot(*(g[2][:2, 3] - g[1][:2, 3]))
+        assert 0.10 - 1e-6 <= d <= 0.20 + 1e-6  # the goal moved with the mug
+        assert not np.array_equal(traj[1]["ioc"], traj[2]["ioc"])
+    np.testing.assert_allclose(out[0]["T_base_goal"], out[5]["T_base_goal"], atol=1e-6)  # restored for start 2
+
+
+def test_digest_without_moves_is_unchanged_by_the_move_fields(tiny_model):
+    d = _cfg(tiny_model).to_dict()
+    assert "move_prob" not in d and "move_time" not in d
+    with pytest.raises(ValueError, match="move_prob"):
+        _cfg(tiny_model, move_prob=1.5)
