@@ -51,6 +51,14 @@ class ControlConfig:
     v_settle: float = 1e-3
     qd_settle: float = 0.01
     k_settle: int = 25
+    # Target hysteresis (the paper re-selects the min-V cluster every frame). With several mugs at similar
+    # V the arm can dither between neighbours and run out the clock. Hysteresis keeps following the
+    # cluster nearest (within track_radius grid cells) to the centroid of the one followed last frame
+    # while its mean V is at most switch_ratio * |V_min| + switch_margin above the minimum. Both 0
+    # disables it (the paper's rule).
+    switch_ratio: float = 0.0  # dimensionless
+    switch_margin: float = 0.0  # V units
+    track_radius: float = 1.5  # grid cells
 
     def __post_init__(self):
         if not 0.0 <= self.eta < 1.0:
@@ -81,6 +89,17 @@ class ControlConfig:
             raise ValueError(f"qd_settle must be in (0, 0.5) rad/s, got {self.qd_settle}")
         if int(self.k_settle) != self.k_settle or self.k_settle < 1:
             raise ValueError(f"k_settle must be an integer >= 1 (frames), got {self.k_settle}")
+        if not (0.0 <= self.switch_ratio <= 10.0 and 0.0 <= self.switch_margin <= 1.0):
+            raise ValueError(
+                f"need 0 <= switch_ratio <= 10 and 0 <= switch_margin <= 1 (V units), got "
+                f"{self.switch_ratio}, {self.switch_margin}"
+            )
+        if not 0.0 < self.track_radius <= 64.0:
+            raise ValueError(f"track_radius must be in (0, 64] grid cells, got {self.track_radius}")
+
+    @property
+    def hysteresis(self) -> bool:
+        return self.switch_ratio > 0.0 or self.switch_margin > 0.0
 
 
 def momentum(u_bar_prev: np.ndarray, u_hat: np.ndarray, eta: float) -> np.ndarray:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -174,6 +174,7 @@ class Selection:
     cluster_V: np.ndarray  # (M,) mean V
     cluster_u: np.ndarray  # (M, 6) mean u, rad/s
     chosen: int | None  # argmin cluster_V, None when n = 0
+    centroids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2) mean (row, col), cells
 
 
 #: Affinity-propagation damping used by the policy. scikit-learn's default 0.5 oscillates on the tight
@@ -198,7 +199,8 @@ def select_target(
     n = rows.size
     if n == 0:
         return Selection(
-            np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None
+            np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None,
+            np.zeros((0, 2)),
         )
     X = np.empty((n, 7))
     X[:, 0] = V[rows, cols]
@@ -208,9 +210,34 @@ def select_target(
         labels = np.arange(n)
     M = int(labels.max()) + 1
     onehot = (labels[None, :] == np.arange(M)[:, None]).astype(np.float64)  # (M, n)
-    means = (onehot @ X) / onehot.sum(axis=1, keepdims=True)  # (M, 7)
+    counts = onehot.sum(axis=1, keepdims=True)
+    means = (onehot @ X) / counts  # (M, 7)
+    cells = np.stack([rows, cols], 1).astype(np.int64)
+    centroids = (onehot @ cells) / counts  # (M, 2) grid cells
     chosen = int(np.argmin(means[:, 0]))
-    return Selection(np.stack([rows, cols], 1).astype(np.int64), labels, means[:, 0], means[:, 1:], chosen)
+    return Selection(cells, labels, means[:, 0], means[:, 1:], chosen, centroids)
+
+
+def keep_target(
+    cluster_V: np.ndarray,
+    centroids: np.ndarray,
+    prev: np.ndarray | None,
+    radius: float,
+    ratio: float,
+    margin: float,
+) -> int:
+    """Target hysteresis: the cluster to follow, given the centroid ``prev`` (2,) (grid cells) of the one
+    followed last frame. The cluster whose centroid is nearest ``prev``, if within ``radius`` cells and
+    its V is at most ``ratio * |V_min| + margin`` above the minimum; otherwise the min-V cluster.
+    ``cluster_V`` (M,), ``centroids`` (M, 2), M >= 1."""
+    best = int(np.argmin(cluster_V))
+    if prev is None:
+        return best
+    d = np.hypot(centroids[:, 0] - prev[0], centroids[:, 1] - prev[1])
+    k = int(np.argmin(d))
+    if d[k] <= radius and cluster_V[k] <= cluster_V[best] + ratio * abs(cluster_V[best]) + margin:
+        return k
+    return best
 
 
 def check_q(q) -> tuple[np.ndarray | None, str | None]:
@@ -238,6 +265,7 @@ class _ControlState:
         self.qd_prev = np.zeros(6)  # (6,) rad/s last command
         self.n_below = 0  # consecutive frames with V < v_converged
         self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
+        self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
 
     def stop(self, reason: str, **kw) -> Command:
         self.reset()
@@ -436,6 +464,13 @@ class Policy:
         if not (np.all(np.isfinite(ioc)) and np.all(np.isfinite(V[keep])) and np.all(np.isfinite(u[keep]))):
             return self._state.stop("network output contains NaN or inf")
         sel = select_target(ioc, V, u, self.ioc_threshold)
+        c = self.control
+        if sel.chosen is not None and c.hysteresis:
+            k = keep_target(sel.cluster_V, sel.centroids, self._state.target, c.track_radius,
+                            c.switch_ratio, c.switch_margin)
+            sel = replace(sel, chosen=k)
+        if sel.chosen is not None:
+            self._state.target = sel.centroids[sel.chosen].copy()
         t1 = time.perf_counter()
         extra = dict(
             n_cells=int(sel.cells.shape[0]),

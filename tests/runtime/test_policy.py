@@ -3,7 +3,7 @@ import pytest
 from _onnx_graphs import GRID, grid_with_targets, make_meta
 
 from lyrn_runtime.control import ControlConfig
-from lyrn_runtime.policy import REQUIRED_KEYS, ModelMeta, Policy, PolicyLoadError, select_target
+from lyrn_runtime.policy import REQUIRED_KEYS, ModelMeta, Policy, PolicyLoadError, keep_target, select_target
 
 FRAME = np.zeros((192, 320, 3), np.uint8)  # 0.25 scale of the 1280x768 camera
 Q = np.zeros(6)
@@ -17,6 +17,48 @@ def test_select_min_v_cluster_and_threshold():
     sel = select_target(ioc, V, u, 0.6)
     assert sel.cells.shape == (6, 2) and sel.cluster_V.size == 2
     assert np.isclose(sel.cluster_V[sel.chosen], 0.1) and np.allclose(sel.cluster_u[sel.chosen], U_B)
+
+
+def test_centroids_are_the_mean_cell_of_each_cluster():
+    sel = select_target(*grid_with_targets(TWO), 0.6)
+    a, b = 1 - sel.chosen, sel.chosen  # cluster of U_A, cluster of U_B
+    np.testing.assert_allclose(sel.centroids[a], [1 / 3, 1 / 3])
+    np.testing.assert_allclose(sel.centroids[b], [8 / 3, 8 / 3])
+
+
+def test_keep_target_rule():
+    V, C = np.array([0.10, 0.11, 0.30]), np.array([[0.0, 0.0], [5.0, 5.0], [9.0, 9.0]])
+    assert keep_target(V, C, None, 1.5, 0.2, 0.0) == 0  # nothing followed yet: min V
+    assert keep_target(V, C, np.array([5.5, 4.5]), 1.5, 0.2, 0.0) == 1  # 0.11 <= 0.10 * 1.2
+    assert keep_target(V, C, np.array([5.5, 4.5]), 1.5, 0.05, 0.0) == 0  # 0.11 > 0.105: switch
+    assert keep_target(V, C, np.array([5.5, 4.5]), 1.5, 0.0, 0.011) == 1  # absolute margin
+    assert keep_target(V, C, np.array([7.0, 7.0]), 1.5, 5.0, 0.0) == 0  # nothing near the last target
+    assert keep_target(V, C, np.array([9.0, 9.0]), 1.5, 1.0, 0.0) == 0  # 0.30 > 0.20: switch
+    Vn = np.array([-0.002, 0.001])  # |V_min|: a negative minimum still widens the band
+    assert keep_target(Vn, C[:2], np.array([5.0, 5.0]), 1.5, 1.0, 0.001) == 1
+
+
+def test_policy_hysteresis_keeps_the_followed_mug_until_the_other_is_clearly_better():
+    """Two mugs at V 0.10 and 0.11 swap their order frame to frame: the paper's rule (both off) dithers,
+    hysteresis stays on the first one; when the other drops well below, it switches."""
+    A, B = [(0, 0), (0, 1), (1, 0)], [(3, 3), (3, 2), (2, 3)]
+    f1 = grid_with_targets([(A, 0.100, U_A), (B, 0.104, U_B)])
+    f2 = grid_with_targets([(A, 0.104, U_A), (B, 0.100, U_B)])
+    far = grid_with_targets([(A, 0.104, U_A), (B, 0.02, U_B)])
+    base = dict(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0))
+    paper = Policy(make_meta(grid=GRID), control=ControlConfig(**base))
+    hyst = Policy(make_meta(grid=GRID), control=ControlConfig(**base, switch_ratio=0.2))
+    followed = {"paper": [], "hyst": []}
+    for f in (f1, f2, f1, f2):
+        for name, pol in (("paper", paper), ("hyst", hyst)):
+            c = pol.postprocess(*f)
+            followed[name].append("A" if c.qd[0] > 0 else "B")
+    assert followed == {"paper": ["A", "B", "A", "B"], "hyst": ["A", "A", "A", "A"]}
+    assert hyst.postprocess(*far).qd[1] < 0  # B is now far better: switched
+    hyst.reset()
+    assert hyst.postprocess(*f2).qd[1] < 0  # reset forgets the target
+    with pytest.raises(ValueError, match="switch_ratio"):
+        ControlConfig(switch_ratio=-1)
 
 
 def test_postprocess_momentum_and_statuses():
