@@ -97,7 +97,8 @@ class DaggerConfig(ShardedConfig):
             )
         if not 0.0 <= self.move_prob <= 1.0:
             raise ValueError(f"move_prob must be in [0, 1], got {self.move_prob}")
-        if not (0 < self.move_distance[0] <= self.move_distance[1] and 0 <= self.move_time[0] <= self.move_time[1]):
+        (d0, d1), (t0, t1) = self.move_distance, self.move_time
+        if not (0 < d0 <= d1 and 0 <= t0 <= t1):
             raise ValueError(
                 f"need 0 < move_distance lo <= hi (m) and 0 <= move_time lo <= hi (s), got "
                 f"{self.move_distance}, {self.move_time}"
@@ -160,7 +161,8 @@ class DaggerSampler:
                 continue
             move = None
             if cfg.move_prob > 0.0 and rng.uniform() < cfg.move_prob:
-                move = {"t": float(rng.uniform(*cfg.move_time)), "rng": np.random.default_rng(rng.integers(2**63))}
+                t_move = float(rng.uniform(*cfg.move_time))
+                move = {"t": t_move, "rng": np.random.default_rng(rng.integers(2**63))}
             out.extend(self.trajectory(q0, move=move, **ctx))
             if move is not None and move.get("done"):  # put the scene back for the next start
                 for i, T in enumerate(home):
@@ -171,7 +173,8 @@ class DaggerSampler:
         """Goals and the IoC/owner maps at the mugs' current places (after a move)."""
         calib, p = self.scene.camera.calib, self.preset
         ctx["goals"] = self.scene.mug_goals()
-        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, ctx["cr"]) for T in self.scene.mug_poses()])
+        poses = self.scene.mug_poses()
+        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, ctx["cr"]) for T in poses])
         ctx["ioc"], ctx["owner"] = ioc_and_owner(boxes, p.input_size, p.grid)
 
     def trajectory(self, q0, index, n_mugs, goals, ioc, owner, cr, move: dict | None = None) -> list[dict]:

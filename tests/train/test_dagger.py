@@ -157,7 +157,7 @@ def test_move_relabels_the_moved_mug_and_restores_the_scene(tiny_model):
         d = np.hypot(*(g[2][:2, 3] - g[1][:2, 3]))
         assert 0.10 - 1e-6 <= d <= 0.20 + 1e-6  # the goal moved with the mug
         assert not np.array_equal(traj[1]["ioc"], traj[2]["ioc"])
-    np.testing.assert_allclose(out[0]["T_base_goal"], out[5]["T_base_goal"], atol=1e-6)  # restored for start 2
+    np.testing.assert_allclose(out[0]["T_base_goal"], out[5]["T_base_goal"], atol=1e-6)  # restored
 
 
 def test_digest_without_moves_is_unchanged_by_the_move_fields(tiny_model):
