@@ -124,6 +124,16 @@ def test_bad_config_and_corrupt_model_give_clear_errors(tmp_path):
     assert r.exit_code == 1 and "cannot load" in r.output and not (tmp_path / "d").exists()
 
 
+def test_cli_mug_range_and_move_probability_are_validated(tiny_model, tmp_path):
+    from click.testing import CliRunner
+
+    from lyrn_train.dagger import dagger_cmd
+
+    for extra, msg in ((["--mugs", "0", "2"], "mugs must be"), (["--move-prob", "2"], "move_prob")):
+        r = CliRunner().invoke(dagger_cmd, ["--model", str(tiny_model), "--out", str(tmp_path / "d"), *extra])
+        assert r.exit_code == 2 and msg in r.output and not (tmp_path / "d").exists()
+
+
 class _AllCellsPolicy(_ConstantPolicy):
     """A stub whose chosen cluster is every cell of the grid: it follows the mug owning most cells."""
 
