@@ -51,13 +51,15 @@ class ControlConfig:
     v_settle: float = 1e-3
     qd_settle: float = 0.01
     k_settle: int = 25
-    # Target hysteresis (the paper re-selects the min-V cluster every frame). With several mugs at similar
-    # V the arm can dither between neighbours and run out the clock. Hysteresis keeps following the
-    # cluster nearest (within track_radius grid cells) to the centroid of the one followed last frame
-    # while its mean V is at most switch_ratio * |V_min| + switch_margin above the minimum. Both 0
-    # disables it (the paper's rule).
-    switch_ratio: float = 0.0  # dimensionless
-    switch_margin: float = 0.0  # V units
+    # Target hysteresis. The paper re-selects the min-V cluster every frame; with several mugs at similar
+    # V (far from the goal two mugs' V differ by a median 11 %, and MRE V is ~0.4) the arm dithers
+    # between neighbours and runs out the clock. Hysteresis keeps following the cluster nearest (within
+    # track_radius grid cells) to the centroid of the one followed last frame while its mean V is at most
+    # switch_ratio * |V_min| + switch_margin above the minimum. Chosen on the 'dev' protocol with the
+    # round-3 DAgger model: 90.0 % without, 92.5 % with (2 timeouts fixed, none lost). Both 0 restores
+    # the paper's rule.
+    switch_ratio: float = 0.5  # dimensionless
+    switch_margin: float = 0.002  # V units
     track_radius: float = 1.5  # grid cells
 
     def __post_init__(self):

@@ -46,8 +46,8 @@ def test_policy_hysteresis_keeps_the_followed_mug_until_the_other_is_clearly_bet
     f2 = grid_with_targets([(A, 0.104, U_A), (B, 0.100, U_B)])
     far = grid_with_targets([(A, 0.104, U_A), (B, 0.02, U_B)])
     base = dict(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0))
-    paper = Policy(make_meta(grid=GRID), control=ControlConfig(**base))
-    hyst = Policy(make_meta(grid=GRID), control=ControlConfig(**base, switch_ratio=0.2))
+    paper = Policy(make_meta(grid=GRID), control=ControlConfig(**base, switch_ratio=0.0, switch_margin=0.0))
+    hyst = Policy(make_meta(grid=GRID), control=ControlConfig(**base))  # the default: hysteresis on
     followed = {"paper": [], "hyst": []}
     for f in (f1, f2, f1, f2):
         for name, pol in (("paper", paper), ("hyst", hyst)):
