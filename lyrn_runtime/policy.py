@@ -2,8 +2,9 @@
 
 ``Policy.step(image_bgr, q)``: shared preprocessing (crop + resize + RGB) -> onnxruntime ->
 cells with IoC > threshold -> affinity propagation over their 7-vectors ``(V, u)`` -> per-cluster
-means -> the cluster with minimum V -> momentum -> gain -> velocity and acceleration clamps
-(``lyrn_runtime.control``). Everything the policy needs is read from the ONNX file's
+means -> the cluster with minimum V (with hysteresis towards the cluster followed last frame,
+``keep_target``; off restores the paper's per-frame argmin) -> momentum -> gain -> velocity and
+acceleration clamps (``lyrn_runtime.control``). Everything the policy needs is read from the ONNX file's
 ``metadata_props`` (keys in docs/DESIGN.md). No threads, no globals, no torch.
 
 ``Policy.step`` never raises on bad input: a NaN or wrong-shaped ``q``, a frame of the wrong shape or
