@@ -8,15 +8,15 @@ shipped model's V_hat reads 3-10x low a few centimetres from the goal, so the ar
 
 What one scene does (seeded by ``scene_seed(seed, index, PURPOSE_DAGGER)``, a stream disjoint from the
 offline data and from every evaluation protocol): ``mugs`` (1-3 by default) and clutter from the
-simulator's scene sampler; ``starts_per_scene`` start poses from the data generator's sampler; from each, the ONNX ``Policy`` is run
-closed loop at ``1 / dt`` Hz on the rendered camera frames (the frame through the runtime's own
-preprocessing is what is stored) and its command is integrated kinematically, ``q += dt * qd`` (the data
-generator's rollout model). Every ``record_every`` frames the state is recorded, unless the arm has moved
-less than ``min_dq`` rad (any joint) since the last record; the last state of a trajectory (converged,
-stopped, in collision next, or the time limit) is always recorded, because a false convergence is the
-state that most needs a label. Labels are ``datagen.instance_labels`` for every instance, the same
-IoC/owner maps and ``J^T Q J`` as the offline data: the output folder is a regular dataset
-(``lyrn train --data OFFLINE --data THIS --init CKPT`` fine-tunes on the union).
+simulator's scene sampler; ``starts_per_scene`` start poses from the data generator's sampler; from each,
+the ONNX ``Policy`` is run closed loop at ``1 / dt`` Hz on the rendered camera frames (the frame through
+the runtime's own preprocessing is what is stored) and its command is integrated kinematically, ``q += dt
+* qd`` (the data generator's rollout model). Every ``record_every`` frames the state is recorded, unless
+the arm has moved less than ``min_dq`` rad (any joint) since the last record; the last state of a
+trajectory (converged, stopped, in collision next, or the time limit) is always recorded, because a false
+convergence is the state that most needs a label. Labels are ``datagen.instance_labels`` for every
+instance, the same IoC/owner maps and ``J^T Q J`` as the offline data: the output folder is a regular
+dataset (``lyrn train --data OFFLINE --data THIS --init CKPT`` fine-tunes on the union).
 
 ``move_prob > 0`` adds the dynamic protocol's perturbation: in that fraction of the trajectories the
 followed mug is moved 10-20 cm to a free place (``closed_loop.free_spot``) at 0.4-1.6 s; the goals and
