@@ -61,6 +61,9 @@ class ControlConfig:
     switch_ratio: float = 0.5  # dimensionless
     switch_margin: float = 0.002  # V units
     track_radius: float = 1.5  # grid cells
+    # Position-aware clustering: > 0 appends cluster_position_weight * (row, col) to each kept cell's
+    # (V, u) before affinity propagation (V/u units per grid cell). 0 is the paper's 7-vector (default).
+    cluster_position_weight: float = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.eta < 1.0:
@@ -95,6 +98,11 @@ class ControlConfig:
             raise ValueError(
                 f"need 0 <= switch_ratio <= 10 and 0 <= switch_margin <= 1 (V units), got "
                 f"{self.switch_ratio}, {self.switch_margin}"
+            )
+        if not 0.0 <= self.cluster_position_weight <= 10.0:
+            raise ValueError(
+                f"cluster_position_weight must be in [0, 10] (V/u units per grid cell), got "
+                f"{self.cluster_position_weight}"
             )
         if not 0.0 < self.track_radius <= 64.0:
             raise ValueError(f"track_radius must be in (0, 64] grid cells, got {self.track_radius}")

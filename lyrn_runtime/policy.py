@@ -192,10 +192,14 @@ def select_target(
     threshold: float,
     damping: float = AP_DAMPING,
     max_iter: int = AP_MAX_ITER,
+    position_weight: float = 0.0,
 ) -> Selection:
     """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
     average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
-    If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster."""
+    If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster.
+    ``position_weight`` > 0 appends ``position_weight * (row, col)`` (grid cells) to the clustered vectors
+    (9-vectors), so that two adjacent mugs with similar (V, u) are less likely to share a cluster; 0 is
+    the paper's 7-vector. The means are of (V, u) either way."""
     rows, cols = np.nonzero(ioc > threshold)
     n = rows.size
     if n == 0:
@@ -203,16 +207,19 @@ def select_target(
             np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None,
             np.zeros((0, 2)),
         )
-    X = np.empty((n, 7))
+    X = np.empty((n, 9 if position_weight > 0.0 else 7))
     X[:, 0] = V[rows, cols]
-    X[:, 1:] = u[rows, cols]
+    X[:, 1:7] = u[rows, cols]
+    if position_weight > 0.0:
+        X[:, 7] = position_weight * rows
+        X[:, 8] = position_weight * cols
     labels, _ = affinity_propagation(X, damping=damping, max_iter=max_iter)
     if labels.size and labels[0] < 0:
         labels = np.arange(n)
     M = int(labels.max()) + 1
     onehot = (labels[None, :] == np.arange(M)[:, None]).astype(np.float64)  # (M, n)
     counts = onehot.sum(axis=1, keepdims=True)
-    means = (onehot @ X) / counts  # (M, 7)
+    means = (onehot @ X[:, :7]) / counts  # (M, 7)
     cells = np.stack([rows, cols], 1).astype(np.int64)
     centroids = (onehot @ cells) / counts  # (M, 2) grid cells
     chosen = int(np.argmin(means[:, 0]))
@@ -464,7 +471,8 @@ class Policy:
         keep = ioc > self.ioc_threshold
         if not (np.all(np.isfinite(ioc)) and np.all(np.isfinite(V[keep])) and np.all(np.isfinite(u[keep]))):
             return self._state.stop("network output contains NaN or inf")
-        sel = select_target(ioc, V, u, self.ioc_threshold)
+        sel = select_target(ioc, V, u, self.ioc_threshold,
+                            position_weight=self.control.cluster_position_weight)
         c = self.control
         if sel.chosen is not None and c.hysteresis:
             k = keep_target(sel.cluster_V, sel.centroids, self._state.target, c.track_radius,

@@ -26,6 +26,30 @@ def test_centroids_are_the_mean_cell_of_each_cluster():
     np.testing.assert_allclose(sel.centroids[b], [8 / 3, 8 / 3])
 
 
+def test_position_weight_separates_adjacent_mugs_with_equal_outputs():
+    """Two touching 2x3 patches whose (V, u) scatter about the same values: the paper's 7-vector mixes
+    their cells in one cluster; with the cell position added, no cluster holds cells of both."""
+    left = [(r, c) for r in range(2) for c in range(3)]
+    right = [(r, c) for r in range(2) for c in range(3, 6)]
+    ioc, V, u = grid_with_targets([(left, 0.05, U_A), (right, 0.05, U_A)], S=8)
+    rng = np.random.default_rng(0)
+    V[:2, :6] += rng.normal(0, 0.002, (2, 6))
+    u[:2, :6] += rng.normal(0, 0.01, (2, 6, 6))
+
+    def mixed(sel):
+        side = sel.cells[:, 1] >= 3
+        return any(len(set(side[sel.labels == k])) > 1 for k in range(sel.cluster_V.size))
+
+    assert mixed(select_target(ioc, V, u, 0.6))
+    sel = select_target(ioc, V, u, 0.6, position_weight=0.3)
+    assert not mixed(sel)
+    # the means are of (V, u), not of the appended position
+    cells = sel.cells[sel.labels == sel.chosen]
+    np.testing.assert_allclose(sel.cluster_u[sel.chosen], u[cells[:, 0], cells[:, 1]].mean(0))
+    with pytest.raises(ValueError, match="cluster_position_weight"):
+        ControlConfig(cluster_position_weight=-1)
+
+
 def test_keep_target_rule():
     V, C = np.array([0.10, 0.11, 0.30]), np.array([[0.0, 0.0], [5.0, 5.0], [9.0, 9.0]])
     assert keep_target(V, C, None, 1.5, 0.2, 0.0) == 0  # nothing followed yet: min V
