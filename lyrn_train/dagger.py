@@ -114,9 +114,8 @@ class DaggerConfig(ShardedConfig):
             )
 
 
-def followed_instance(cmd, owner: np.ndarray, V_true: np.ndarray) -> int:
-    """The instance under the chosen cluster (majority owner of its cells), else the one with least V."""
-    k = majority_owner(cmd, owner)
+def followed_instance(k: int | None, V_true: np.ndarray) -> int:
+    """``k`` (the majority owner of the chosen cluster's cells), else the instance with least V."""
     return int(np.nanargmin(V_true)) if k is None else k
 
 
@@ -153,10 +152,7 @@ class DaggerSampler:
         self.scene.reset(seed, n_mugs=n_mugs)
         calib = self.scene.camera.calib
         cr = CropResize(calib.crop, calib.image_size, p.input_size)
-        goals = self.scene.mug_goals()
-        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, cr) for T in self.scene.mug_poses()])
-        ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
-        ctx = dict(index=index, n_mugs=n_mugs, goals=goals, ioc=ioc, owner=owner, cr=cr)
+        ctx = dict(index=index, n_mugs=n_mugs, cr=cr)
         out = []
         home = self.scene.mug_poses()
         for _ in range(cfg.starts_per_scene):
@@ -167,40 +163,36 @@ class DaggerSampler:
             if cfg.move_prob > 0.0 and rng.uniform() < cfg.move_prob:
                 t_move = float(rng.uniform(*cfg.move_time))
                 move = {"t": t_move, "rng": np.random.default_rng(rng.integers(2**63))}
-            out.extend(self.trajectory(q0, move=move, **ctx))
+            out.extend(self.trajectory(q0, move=move, **ctx))  # labels from the mugs' places
             if move is not None and move.get("done"):  # put the scene back for the next start
                 for i, T in enumerate(home):
                     self.scene.move_mug(i, T)
         return out
 
-    def _relabel(self, ctx: dict) -> None:
-        """Goals and the IoC/owner maps at the mugs' current places (after a move)."""
+    def _labels(self, cr: CropResize) -> tuple[list, np.ndarray, np.ndarray]:
+        """``(goals, ioc, owner)`` at the mugs' current places: every instance's T_base_goal and the
+        IoC/owner maps of their projected boxes."""
         calib, p = self.scene.camera.calib, self.preset
-        ctx["goals"] = self.scene.mug_goals()
-        poses = self.scene.mug_poses()
-        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, ctx["cr"]) for T in poses])
-        ctx["ioc"], ctx["owner"] = ioc_and_owner(boxes, p.input_size, p.grid)
+        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, cr) for T in self.scene.mug_poses()])
+        return (self.scene.mug_goals(), *ioc_and_owner(boxes, p.input_size, p.grid))
 
-    def trajectory(self, q0, index, n_mugs, goals, ioc, owner, cr, move: dict | None = None) -> list[dict]:
+    def trajectory(self, q0, index, n_mugs, cr, move: dict | None = None) -> list[dict]:
         """Run the policy from ``q0``; the recorded samples (see the module doc for the rule). ``move``:
         ``{"t": s, "rng": Generator}`` moves the followed mug at time t (``done`` is set once moved)."""
         cfg = self.cfg
         self.policy.reset()
-        ctx = dict(goals=goals, ioc=ioc, owner=owner, cr=cr)
+        goals, ioc, owner = self._labels(cr)
         q, q_last = np.array(q0, float), None
-        self._last_followed = None
+        k = None  # the instance followed on the previous frame
         n_frames = int(round(cfg.max_time / cfg.dt))
         out, end = [], "timeout"
         for f in range(n_frames):
             self.scene.set_q(q)
             if move is not None and not move.get("done") and f * cfg.dt >= move["t"]:
-                k = self._last_followed if f > 0 else None
                 if k is not None and free_spot(self.scene, k, move["rng"], cfg.move_distance) is not None:
                     move["done"] = True
-                    self._relabel(ctx)
+                    goals, ioc, owner = self._labels(cr)
                     self.stats["moves"] = self.stats.get("moves", 0) + 1
-                    self.scene.set_q(q)
-            goals, ioc, owner = ctx["goals"], ctx["ioc"], ctx["owner"]
             frame = self.scene.render(self.render_scale)
             cmd = self.policy.step(frame, q, cfg.dt)
             q_next = q + cfg.dt * np.asarray(cmd.qd, float)
@@ -208,7 +200,7 @@ class DaggerSampler:
             collided = not final and self._collides(q_next)
             final = final or collided
             moved = q_last is None or float(np.max(np.abs(q - q_last))) >= cfg.min_dq
-            self._last_followed = majority_owner(cmd, owner)
+            k = majority_owner(cmd, owner)
             if final or (f % cfg.record_every == 0 and moved):
                 s = instance_labels(q, goals, cfg.k_max)
                 s.update(
@@ -218,7 +210,7 @@ class DaggerSampler:
                     ioc=ioc,
                     owner=owner,
                     JtQJ=jtqj(q).astype(np.float32),
-                    followed=np.int8(followed_instance(cmd, owner, s["V"])),
+                    followed=np.int8(followed_instance(k, s["V"])),
                     scene_id=np.int64(index),
                     split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
                 )
