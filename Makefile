@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: venv test lint demo eval bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml lyrn_runtime/_ap.c
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned to the CPU wheel, so no extra resolves it to a CUDA build

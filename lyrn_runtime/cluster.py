@@ -21,8 +21,11 @@ Differences, all deliberate:
   the same and warns); if there are none, ``labels`` are all -1 and ``exemplars`` is empty (as
   scikit-learn). ``affinity_propagation_result`` also reports ``converged`` and ``n_iter``; no warnings.
 
-The per-iteration work is 17 numpy calls on (N, N) arrays with preallocated buffers (see ``_iterate``);
-there is no Python loop over points or clusters.
+The message passing runs in C (``lyrn_runtime/_ap.c``, built by ``pip install``; the same arithmetic in
+the same order) when that module is importable, else in numpy: 17 numpy calls per iteration on (N, N)
+arrays with preallocated buffers (``_iterate_numpy``). ``BACKEND`` says which one is in use; both give
+the same exemplars, iteration counts and labels (tested). The numpy loop costs ~20 us per iteration at
+any N <= 50, the C loop ~1-3 us.
 """
 
 from __future__ import annotations
@@ -30,6 +33,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+try:  # the optional C message passing (lyrn_runtime/_ap.c)
+    from lyrn_runtime import _ap as _ap_c
+except ImportError:  # not built (no C compiler at install time): the numpy loop
+    _ap_c = None
+
+#: ``"c"`` when the compiled message passing is importable, else ``"numpy"``.
+BACKEND = "c" if _ap_c is not None else "numpy"
 
 _EPS = np.finfo(np.float64).eps
 _TINY = np.finfo(np.float64).tiny
@@ -87,8 +98,16 @@ def affinity_propagation_result(
     preference: float | None = None,
     max_iter: int = 200,
     convergence_iter: int = 15,
+    backend: str | None = None,
 ) -> APResult:
-    """Cluster the rows of ``X`` (N, D); see the module docstring for semantics and edge cases."""
+    """Cluster the rows of ``X`` (N, D); see the module docstring for semantics and edge cases.
+    ``backend``: ``"c"``, ``"numpy"`` or None (``BACKEND``)."""
+    backend = BACKEND if backend is None else backend
+    if backend not in ("c", "numpy"):
+        raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
+    if backend == "c" and _ap_c is None:
+        raise RuntimeError("the C affinity propagation (lyrn_runtime._ap) is not built; reinstall with a "
+                           "C compiler, or use backend='numpy'")
     if not 0.5 <= damping < 1.0:
         raise ValueError(f"damping must be in [0.5, 1), got {damping}")
     if max_iter < 1 or convergence_iter < 1:
@@ -108,7 +127,9 @@ def affinity_propagation_result(
         return eq
     np.fill_diagonal(S, pref)
     S += (_EPS * S + _TINY * 100.0) * _tie_break_pattern(n)
-    labels, exemplars, converged, n_iter = _iterate(S, damping, max_iter, convergence_iter)
+    iterate = _iterate_c if backend == "c" else _iterate_numpy
+    E, converged, n_iter = iterate(S, damping, max_iter, convergence_iter)
+    labels, exemplars = _assign(S, np.flatnonzero(E))
     return APResult(labels, exemplars, converged, n_iter)
 
 
@@ -132,7 +153,16 @@ def _diag_view(M: np.ndarray) -> np.ndarray:
     return np.lib.stride_tricks.as_strided(M, shape=(n,), strides=((n + 1) * M.itemsize,))
 
 
-def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int):
+def _iterate_c(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int):
+    """``(E (N,) bool: the exemplars of the last iteration, converged, n_iter)`` from the C loop."""
+    n = S.shape[0]
+    E = np.zeros(n, dtype=np.uint8)
+    converged, n_iter = _ap_c.iterate(np.ascontiguousarray(S, dtype=np.float64), E, n, damping, max_iter,
+                                      convergence_iter)
+    return E.view(bool), converged, n_iter
+
+
+def _iterate_numpy(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int):
     """scikit-learn's damped message passing. For N <= 50 the cost is the number of numpy calls, not the
     arithmetic, so each iteration is 17 numpy calls on preallocated buffers: the row maximum's special case
     by ``where=`` masks instead of argmax and fancy indexing (a tied maximum, where scikit-learn's second
@@ -191,8 +221,7 @@ def _iterate(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int
         if it >= convergence_iter and stable >= convergence_iter - 1 and E.any():
             converged = True
             break
-    labels, exemplars = _assign(S, np.flatnonzero(E))
-    return labels, exemplars, converged, it + 1
+    return E, converged, it + 1
 
 
 def _assign(S: np.ndarray, I: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

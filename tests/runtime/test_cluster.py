@@ -1,9 +1,14 @@
+import os
 import warnings
 
 import numpy as np
 import pytest
 
+from lyrn_runtime import cluster
 from lyrn_runtime.cluster import affinity_propagation, affinity_propagation_result
+
+#: both message-passing loops where the C one is built (the numpy one always)
+BACKENDS = ["numpy"] + (["c"] if cluster.BACKEND == "c" else [])
 
 sklearn_cluster = pytest.importorskip("sklearn.cluster")
 
@@ -14,7 +19,52 @@ def _sk(X, **kw):
         return sklearn_cluster.AffinityPropagation(random_state=0, **kw).fit(X)
 
 
-def test_matches_sklearn_randomised():
+def test_c_backend_is_built():
+    """The C loop is what ships; a machine without a C compiler falls back to numpy (set
+    LYRN_ALLOW_NUMPY_AP=1 there to accept that)."""
+    if os.environ.get("LYRN_ALLOW_NUMPY_AP") == "1":
+        pytest.skip("numpy fallback accepted by LYRN_ALLOW_NUMPY_AP=1")
+    assert cluster.BACKEND == "c", "lyrn_runtime._ap is not built: pip install -e . with a C compiler"
+
+
+@pytest.mark.skipif(cluster.BACKEND != "c", reason="C loop not built")
+def test_c_and_numpy_loops_agree_exactly():
+    """Same exemplars, convergence flag and iteration count on random similarity matrices (noise added as
+    in production), at several dampings, including runs cut off by max_iter."""
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        n = int(rng.integers(2, 61))
+        k = int(rng.integers(1, 6))
+        spread = rng.choice([0.02, 0.3, 1.0])
+        X = rng.normal(0, 1, (k, 7))[rng.integers(0, k, n)] + rng.normal(0, spread, (n, 7))
+        S = cluster.neg_sq_euclidean(X)
+        np.fill_diagonal(S, np.median(S))
+        S += (cluster._EPS * S + cluster._TINY * 100.0) * cluster._tie_break_pattern(n)
+        damping = float(rng.choice([0.5, 0.6, 0.75, 0.9]))
+        max_iter = int(rng.choice([5, 20, 200]))
+        E_c, conv_c, it_c = cluster._iterate_c(S.copy(), damping, max_iter, 15)
+        E_n, conv_n, it_n = cluster._iterate_numpy(S.copy(), damping, max_iter, 15)
+        assert (conv_c, it_c) == (conv_n, it_n), trial
+        assert np.array_equal(E_c, E_n), trial
+
+
+@pytest.mark.skipif(cluster.BACKEND != "c", reason="C loop not built")
+def test_c_loop_rejects_bad_buffers():
+    S = np.zeros((3, 3))
+    with pytest.raises(ValueError):
+        cluster._ap_c.iterate(S, np.zeros(2, np.uint8), 3, 0.5, 10, 5)  # E too short
+    with pytest.raises(ValueError):
+        cluster._ap_c.iterate(S, np.zeros(3, np.uint8), 4, 0.5, 10, 5)  # S too small for n
+    with pytest.raises(ValueError):
+        cluster._ap_c.iterate(S, np.zeros(3, np.uint8), 3, 0.2, 10, 5)  # damping
+    with pytest.raises(TypeError):
+        cluster._ap_c.iterate(S, b"abc", 3, 0.5, 10, 5)  # E read only
+    with pytest.raises(ValueError):
+        affinity_propagation_result(np.zeros((3, 7)), backend="fortran")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_matches_sklearn_randomised(backend):
     rng = np.random.default_rng(0)
     checked = 0
     for _ in range(120):
@@ -25,7 +75,8 @@ def test_matches_sklearn_randomised():
         ap = _sk(X)
         if ap.n_iter_ >= 200:
             continue
-        labels, ex = affinity_propagation(X)
+        r = affinity_propagation_result(X, backend=backend)
+        labels, ex = r.labels, r.exemplars
         assert np.array_equal(labels, ap.labels_)
         assert np.array_equal(ex, ap.cluster_centers_indices_)
         checked += 1
@@ -105,11 +156,12 @@ def _reference_messages(S, damping, max_iter, convergence_iter):
     return np.flatnonzero(E), it + 1
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("seed", range(8))
-def test_message_passing_exact_with_tied_maxima(seed):
+def test_message_passing_exact_with_tied_maxima(seed, backend):
     """Integer similarities without tie-breaking noise: rows of A + S tie exactly, the case the masked
     row-maximum update must mend. Iteration count and result equal the transcribed reference's."""
-    from lyrn_runtime.cluster import _assign, _iterate
+    from lyrn_runtime.cluster import _assign
 
     rng = np.random.default_rng(seed)
     n = int(rng.integers(4, 30))
@@ -119,7 +171,9 @@ def test_message_passing_exact_with_tied_maxima(seed):
     off = S + np.diag(np.full(n, -np.inf))
     assert np.any(np.sum(off == off.max(axis=1, keepdims=True), axis=1) >= 2)  # ties at iteration 0
     raw_ref, it_ref = _reference_messages(S.copy(), 0.6, 60, 15)
-    labels, exemplars, _, it = _iterate(S.copy(), 0.6, 60, 15)
+    iterate = cluster._iterate_c if backend == "c" else cluster._iterate_numpy
+    E, _, it = iterate(S.copy(), 0.6, 60, 15)
+    labels, exemplars = _assign(S, np.flatnonzero(E))
     labels_ref, exemplars_ref = _assign(S, raw_ref)
     assert it == it_ref
     assert np.array_equal(labels, labels_ref) and np.array_equal(exemplars, exemplars_ref)
