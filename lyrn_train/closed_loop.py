@@ -12,7 +12,8 @@ at a random time mid-reach; reports success and the frames the policy took to re
 
 ``dev``: table3's 40-scene shape with 2 starts per scene (80 trajectories) on scenes of their own
 (``sampling.PURPOSE_DEV``): where deployment settings such as ``--control`` are chosen, so that the table3
-figures stay a held-out measurement.
+figures stay a held-out measurement. ``dev-dynamic`` is the same for the dynamic protocol: its 40
+trajectories with a moved mug on scenes of their own (``sampling.PURPOSE_DEV_DYNAMIC``).
 
 Along each trajectory the followed instance is the mug whose projected box owns most of the chosen
 cluster's cells (the same IoC geometry as the labels); the MAE/MRE of the chosen cluster's (V, u) are taken
@@ -41,6 +42,7 @@ from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
 from lyrn_train.sampling import (
     PURPOSE_DEV,
+    PURPOSE_DEV_DYNAMIC,
     PURPOSE_DYNAMIC,
     PURPOSE_EVAL,
     StartPoseConfig,
@@ -53,7 +55,7 @@ MRE_EPS = 1e-3  # paper IV-C
 
 @dataclass(frozen=True)
 class ProtocolConfig:
-    name: str = "table3"  # table3 | dynamic
+    name: str = "table3"  # table3 | dynamic | dev | dev-dynamic
     mug_counts: tuple = (1, 2, 3, 4)
     scenes_per_count: int = 10
     starts_per_scene: int = 10
@@ -63,12 +65,22 @@ class ProtocolConfig:
     move_time: tuple = (0.4, 1.6)  # s after the start (dynamic): mid-reach (the oracle converges in ~3.5 s)
 
     def __post_init__(self):
-        if self.name not in ("table3", "dynamic", "dev"):
-            raise ValueError(f"protocol must be 'table3', 'dynamic' or 'dev', got {self.name!r}")
+        if self.name not in _PURPOSES:
+            raise ValueError(f"protocol must be one of {sorted(_PURPOSES)}, got {self.name!r}")
         if not all(1 <= n <= 4 for n in self.mug_counts):
             raise ValueError(f"mug counts must lie in 1..4, got {self.mug_counts}")
         if self.scenes_per_count < 1 or self.starts_per_scene < 1 or self.max_time <= 0:
             raise ValueError("scenes_per_count, starts_per_scene and max_time must be positive")
+
+    @property
+    def moves_mug(self) -> bool:
+        """Whether the followed mug is moved mid-reach (the dynamic protocols)."""
+        return self.name in ("dynamic", "dev-dynamic")
+
+
+#: each protocol's scene-seed stream (disjoint from each other and from every training stream)
+_PURPOSES = {"table3": PURPOSE_EVAL, "dynamic": PURPOSE_DYNAMIC, "dev": PURPOSE_DEV,
+             "dev-dynamic": PURPOSE_DEV_DYNAMIC}
 
 
 PROTOCOLS = {
@@ -77,6 +89,8 @@ PROTOCOLS = {
     # table3's shape (40 scenes, 10 per mug count) on scenes of their own, 2 starts each: for choosing
     # deployment settings (``--control``) without looking at the scenes that are reported
     "dev": ProtocolConfig(name="dev", starts_per_scene=2),
+    # dynamic's shape on scenes of their own: for choosing models and settings for the dynamic protocol
+    "dev-dynamic": ProtocolConfig(name="dev-dynamic", starts_per_scene=1),
 }
 
 
@@ -92,7 +106,7 @@ class Trajectory:
 def trajectories(cfg: ProtocolConfig) -> list[Trajectory]:
     """The protocol's trajectories in a fixed order (scene-major; mug counts interleaved so that
     ``--limit N`` covers every count)."""
-    purpose = {"table3": PURPOSE_EVAL, "dynamic": PURPOSE_DYNAMIC, "dev": PURPOSE_DEV}[cfg.name]
+    purpose = _PURPOSES[cfg.name]
     out = []
     scene = 0
     for _ in range(cfg.scenes_per_count):
@@ -257,7 +271,7 @@ class Evaluator:
             if k is not None:
                 switches["n"] += int(switches["prev"] is not None and k != switches["prev"])
                 switches["prev"] = k
-            if p.name == "dynamic":
+            if p.moves_mug:
                 self._dynamic_step(dyn, cmd, k, t, rng)
             if self.oracle or k is None or cmd.u_hat is None or cmd.clf is None:
                 return
@@ -508,7 +522,7 @@ def parse_control_overrides(items) -> dict:
     default="table3",
     show_default=True,
     help="table3: 40 scenes x 10 starts; dynamic: 40 trajectories with a mug moved mid-reach; dev: 40 other "
-    "scenes x 2 starts, for tuning settings.",
+    "scenes x 2 starts, for tuning settings; dev-dynamic: dynamic on other scenes, for tuning.",
 )
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
 @click.option(

@@ -27,7 +27,12 @@ def test_evaluation_seeds_never_meet_training_seeds():
     eval_seeds = {t.scene_seed for t in trajectories(PROTOCOLS["table3"])}
     eval_seeds |= {t.scene_seed for t in trajectories(PROTOCOLS["dynamic"])}
     dev_seeds = {t.scene_seed for t in trajectories(PROTOCOLS["dev"])}
+    dev_dyn_seeds = {t.scene_seed for t in trajectories(PROTOCOLS["dev-dynamic"])}
     assert len(dev_seeds) == 40 and not dev_seeds & eval_seeds
+    assert len(dev_dyn_seeds) == 40 and not dev_dyn_seeds & (eval_seeds | dev_seeds)
+    assert PROTOCOLS["dev-dynamic"].moves_mug and PROTOCOLS["dynamic"].moves_mug
+    assert not PROTOCOLS["dev"].moves_mug and not PROTOCOLS["table3"].moves_mug
+    dev_seeds |= dev_dyn_seeds
     train = {scene_seed(base, i, PURPOSE_TRAIN) for base in range(3) for i in range(20000)}
     train |= {scene_seed(base, i, PURPOSE_DAGGER) for base in range(3) for i in range(5000)}  # lyrn dagger
     assert not eval_seeds & train and not dev_seeds & train
