@@ -18,7 +18,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from lyrn_runtime.cluster import affinity_propagation
+from lyrn_runtime import cluster
+from lyrn_runtime.cluster import affinity_propagation, affinity_propagation_result
 
 
 def _pct(ts: list[float]) -> dict:
@@ -67,7 +68,10 @@ def bench_clustering(sizes=(5, 20, 50), reps: int = 100) -> dict:
     for n in sizes:
         X = cluster_inputs(n)
         ours = _pct(_time(lambda X=X: affinity_propagation(X), reps))
-        row = {"ours_ms": ours}
+        row = {"ours_ms": ours, "backend": cluster.BACKEND}
+        if cluster.BACKEND != "numpy":  # the fallback loop, for reference
+            row["ours_numpy_ms"] = _pct(
+                _time(lambda X=X: affinity_propagation_result(X, backend="numpy"), reps))
         if AffinityPropagation is not None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -183,12 +187,15 @@ def format_table(res: dict) -> str:
     ]
     for k, v in res["stages_ms"].items():
         lines.append(f"{k:24s} {v['p50']:9.3f} {v['p99']:9.3f}")
-    lines.append(f"{'affinity propagation':24s} {'ours p50':>9s} {'sk p50':>9s} {'speedup':>8s} {'same':>5s}")
+    backend = next(iter(res["clustering"].values()), {}).get("backend", "?")
+    lines.append(f"{'affinity propagation':24s} {'ours p50':>9s} {'sk p50':>9s} {'speedup':>8s} {'same':>5s}"
+                 f" {'numpy loop':>10s}   (ours: the {backend} loop)")
     for n, r in res["clustering"].items():
         if "sklearn_ms" in r:
+            numpy_loop = f"{r['ours_numpy_ms']['p50']:10.3f}" if "ours_numpy_ms" in r else f"{'-':>10s}"
             lines.append(
                 f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {r['sklearn_ms']['p50']:9.3f} "
-                f"{r['speedup_p50']:7.1f}x {str(r['same_labels']):>5s}"
+                f"{r['speedup_p50']:7.1f}x {str(r['same_labels']):>5s} {numpy_loop}"
             )
         else:
             lines.append(f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {'(no sklearn)':>9s}")
