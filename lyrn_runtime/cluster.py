@@ -99,9 +99,11 @@ def affinity_propagation_result(
     max_iter: int = 200,
     convergence_iter: int = 15,
     backend: str | None = None,
+    preference_scale: float = 1.0,
 ) -> APResult:
     """Cluster the rows of ``X`` (N, D); see the module docstring for semantics and edge cases.
-    ``backend``: ``"c"``, ``"numpy"`` or None (``BACKEND``)."""
+    ``backend``: ``"c"``, ``"numpy"`` or None (``BACKEND``). ``preference_scale`` multiplies the default
+    (median) preference; it is ignored when ``preference`` is given."""
     backend = BACKEND if backend is None else backend
     if backend not in ("c", "numpy"):
         raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
@@ -121,7 +123,7 @@ def affinity_propagation_result(
     if not np.all(np.isfinite(X)):
         raise ValueError("X contains NaN or inf")
     S = neg_sq_euclidean(X)
-    pref = float(np.median(S)) if preference is None else float(preference)
+    pref = preference_scale * float(np.median(S)) if preference is None else float(preference)
     eq = _equal_case(S, pref)
     if eq is not None:
         return eq

@@ -64,6 +64,10 @@ class ControlConfig:
     # Position-aware clustering: > 0 appends cluster_position_weight * (row, col) to each kept cell's
     # (V, u) before affinity propagation (V/u units per grid cell). 0 is the paper's 7-vector (default).
     cluster_position_weight: float = 0.0
+    # Affinity propagation's preference as a multiple of the median similarity (1 = scikit-learn's and the
+    # paper's default). Similarities are negative, so a scale below 1 makes exemplars cheaper: more, smaller
+    # clusters, and two adjacent mugs with similar (V, u) less often share one.
+    cluster_preference_scale: float = 1.0
 
     def __post_init__(self):
         if not 0.0 <= self.eta < 1.0:
@@ -103,6 +107,11 @@ class ControlConfig:
             raise ValueError(
                 f"cluster_position_weight must be in [0, 10] (V/u units per grid cell), got "
                 f"{self.cluster_position_weight}"
+            )
+        if not 0.0 <= self.cluster_preference_scale <= 10.0:
+            raise ValueError(
+                f"cluster_preference_scale must be in [0, 10] (x the median similarity), got "
+                f"{self.cluster_preference_scale}"
             )
         if not 0.0 < self.track_radius <= 64.0:
             raise ValueError(f"track_radius must be in (0, 64] grid cells, got {self.track_radius}")

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lyrn_runtime.cluster import affinity_propagation
+from lyrn_runtime.cluster import affinity_propagation_result
 from lyrn_runtime.control import ControlConfig, command
 from lyrn_runtime.preprocess import CropResize, check_frame, preprocess, to_network_input
 
@@ -193,13 +193,15 @@ def select_target(
     damping: float = AP_DAMPING,
     max_iter: int = AP_MAX_ITER,
     position_weight: float = 0.0,
+    preference_scale: float = 1.0,
 ) -> Selection:
     """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
     average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
     If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster.
     ``position_weight`` > 0 appends ``position_weight * (row, col)`` (grid cells) to the clustered vectors
     (9-vectors), so that two adjacent mugs with similar (V, u) are less likely to share a cluster; 0 is
-    the paper's 7-vector. The means are of (V, u) either way."""
+    the paper's 7-vector. The means are of (V, u) either way. ``preference_scale`` multiplies affinity
+    propagation's median preference (1: the paper's; below 1: more, smaller clusters)."""
     rows, cols = np.nonzero(ioc > threshold)
     n = rows.size
     if n == 0:
@@ -213,7 +215,8 @@ def select_target(
     if position_weight > 0.0:
         X[:, 7] = position_weight * rows
         X[:, 8] = position_weight * cols
-    labels, _ = affinity_propagation(X, damping=damping, max_iter=max_iter)
+    labels = affinity_propagation_result(X, damping=damping, max_iter=max_iter,
+                                         preference_scale=preference_scale).labels
     if labels.size and labels[0] < 0:
         labels = np.arange(n)
     M = int(labels.max()) + 1
@@ -472,7 +475,8 @@ class Policy:
         if not (np.all(np.isfinite(ioc)) and np.all(np.isfinite(V[keep])) and np.all(np.isfinite(u[keep]))):
             return self._state.stop("network output contains NaN or inf")
         sel = select_target(ioc, V, u, self.ioc_threshold,
-                            position_weight=self.control.cluster_position_weight)
+                            position_weight=self.control.cluster_position_weight,
+                            preference_scale=self.control.cluster_preference_scale)
         c = self.control
         if sel.chosen is not None and c.hysteresis:
             k = keep_target(sel.cluster_V, sel.centroids, self._state.target, c.track_radius,

@@ -93,6 +93,20 @@ def test_matches_sklearn_parameters(damping, pref):
         assert np.array_equal(labels, ap.labels_) and np.array_equal(ex, ap.cluster_centers_indices_)
 
 
+@pytest.mark.parametrize("scale", [0.2, 0.5, 2.0])
+def test_preference_scale_is_a_scaled_median(scale):
+    from sklearn.metrics import euclidean_distances
+
+    rng = np.random.default_rng(4)
+    X = rng.normal(0, 1, (3, 7))[rng.integers(0, 3, 30)] + rng.normal(0, 0.3, (30, 7))
+    pref = scale * float(np.median(-euclidean_distances(X, squared=True)))
+    ap = _sk(X, preference=pref)
+    assert ap.n_iter_ < 200
+    r = affinity_propagation_result(X, preference_scale=scale)
+    assert np.array_equal(r.labels, ap.labels_)
+    assert np.array_equal(r.labels, affinity_propagation_result(X, preference=pref).labels)
+
+
 def test_edge_cases():
     l, e = affinity_propagation(np.zeros((0, 7)))
     assert l.shape == (0,) and e.shape == (0,)

@@ -50,6 +50,23 @@ def test_position_weight_separates_adjacent_mugs_with_equal_outputs():
         ControlConfig(cluster_position_weight=-1)
 
 
+def test_preference_scale_splits_more_and_is_validated():
+    """Two groups of cells with slightly different outputs: the median preference merges them, a smaller
+    preference scale splits them; the scale reaches affinity propagation through the Policy's config."""
+    A = [(r, c) for r in range(2) for c in range(3)]
+    B = [(r, c) for r in range(2) for c in range(3, 6)]
+    far = [(6, 6), (6, 7), (7, 6), (7, 7)]
+    U_far = -U_A
+    ioc, V, u = grid_with_targets([(A, 0.05, U_A), (B, 0.053, U_A * 1.01), (far, 0.5, U_far)], S=8)
+    n_default = select_target(ioc, V, u, 0.6).cluster_V.size
+    n_split = select_target(ioc, V, u, 0.6, preference_scale=0.1).cluster_V.size
+    assert n_default == 2 and n_split == 3
+    pol = Policy(make_meta(grid=8), control=ControlConfig(cluster_preference_scale=0.1))
+    assert pol.postprocess(ioc, V, u).clusters == n_split
+    with pytest.raises(ValueError, match="cluster_preference_scale"):
+        ControlConfig(cluster_preference_scale=-0.5)
+
+
 def test_keep_target_rule():
     V, C = np.array([0.10, 0.11, 0.30]), np.array([[0.0, 0.0], [5.0, 5.0], [9.0, 9.0]])
     assert keep_target(V, C, None, 1.5, 0.2, 0.0) == 0  # nothing followed yet: min V
