@@ -66,7 +66,9 @@ class ControlConfig:
     cluster_position_weight: float = 0.0
     # Affinity propagation's preference as a multiple of the median similarity (1 = scikit-learn's and the
     # paper's default). Similarities are negative, so a scale below 1 makes exemplars cheaper: more, smaller
-    # clusters, and two adjacent mugs with similar (V, u) less often share one.
+    # clusters, and two adjacent mugs with similar (V, u) less often share one. On 'dev' with the round-3
+    # model: 92.5 % at 0.5 (4 mugs up from 75 to 85 %, 2 mugs down from 100 to 90 %), 90.0 % at 0.25, against
+    # 92.5 % at 1; so it stays at 1.
     cluster_preference_scale: float = 1.0
 
     def __post_init__(self):
