@@ -25,7 +25,7 @@ The message passing runs in C (``lyrn_runtime/_ap.c``, built by ``pip install``;
 the same order) when that module is importable, else in numpy: 17 numpy calls per iteration on (N, N)
 arrays with preallocated buffers (``_iterate_numpy``). ``BACKEND`` says which one is in use; both give
 the same exemplars, iteration counts and labels (tested). The numpy loop costs ~20 us per iteration at
-any N <= 50, the C loop ~1-3 us.
+any N <= 50, the C loop from about 1 us (N = 5) to 8 us (N = 50).
 """
 
 from __future__ import annotations
