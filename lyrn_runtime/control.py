@@ -70,6 +70,16 @@ class ControlConfig:
     # model: 92.5 % at 0.5 (4 mugs up from 75 to 85 %, 2 mugs down from 100 to 90 %), 90.0 % at 0.25, against
     # 92.5 % at 1; so it stays at 1.
     cluster_preference_scale: float = 1.0
+    # Stall recovery (session 5, off by default: not yet evaluated on table3). After a mid-reach move the arm,
+    # already low, can sweep into the moved mug and stall against it while the network's u agrees with the
+    # cLf's (benchmarks/dynamic_trace.py). With stall_frames > 0: when, over the last stall_frames frames,
+    # no joint moved more than stall_motion rad although V_hat stayed above v_settle and the command above
+    # qd_settle, the policy lifts the tcp along base +z at lift_speed m/s for lift_frames frames, then
+    # resumes with cleared momentum.
+    stall_frames: int = 0
+    stall_motion: float = 0.003  # rad
+    lift_speed: float = 0.05  # m/s
+    lift_frames: int = 25
 
     def __post_init__(self):
         if not 0.0 <= self.eta < 1.0:
@@ -115,6 +125,15 @@ class ControlConfig:
                 f"cluster_preference_scale must be in [0, 10] (x the median similarity), got "
                 f"{self.cluster_preference_scale}"
             )
+        if int(self.stall_frames) != self.stall_frames or not 0 <= self.stall_frames <= 1000:
+            raise ValueError(f"stall_frames must be an integer in [0, 1000], got {self.stall_frames!r}")
+        if int(self.lift_frames) != self.lift_frames or not 1 <= self.lift_frames <= 1000:
+            raise ValueError(f"lift_frames must be an integer in [1, 1000], got {self.lift_frames}")
+        if not (0.0 < self.stall_motion < 0.5 and 0.0 < self.lift_speed <= 0.25):
+            raise ValueError(
+                f"need 0 < stall_motion < 0.5 rad and 0 < lift_speed <= 0.25 m/s, got {self.stall_motion}, "
+                f"{self.lift_speed}"
+            )
         if not 0.0 < self.track_radius <= 64.0:
             raise ValueError(f"track_radius must be in (0, 64] grid cells, got {self.track_radius}")
 
@@ -148,6 +167,20 @@ def decay(qd: np.ndarray, factor: float, zero_below: float) -> np.ndarray:
     """``factor * qd``, exactly zero once ``max |qd_i| < zero_below`` rad/s."""
     out = factor * np.asarray(qd, float)
     return np.zeros(6) if float(np.max(np.abs(out))) < zero_below else out
+
+
+def lift_command(q: np.ndarray, T_flange_tcp: np.ndarray, speed: float, qd_prev: np.ndarray,
+                 cfg: ControlConfig, dt: float | None = None) -> np.ndarray:
+    """Joint velocities (6,) rad/s that move the tcp straight up (base +z) at ``speed`` m/s without turning
+    it: the body twist ``(omega, v) = (0, R^T (0, 0, speed))`` through the body Jacobian (least squares),
+    then the velocity and acceleration clamps."""
+    from lyrn_runtime.kinematics import fk_and_body_jacobian
+
+    T, J = fk_and_body_jacobian(np.asarray(q, float), T_flange_tcp)
+    twist = np.concatenate([np.zeros(3), T[:3, :3].T @ np.array([0.0, 0.0, float(speed)])])
+    qd = np.linalg.lstsq(J, twist, rcond=1e-3)[0]
+    qd = clamp_velocity(qd, cfg.qd_max)
+    return clamp_acceleration(qd, qd_prev, cfg.qdd_max, cfg.dt if dt is None else float(dt))
 
 
 def command(

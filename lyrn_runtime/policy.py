@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from lyrn_runtime.cluster import affinity_propagation_result
-from lyrn_runtime.control import ControlConfig, command
+from lyrn_runtime.control import ControlConfig, command, lift_command
 from lyrn_runtime.preprocess import CropResize, check_frame, preprocess, to_network_input
 
 STATUSES = ("tracking", "no_target", "converged", "stopped")
@@ -277,6 +277,8 @@ class _ControlState:
         self.n_below = 0  # consecutive frames with V < v_converged
         self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
         self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
+        self.q_hist = []  # recent q (6,) rad while tracking (stall recovery)
+        self.lift_left = 0  # frames of lifting left (stall recovery)
 
     def stop(self, reason: str, **kw) -> Command:
         self.reset()
@@ -436,7 +438,35 @@ class Policy:
             return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
         t2 = time.perf_counter()
         cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_ok)
+        if self.control.stall_frames > 0:
+            cmd = self._stall_guard(cmd, q_ok, dt)
         cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, total=time.perf_counter() - t0)
+        return cmd
+
+    def _stall_guard(self, cmd: Command, q: np.ndarray, dt: float | None) -> Command:
+        """Stall recovery (``ControlConfig.stall_frames``): detect a tracking arm that does not move and
+        replace the command by a straight lift for ``lift_frames`` frames."""
+        c, s = self.control, self._state
+        if cmd.status != "tracking":
+            s.q_hist, s.lift_left = [], 0
+            return cmd
+        if s.lift_left > 0:
+            s.lift_left -= 1
+            qd = lift_command(q, self.T_flange_tcp, c.lift_speed, s.qd_prev, c, dt)
+            s.u_bar, s.qd_prev = np.zeros(6), qd
+            return replace(cmd, qd=qd, reason=f"stall recovery: lifting ({s.lift_left} frames left)")
+        s.q_hist.append(q.copy())
+        if len(s.q_hist) > c.stall_frames + 1:
+            s.q_hist.pop(0)
+        stalled = (
+            len(s.q_hist) == c.stall_frames + 1
+            and float(np.max(np.abs(s.q_hist[-1] - s.q_hist[0]))) < c.stall_motion
+            and cmd.clf is not None and cmd.clf > c.v_settle
+            and float(np.max(np.abs(cmd.qd))) > c.qd_settle
+        )
+        if stalled:
+            s.q_hist, s.lift_left = [], c.lift_frames
+            return self._stall_guard(cmd, q, dt)
         return cmd
 
     def _infer_perturbed(self, image_rgb: np.ndarray, q: np.ndarray):

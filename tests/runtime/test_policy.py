@@ -257,3 +257,36 @@ def test_paper_rule_is_off_by_default_and_on_for_the_oracle():
     assert ControlConfig(**ORACLE_CONTROL).v_converged > 0
     with pytest.raises(ValueError, match="no convergence test"):
         ControlConfig(v_converged=0.0, v_settle=0.0)
+
+
+def test_stall_guard_lifts_a_blocked_arm_then_resumes():
+    """A tracking command whose arm does not move for stall_frames frames is replaced by a straight lift
+    (base +z, no rotation) for lift_frames frames; a moving arm, or the default (off), is left alone."""
+    from lyrn_runtime.control import lift_command
+    from lyrn_runtime.kinematics import fk_and_body_jacobian
+
+    cells = [(0, 0), (0, 1), (1, 0)]
+    ioc, V, u = grid_with_targets([(cells, 0.05, U_A)])
+    cfg = ControlConfig(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0), stall_frames=3, lift_frames=2)
+    pol = Policy(make_meta(grid=GRID), control=cfg)
+    q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
+    out = []
+    for _ in range(7):
+        cmd = pol._stall_guard(pol.postprocess(ioc, V, u), q, None)
+        out.append(cmd)
+    assert [c.reason.startswith("stall recovery") for c in out] == [False] * 3 + [True, True] + [False] * 2
+    lift = out[3].qd
+    np.testing.assert_allclose(lift, lift_command(q, pol.T_flange_tcp, cfg.lift_speed, np.zeros(6), cfg),
+                               atol=1e-12)
+    T, J = fk_and_body_jacobian(q, pol.T_flange_tcp)
+    tw = J @ lift
+    np.testing.assert_allclose(tw[:3], 0.0, atol=1e-9)
+    np.testing.assert_allclose(T[:3, :3] @ tw[3:], [0.0, 0.0, cfg.lift_speed], atol=1e-9)
+    np.testing.assert_allclose(out[5].qd, U_A)  # resumed: the network's command again
+    moving = Policy(make_meta(grid=GRID), control=cfg)
+    for k in range(8):
+        cmd = moving._stall_guard(moving.postprocess(ioc, V, u), q + 0.01 * k, None)
+        assert not cmd.reason.startswith("stall recovery")
+    assert ControlConfig().stall_frames == 0  # off by default
+    with pytest.raises(ValueError, match="stall_frames"):
+        ControlConfig(stall_frames=-1)
