@@ -75,7 +75,8 @@ class ControlConfig:
     # cLf's (benchmarks/dynamic_trace.py). With stall_frames > 0: when, over the last stall_frames frames,
     # no joint moved more than stall_motion rad although V_hat stayed above v_settle and the command above
     # qd_settle, the policy lifts the tcp along base +z at lift_speed m/s for lift_frames frames, then
-    # resumes with cleared momentum.
+    # resumes with cleared momentum. Measured at 25 with the round-4 model: dev-dynamic 75.0 -> 80.0 %,
+    # dynamic 72.5 -> 77.5 %, but dev 93.8 -> 91.2 % (4 mugs 85 -> 75 %); off until Table III is rerun.
     stall_frames: int = 0
     stall_motion: float = 0.003  # rad
     lift_speed: float = 0.05  # m/s
