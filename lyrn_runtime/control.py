@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lyrn_runtime.kinematics import QD_MAX, QDD_MAX
+from lyrn_runtime.kinematics import QD_MAX, QDD_MAX, fk_and_body_jacobian
 
 
 def _vec6(name: str, v) -> np.ndarray:
@@ -175,8 +175,6 @@ def lift_command(q: np.ndarray, T_flange_tcp: np.ndarray, speed: float, qd_prev:
     """Joint velocities (6,) rad/s that move the tcp straight up (base +z) at ``speed`` m/s without turning
     it: the body twist ``(omega, v) = (0, R^T (0, 0, speed))`` through the body Jacobian (least squares),
     then the velocity and acceleration clamps."""
-    from lyrn_runtime.kinematics import fk_and_body_jacobian
-
     T, J = fk_and_body_jacobian(np.asarray(q, float), T_flange_tcp)
     twist = np.concatenate([np.zeros(3), T[:3, :3].T @ np.array([0.0, 0.0, float(speed)])])
     qd = np.linalg.lstsq(J, twist, rcond=1e-3)[0]

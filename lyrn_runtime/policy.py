@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -277,7 +278,7 @@ class _ControlState:
         self.n_below = 0  # consecutive frames with V < v_converged
         self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
         self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
-        self.q_hist = []  # recent q (6,) rad while tracking (stall recovery)
+        self.q_hist = deque(maxlen=self.control.stall_frames + 1)  # recent q (6,) rad (stall recovery)
         self.lift_left = 0  # frames of lifting left (stall recovery)
 
     def stop(self, reason: str, **kw) -> Command:
@@ -448,26 +449,25 @@ class Policy:
         replace the command by a straight lift for ``lift_frames`` frames."""
         c, s = self.control, self._state
         if cmd.status != "tracking":
-            s.q_hist, s.lift_left = [], 0
+            s.q_hist.clear()
+            s.lift_left = 0
             return cmd
-        if s.lift_left > 0:
-            s.lift_left -= 1
-            qd = lift_command(q, self.T_flange_tcp, c.lift_speed, s.qd_prev, c, dt)
-            s.u_bar, s.qd_prev = np.zeros(6), qd
-            return replace(cmd, qd=qd, reason=f"stall recovery: lifting ({s.lift_left} frames left)")
-        s.q_hist.append(q.copy())
-        if len(s.q_hist) > c.stall_frames + 1:
-            s.q_hist.pop(0)
-        stalled = (
-            len(s.q_hist) == c.stall_frames + 1
-            and float(np.max(np.abs(s.q_hist[-1] - s.q_hist[0]))) < c.stall_motion
-            and cmd.clf is not None and cmd.clf > c.v_settle
-            and float(np.max(np.abs(cmd.qd))) > c.qd_settle
-        )
-        if stalled:
-            s.q_hist, s.lift_left = [], c.lift_frames
-            return self._stall_guard(cmd, q, dt)
-        return cmd
+        if s.lift_left == 0:
+            s.q_hist.append(q.copy())
+            if (
+                len(s.q_hist) == s.q_hist.maxlen
+                and float(np.max(np.abs(s.q_hist[-1] - s.q_hist[0]))) < c.stall_motion
+                and cmd.clf is not None and cmd.clf > c.v_settle
+                and float(np.max(np.abs(cmd.qd))) > c.qd_settle
+            ):
+                s.q_hist.clear()
+                s.lift_left = c.lift_frames
+        if s.lift_left == 0:
+            return cmd
+        s.lift_left -= 1
+        qd = lift_command(q, self.T_flange_tcp, c.lift_speed, s.qd_prev, c, dt)
+        s.u_bar, s.qd_prev = np.zeros(6), qd
+        return replace(cmd, qd=qd, reason=f"stall recovery: lifting ({s.lift_left} frames left)")
 
     def _infer_perturbed(self, image_rgb: np.ndarray, q: np.ndarray):
         """One batch of 7: q and ``q + grad_step e_i`` (i = 1..6) on the same image -> ioc, V, u at q and
