@@ -70,17 +70,23 @@ class ControlConfig:
     # model: 92.5 % at 0.5 (4 mugs up from 75 to 85 %, 2 mugs down from 100 to 90 %), 90.0 % at 0.25, against
     # 92.5 % at 1; so it stays at 1.
     cluster_preference_scale: float = 1.0
-    # Stall recovery (session 5, off by default: not yet evaluated on table3). After a mid-reach move the arm,
-    # already low, can sweep into the moved mug and stall against it while the network's u agrees with the
-    # cLf's (benchmarks/dynamic_trace.py). With stall_frames > 0: when, over the last stall_frames frames,
-    # no joint moved more than stall_motion rad although V_hat stayed above v_settle and the command above
-    # qd_settle, the policy lifts the tcp along base +z at lift_speed m/s for lift_frames frames, then
-    # resumes with cleared momentum. Measured at 25 with the round-4 model: dev-dynamic 75.0 -> 80.0 %,
-    # dynamic 72.5 -> 77.5 %, but dev 93.8 -> 91.2 % (4 mugs 85 -> 75 %); off until Table III is rerun.
-    stall_frames: int = 0
-    stall_motion: float = 0.003  # rad
-    lift_speed: float = 0.05  # m/s
-    lift_frames: int = 25
+    # Blocked-motion recovery (off by default: stall_frames = 0). After a mid-reach move the arm, already
+    # low, can sweep into the moved mug's wall and push against it while the network's u agrees with the
+    # cLf's (benchmarks/dynamic_trace.py). The test is a following error (``blocked``): over the last
+    # stall_frames frames the commanded joint displacement (sum of qd dt) reached stall_commanded rad
+    # (inf-norm) but the arm covered less than stall_follow of it along the commanded direction. A slow
+    # approach (small commands) or a dither (commands that cancel out) never fires it. Then the tcp lifts
+    # straight up (base +z) at lift_speed m/s for lift_frames frames, and for hover_frames frames more the
+    # network's command runs with any tcp descent removed (``no_descent``) so the lateral error closes above
+    # the rim before the fingers go down again; the hover ends early once V_hat < hover_release (with the
+    # shaped cLf, 0.005 is the tcp about 14 cm straight above the goal, or less with a small lateral error).
+    stall_frames: int = 0  # frames (0: off)
+    stall_commanded: float = 0.1  # rad
+    stall_follow: float = 0.25  # dimensionless
+    lift_speed: float = 0.1  # m/s
+    lift_frames: int = 30
+    hover_frames: int = 0  # frames (0: no hover)
+    hover_release: float = 0.005  # V units
 
     def __post_init__(self):
         if not 0.0 <= self.eta < 1.0:
@@ -128,12 +134,16 @@ class ControlConfig:
             )
         if int(self.stall_frames) != self.stall_frames or not 0 <= self.stall_frames <= 1000:
             raise ValueError(f"stall_frames must be an integer in [0, 1000], got {self.stall_frames!r}")
-        if int(self.lift_frames) != self.lift_frames or not 1 <= self.lift_frames <= 1000:
-            raise ValueError(f"lift_frames must be an integer in [1, 1000], got {self.lift_frames}")
-        if not (0.0 < self.stall_motion < 0.5 and 0.0 < self.lift_speed <= 0.25):
+        for name, lo in (("lift_frames", 1), ("hover_frames", 0)):
+            v = getattr(self, name)
+            if int(v) != v or not lo <= v <= 1000:
+                raise ValueError(f"{name} must be an integer in [{lo}, 1000] frames, got {v!r}")
+        if not (0.0 < self.stall_commanded < 10.0 and 0.0 < self.stall_follow < 1.0
+                and 0.0 < self.lift_speed <= 0.25 and self.hover_release >= 0.0):
             raise ValueError(
-                f"need 0 < stall_motion < 0.5 rad and 0 < lift_speed <= 0.25 m/s, got {self.stall_motion}, "
-                f"{self.lift_speed}"
+                f"need 0 < stall_commanded < 10 rad, 0 < stall_follow < 1, 0 < lift_speed <= 0.25 m/s and "
+                f"hover_release >= 0, got {self.stall_commanded}, {self.stall_follow}, {self.lift_speed}, "
+                f"{self.hover_release}"
             )
         if not 0.0 < self.track_radius <= 64.0:
             raise ValueError(f"track_radius must be in (0, 64] grid cells, got {self.track_radius}")
@@ -178,6 +188,33 @@ def lift_command(q: np.ndarray, T_flange_tcp: np.ndarray, speed: float, qd_prev:
     T, J = fk_and_body_jacobian(np.asarray(q, float), T_flange_tcp)
     twist = np.concatenate([np.zeros(3), T[:3, :3].T @ np.array([0.0, 0.0, float(speed)])])
     qd = np.linalg.lstsq(J, twist, rcond=1e-3)[0]
+    qd = clamp_velocity(qd, cfg.qd_max)
+    return clamp_acceleration(qd, qd_prev, cfg.qdd_max, cfg.dt if dt is None else float(dt))
+
+
+def blocked(dq_actual: np.ndarray, dq_commanded: np.ndarray, cfg: ControlConfig) -> bool:
+    """Following-error test of blocked motion over a window: ``dq_actual`` (6,) rad is how far the joints
+    moved, ``dq_commanded`` (6,) rad the sum of the commands sent times their periods. True when the
+    commanded displacement reached ``cfg.stall_commanded`` (inf-norm) and the progress along it,
+    ``<dq_actual, dq_commanded> / |dq_commanded|^2``, stayed below ``cfg.stall_follow``."""
+    c = np.asarray(dq_commanded, float)
+    if float(np.max(np.abs(c))) < cfg.stall_commanded:
+        return False
+    return float(np.dot(np.asarray(dq_actual, float), c) / np.dot(c, c)) < cfg.stall_follow
+
+
+def no_descent(qd: np.ndarray, q: np.ndarray, T_flange_tcp: np.ndarray, qd_prev: np.ndarray,
+               cfg: ControlConfig, dt: float | None = None) -> np.ndarray:
+    """``qd`` (6,) rad/s with the tcp's downward (base -z) velocity removed: when the tcp twist ``J qd``
+    descends at ``v_z < 0`` m/s, the least-squares joint velocities of the body twist
+    ``(0, R^T (0, 0, -v_z))`` are added (the rest of the motion is kept); then the velocity and
+    acceleration clamps."""
+    T, J = fk_and_body_jacobian(np.asarray(q, float), T_flange_tcp)
+    qd = np.asarray(qd, float)
+    v_z = float((T[:3, :3] @ (J[3:] @ qd))[2])  # m/s, base frame
+    if v_z < 0.0:
+        twist = np.concatenate([np.zeros(3), T[:3, :3].T @ np.array([0.0, 0.0, -v_z])])
+        qd = qd + np.linalg.lstsq(J, twist, rcond=1e-3)[0]
     qd = clamp_velocity(qd, cfg.qd_max)
     return clamp_acceleration(qd, qd_prev, cfg.qdd_max, cfg.dt if dt is None else float(dt))
 

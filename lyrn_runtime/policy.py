@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lyrn_runtime.cluster import affinity_propagation_result
-from lyrn_runtime.control import ControlConfig, command, lift_command
+from lyrn_runtime.control import ControlConfig, blocked, command, lift_command, no_descent
 from lyrn_runtime.preprocess import CropResize, check_frame, preprocess, to_network_input
 
 STATUSES = ("tracking", "no_target", "converged", "stopped")
@@ -265,6 +265,11 @@ def check_q(q) -> tuple[np.ndarray | None, str | None]:
     return a, None
 
 
+#: ``Command.reason`` prefixes of the blocked-motion recovery (``Policy._stall_guard``).
+RECOVERY_REASON = "blocked-motion recovery"
+LIFT_REASON = f"{RECOVERY_REASON}: lifting"
+
+
 class _ControlState:
     """Momentum and convergence bookkeeping shared by the network policy and the oracle."""
 
@@ -278,8 +283,11 @@ class _ControlState:
         self.n_below = 0  # consecutive frames with V < v_converged
         self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
         self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
-        self.q_hist = deque(maxlen=self.control.stall_frames + 1)  # recent q (6,) rad (stall recovery)
-        self.lift_left = 0  # frames of lifting left (stall recovery)
+        # blocked-motion recovery: recent q (6,) rad and commanded displacements qd_sent dt (6,) rad
+        self.q_hist = deque(maxlen=self.control.stall_frames + 1)
+        self.dq_cmd = deque(maxlen=self.control.stall_frames)
+        self.lift_left = 0  # frames of lifting left
+        self.hover_left = 0  # frames of no-descent tracking left after the lift
 
     def stop(self, reason: str, **kw) -> Command:
         self.reset()
@@ -438,36 +446,47 @@ class Policy:
         except Exception as e:  # never raise inside the loop
             return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
         t2 = time.perf_counter()
+        qd_sent = self._state.qd_prev.copy()  # what went out last frame (postprocess overwrites qd_prev)
         cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_ok)
         if self.control.stall_frames > 0:
-            cmd = self._stall_guard(cmd, q_ok, dt)
+            cmd = self._stall_guard(cmd, q_ok, qd_sent, dt)
         cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, total=time.perf_counter() - t0)
         return cmd
 
-    def _stall_guard(self, cmd: Command, q: np.ndarray, dt: float | None) -> Command:
-        """Stall recovery (``ControlConfig.stall_frames``): detect a tracking arm that does not move and
-        replace the command by a straight lift for ``lift_frames`` frames."""
+    def _stall_guard(self, cmd: Command, q: np.ndarray, qd_sent: np.ndarray, dt: float | None) -> Command:
+        """Blocked-motion recovery (``ControlConfig.stall_frames``): a tracking arm that does not follow its
+        commands (``control.blocked``) is lifted straight up for ``lift_frames`` frames, then tracks with no
+        tcp descent for ``hover_frames`` frames. ``q`` (6,) rad now; ``qd_sent`` (6,) rad/s the command sent
+        last frame (the acceleration clamp's reference); ``dt`` s since then."""
         c, s = self.control, self._state
         if cmd.status != "tracking":
             s.q_hist.clear()
-            s.lift_left = 0
+            s.dq_cmd.clear()
+            s.lift_left = s.hover_left = 0
             return cmd
-        if s.lift_left == 0:
+        if s.lift_left == 0 and s.hover_left == 0:
+            if s.q_hist:
+                s.dq_cmd.append(qd_sent * (c.dt if dt is None else float(dt)))
             s.q_hist.append(q.copy())
-            if (
-                len(s.q_hist) == s.q_hist.maxlen
-                and float(np.max(np.abs(s.q_hist[-1] - s.q_hist[0]))) < c.stall_motion
-                and cmd.clf is not None and cmd.clf > c.v_settle
-                and float(np.max(np.abs(cmd.qd))) > c.qd_settle
-            ):
+            full = len(s.q_hist) == s.q_hist.maxlen
+            if full and blocked(s.q_hist[-1] - s.q_hist[0], np.sum(s.dq_cmd, axis=0), c):
                 s.q_hist.clear()
-                s.lift_left = c.lift_frames
-        if s.lift_left == 0:
-            return cmd
-        s.lift_left -= 1
-        qd = lift_command(q, self.T_flange_tcp, c.lift_speed, s.qd_prev, c, dt)
-        s.u_bar, s.qd_prev = np.zeros(6), qd
-        return replace(cmd, qd=qd, reason=f"stall recovery: lifting ({s.lift_left} frames left)")
+                s.dq_cmd.clear()
+                s.lift_left, s.hover_left = c.lift_frames, c.hover_frames
+        if s.lift_left > 0:
+            s.lift_left -= 1
+            qd = lift_command(q, self.T_flange_tcp, c.lift_speed, qd_sent, c, dt)
+            s.u_bar, s.qd_prev = np.zeros(6), qd
+            return replace(cmd, qd=qd, reason=f"{LIFT_REASON} ({s.lift_left} frames left)")
+        if s.hover_left > 0 and cmd.clf is not None and cmd.clf < c.hover_release:
+            s.hover_left = 0  # above the goal: descend as the network says
+        if s.hover_left > 0:
+            s.hover_left -= 1
+            qd = no_descent(cmd.qd, q, self.T_flange_tcp, qd_sent, c, dt)
+            s.qd_prev = qd
+            why = f"{RECOVERY_REASON}: no descent ({s.hover_left} frames left)"
+            return replace(cmd, qd=qd, reason=why)
+        return cmd
 
     def _infer_perturbed(self, image_rgb: np.ndarray, q: np.ndarray):
         """One batch of 7: q and ``q + grad_step e_i`` (i = 1..6) on the same image -> ioc, V, u at q and

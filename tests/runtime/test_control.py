@@ -54,3 +54,52 @@ def test_command_no_target_decays_and_stays_bounded():
 def test_config_validation(kw):
     with pytest.raises(ValueError):
         ControlConfig(**kw)
+
+
+def test_blocked_is_a_following_error_test():
+    from lyrn_runtime.control import blocked
+
+    cfg = ControlConfig(stall_frames=25)  # stall_commanded 0.1 rad, stall_follow 0.25
+    c = np.array([0.3, -0.2, 0.1, 0.0, 0.0, 0.05])  # rad commanded over the window
+    assert blocked(np.zeros(6), c, cfg)  # pushed, did not move
+    assert blocked(0.2 * c, c, cfg)  # covered a fifth of it
+    assert not blocked(0.9 * c, c, cfg)  # followed
+    assert blocked(np.array([0.0, 0.3, 0.2, 0.0, 0.0, 0.0]), c, cfg)  # moved, but not where commanded
+    assert not blocked(np.zeros(6), np.full(6, 0.09), cfg)  # small commands (a slow approach): no verdict
+    # a dither: large commands that cancel out over the window sum to a small commanded displacement
+    dither = sum(((-1) ** k) * np.full(6, 1.0) * 0.02 for k in range(25))
+    assert not blocked(np.zeros(6), dither, cfg)
+
+
+def test_no_descent_removes_only_the_downward_tcp_velocity():
+    """Against finite differences of the forward kinematics (not the Jacobian the function uses)."""
+    from lyrn_runtime.control import no_descent
+    from lyrn_runtime.kinematics import T_FLANGE_TCP, forward_kinematics
+    from lyrn_runtime.se3 import matrix_to_rotvec
+
+    cfg = ControlConfig(qdd_max=np.full(6, 1e6))
+    q = np.array([0.3, -1.3, 1.6, -1.9, -1.57, 0.2])
+    h = 1e-6
+
+    def twist(qd):  # base-frame (v (3,) m/s, omega (3,) rad/s) of the tcp by finite differences
+        T0, T1 = forward_kinematics(q, T_FLANGE_TCP), forward_kinematics(q + h * qd, T_FLANGE_TCP)
+        return (T1[:3, 3] - T0[:3, 3]) / h, matrix_to_rotvec(T1[:3, :3] @ T0[:3, :3].T) / h
+
+    rng = np.random.default_rng(3)
+    n_down = 0
+    for _ in range(20):
+        qd = rng.normal(0.0, 0.3, 6)
+        v0, w0 = twist(qd)
+        out = no_descent(qd, q, T_FLANGE_TCP, qd, cfg)
+        v1, w1 = twist(out)
+        if v0[2] < 0:
+            n_down += 1
+            np.testing.assert_allclose(v1, [v0[0], v0[1], 0.0], atol=1e-5)
+        else:
+            np.testing.assert_allclose(out, qd, atol=1e-12)
+        np.testing.assert_allclose(w1, w0, atol=1e-5)
+    assert 0 < n_down < 20
+    # the acceleration clamp is against qd_prev
+    slow = ControlConfig()
+    out = no_descent(np.full(6, 1.0), q, T_FLANGE_TCP, np.zeros(6), slow, 0.02)
+    assert np.all(np.abs(out) <= slow.qdd_max * 0.02 + 1e-12)

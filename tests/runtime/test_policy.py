@@ -259,34 +259,62 @@ def test_paper_rule_is_off_by_default_and_on_for_the_oracle():
         ControlConfig(v_converged=0.0, v_settle=0.0)
 
 
-def test_stall_guard_lifts_a_blocked_arm_then_resumes():
-    """A tracking command whose arm does not move for stall_frames frames is replaced by a straight lift
-    (base +z, no rotation) for lift_frames frames; a moving arm, or the default (off), is left alone."""
-    from lyrn_runtime.control import lift_command
+def _guarded(pol, ioc, V, u, q, dt=None):
+    """What ``Policy.step`` does after inference: postprocess, then the blocked-motion guard."""
+    qd_sent = pol._state.qd_prev.copy()
+    return pol._stall_guard(pol.postprocess(ioc, V, u, dt=dt), q, qd_sent, dt)
+
+
+def test_blocked_motion_recovery_lifts_hovers_then_resumes():
+    """An arm that does not follow its commands for stall_frames frames is lifted straight up (base +z,
+    no rotation) for lift_frames frames, then tracks with no descent for hover_frames frames, then the
+    network's command resumes; an arm that follows, or the default (off), is left alone."""
+    from lyrn_runtime.control import lift_command, no_descent
     from lyrn_runtime.kinematics import fk_and_body_jacobian
 
     cells = [(0, 0), (0, 1), (1, 0)]
     ioc, V, u = grid_with_targets([(cells, 0.05, U_A)])
-    cfg = ControlConfig(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0), stall_frames=3, lift_frames=2)
+    cfg = ControlConfig(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0), stall_frames=3, stall_commanded=0.02,
+                        lift_frames=2, hover_frames=2)
     pol = Policy(make_meta(grid=GRID), control=cfg)
     q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
-    out = []
-    for _ in range(7):
-        cmd = pol._stall_guard(pol.postprocess(ioc, V, u), q, None)
-        out.append(cmd)
-    assert [c.reason.startswith("stall recovery") for c in out] == [False] * 3 + [True, True] + [False] * 2
+    out = [_guarded(pol, ioc, V, u, q) for _ in range(11)]
+    kinds = ["lift" if "lifting" in c.reason else "hover" if "no descent" in c.reason else "-" for c in out]
+    assert kinds == ["-"] * 3 + ["lift"] * 2 + ["hover"] * 2 + ["-"] * 3 + ["lift"]
     lift = out[3].qd
-    np.testing.assert_allclose(lift, lift_command(q, pol.T_flange_tcp, cfg.lift_speed, np.zeros(6), cfg),
-                               atol=1e-12)
+    np.testing.assert_allclose(lift, lift_command(q, pol.T_flange_tcp, cfg.lift_speed, U_A, cfg), atol=1e-12)
     T, J = fk_and_body_jacobian(q, pol.T_flange_tcp)
     tw = J @ lift
     np.testing.assert_allclose(tw[:3], 0.0, atol=1e-9)
     np.testing.assert_allclose(T[:3, :3] @ tw[3:], [0.0, 0.0, cfg.lift_speed], atol=1e-9)
-    np.testing.assert_allclose(out[5].qd, U_A)  # resumed: the network's command again
-    moving = Policy(make_meta(grid=GRID), control=cfg)
-    for k in range(8):
-        cmd = moving._stall_guard(moving.postprocess(ioc, V, u), q + 0.01 * k, None)
-        assert not cmd.reason.startswith("stall recovery")
-    assert ControlConfig().stall_frames == 0  # off by default
+    np.testing.assert_allclose(out[5].qd, no_descent(U_A, q, pol.T_flange_tcp, out[4].qd, cfg), atol=1e-12)
+    np.testing.assert_allclose(out[7].qd, U_A)  # resumed: the network's command again
+    assert all(c.status == "tracking" for c in out)
+
+    following = Policy(make_meta(grid=GRID), control=cfg)  # moves as commanded: never lifted
+    qk = q.copy()
+    for _ in range(12):
+        cmd = _guarded(following, ioc, V, u, qk)
+        assert not cmd.reason.startswith("blocked-motion")
+        qk = qk + cmd.qd * cfg.dt
+
+    # close above the goal (V_hat < hover_release) the hover ends at once
+    ioc2, V2, u2 = grid_with_targets([(cells, 0.003, U_A)])
+    near = Policy(make_meta(grid=GRID), control=cfg)
+    kinds = [_guarded(near, ioc2, V2, u2, q).reason.split(":")[-1][:8] for _ in range(6)]
+    assert [k.startswith(" lifting") for k in kinds] == [False] * 3 + [True] * 2 + [False]
+
+    # the first lift frame respects the acceleration limit against the command sent the frame before
+    limited = ControlConfig(eta=0.0, gain=1.0, stall_frames=3, stall_commanded=0.005)
+    pol = Policy(make_meta(grid=GRID), control=limited)
+    out = [_guarded(pol, ioc, V, u, q) for _ in range(5)]
+    assert "lifting" in out[3].reason
+    assert np.all(np.abs(out[3].qd - out[2].qd) <= limited.qdd_max * limited.dt + 1e-12)
+
+    assert ControlConfig().stall_frames == 0 and ControlConfig().hover_frames == 0  # the defaults
     with pytest.raises(ValueError, match="stall_frames"):
         ControlConfig(stall_frames=-1)
+    with pytest.raises(ValueError, match="hover_frames"):
+        ControlConfig(hover_frames=-1)
+    with pytest.raises(ValueError, match="stall_follow"):
+        ControlConfig(stall_follow=1.5)
