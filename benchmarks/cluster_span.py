@@ -39,46 +39,39 @@ def main(model, json_path, indices):
     from lyrn_train import closed_loop as cl
 
     frames: list = []
-    original = cl.FollowedInstance.of
 
-    def of(self, cmd):  # the evaluator's own per-frame identification, plus the statistics
-        k = original(self, cmd)
-        s = _frame_stats(self, cmd)
+    def on_frame(follow, cmd, k, q, t):  # the evaluator's own per-frame identification, plus the statistics
+        s = _frame_stats(follow, cmd)
         if s is not None:
             frames.append({**s, "k": k})
-        return k
 
-    cl.FollowedInstance.of = of
-    try:
-        ev = cl.Evaluator(model, False, cl.PROTOCOLS["table3"])
-        trs = cl.trajectories(cl.PROTOCOLS["table3"])
-        out = []
-        for i in indices:
-            frames.clear()
-            r = ev.run(trs[i])
-            ks = [f["k"] for f in frames]
-            sw = [j for j in range(1, len(ks)) if None not in (ks[j], ks[j - 1]) and ks[j] != ks[j - 1]]
-            row = {
-                "index": i, "n_mugs": r.n_mugs, "success": r.success, "status": r.status,
-                "switches": len(sw), "frames": len(frames),
-                "frac_frames_cluster_on_2plus_mugs": float(np.mean([f["owners"] > 1 for f in frames])),
-                "share_at_switches_median": (
-                    float(np.median([frames[j]["share"] for j in sw])) if sw else None
-                ),
-                "share_median": float(np.median([f["share"] for f in frames])),
-                "clusters_per_frame_median": float(np.median([f["clusters"] for f in frames])),
-            }
-            out.append(row)
-            at_sw = row["share_at_switches_median"]
-            at_sw = "-" if at_sw is None else f"{at_sw:.2f}"
-            click.echo(
-                f"#{i} ({r.n_mugs} mugs) {'success' if r.success else r.status}: {len(sw)} switches; chosen "
-                f"cluster on >= 2 mugs in {100 * row['frac_frames_cluster_on_2plus_mugs']:.0f} % of frames; "
-                f"largest owner's share median {row['share_median']:.2f}, at switches {at_sw}; "
-                f"{row['clusters_per_frame_median']:.0f} clusters per frame"
-            )
-    finally:
-        cl.FollowedInstance.of = original
+    ev = cl.Evaluator(model, False, cl.PROTOCOLS["table3"])
+    trs = cl.trajectories(cl.PROTOCOLS["table3"])
+    out = []
+    for i in indices:
+        frames.clear()
+        r = ev.run(trs[i], on_frame=on_frame)
+        ks = [f["k"] for f in frames]
+        sw = [j for j in range(1, len(ks)) if None not in (ks[j], ks[j - 1]) and ks[j] != ks[j - 1]]
+        row = {
+            "index": i, "n_mugs": r.n_mugs, "success": r.success, "status": r.status,
+            "switches": len(sw), "frames": len(frames),
+            "frac_frames_cluster_on_2plus_mugs": float(np.mean([f["owners"] > 1 for f in frames])),
+            "share_at_switches_median": (
+                float(np.median([frames[j]["share"] for j in sw])) if sw else None
+            ),
+            "share_median": float(np.median([f["share"] for f in frames])),
+            "clusters_per_frame_median": float(np.median([f["clusters"] for f in frames])),
+        }
+        out.append(row)
+        at_sw = row["share_at_switches_median"]
+        at_sw = "-" if at_sw is None else f"{at_sw:.2f}"
+        click.echo(
+            f"#{i} ({r.n_mugs} mugs) {'success' if r.success else r.status}: {len(sw)} switches; chosen "
+            f"cluster on >= 2 mugs in {100 * row['frac_frames_cluster_on_2plus_mugs']:.0f} % of frames; "
+            f"largest owner's share median {row['share_median']:.2f}, at switches {at_sw}; "
+            f"{row['clusters_per_frame_median']:.0f} clusters per frame"
+        )
     if json_path:
         from calibration.io import atomic_write_text
 

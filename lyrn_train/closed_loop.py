@@ -27,6 +27,7 @@ import json
 import multiprocessing as mp
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from calibration.io import atomic_write_text
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.lyapunov import clf_control
 from lyrn_runtime.objects import MUG
+from lyrn_runtime.policy import LIFT_REASON
 from lyrn_runtime.preprocess import CropResize
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
@@ -144,6 +146,7 @@ class TrajectoryResult:
     u_rel: list = field(default_factory=list)
     retarget_frames: int | None = None  # dynamic: frames from the move to following a mug again
     moved: bool = False
+    recoveries: int = 0  # blocked-motion recoveries (lifts) the policy started
     wall_s: float = 0.0
 
     def summary(self) -> dict:
@@ -239,7 +242,10 @@ class Evaluator:
         crop_w = self.scene.camera.calib.crop[2]
         self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
 
-    def run(self, tr: Trajectory) -> TrajectoryResult:
+    def run(self, tr: Trajectory, on_frame: Callable | None = None) -> TrajectoryResult:
+        """One trajectory. ``on_frame(follow, cmd, k, q, t)``, if given, is called after each policy step
+        with the ``FollowedInstance`` map, the ``Command``, the followed mug ``k`` (or None), q (6,) rad
+        and the robot time (s): the hook of the diagnostic scripts under ``benchmarks/``."""
         from lyrn_runtime.loop import LoopConfig, LoopRunner
         from lyrn_runtime.run import sim_judge, sim_reach_probe
         from lyrn_runtime.sim.rtde import connect_sim
@@ -265,14 +271,20 @@ class Evaluator:
         dyn = {"t_move": rng.uniform(*p.move_time), "moved": False, "frames_since": 0, "retarget": None}
 
         switches = {"prev": None, "n": 0}
+        lifts = {"on": False, "n": 0}
 
-        def on_frame(frame, cmd, q, t):
+        def record(frame, cmd, q, t):
+            lifting = cmd.reason.startswith(LIFT_REASON)
+            lifts["n"] += int(lifting and not lifts["on"])
+            lifts["on"] = lifting
             k = cmd.chosen if self.oracle else follow.of(cmd)
             if k is not None:
                 switches["n"] += int(switches["prev"] is not None and k != switches["prev"])
                 switches["prev"] = k
             if p.moves_mug:
                 self._dynamic_step(dyn, cmd, k, t, rng)
+            if on_frame is not None:
+                on_frame(follow, cmd, k, q, t)
             if self.oracle or k is None or cmd.u_hat is None or cmd.clf is None:
                 return
             V, u = clf_control(q, scene.mug_goals()[k], tcp=tcp)
@@ -293,7 +305,7 @@ class Evaluator:
             gripper=grip,
             config=cfg,
             clock=lambda: scene.time,
-            on_frame=on_frame,
+            on_frame=record,
             judge=sim_judge(scene, table),
             tcp=tcp,
             on_reach_end=sim_reach_probe(scene, tcp),
@@ -317,6 +329,7 @@ class Evaluator:
             pos_error_m=j.get("pos_error_m"),
             retarget_frames=dyn["retarget"],
             moved=dyn["moved"],
+            recoveries=lifts["n"],
             wall_s=time.monotonic() - t0,
             **errs,
         )
@@ -369,6 +382,8 @@ def aggregate(results: list[dict]) -> dict:
             "target_switches_mean": _mean([r["target_switches"] for r in rs]),
             "protective_stops": sum(r["protective_stops"] for r in rs),
             "no_target_frames_mean": _mean([r["no_target_frames"] for r in rs]),
+            "recoveries": sum(r.get("recoveries", 0) for r in rs),
+            "trajectories_with_recovery": sum(r.get("recoveries", 0) > 0 for r in rs),
             "moved": len(ret),
             "retargeted": sum(x is not None for x in ret),
             "retarget_frames_median": float(np.median([x for x in ret if x is not None]))
@@ -404,6 +419,9 @@ def markdown_table(summary: dict, title: str) -> str:
             f"{b['protective_stops']} | {_f(b['no_target_frames_mean'], '{:.1f}')} |"
         )
     o = summary["overall"]
+    if o.get("recoveries"):
+        rows += ["", f"Blocked-motion recovery: {o['recoveries']} lifts in {o['trajectories_with_recovery']} "
+                 f"trajectories."]
     if o.get("moved"):
         rows += [
             "",
@@ -479,6 +497,12 @@ def evaluate_closed_loop(
     return _output(results, protocol, oracle, model, limit, u_source, workers, t0, len(trs), control)
 
 
+def _control_dict(control: dict | None) -> dict:
+    """The network policy's effective ``ControlConfig`` (defaults plus overrides), JSON-ready."""
+    d = asdict(ControlConfig(**(control or {})))
+    return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in d.items()}
+
+
 def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_total, control=None) -> dict:
     results = sorted(results, key=lambda r: r["index"])
     return {
@@ -488,6 +512,7 @@ def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_to
         "limit": limit,
         "u_source": None if oracle else u_source,
         "control_overrides": None if oracle else dict(control or {}),
+        "control": None if oracle else _control_dict(control),
         "workers": workers,
         "complete": len(results) == n_total,
         "wall_s": time.monotonic() - t0,

@@ -61,10 +61,13 @@ def test_aggregate_and_table():
             u_mre=1.0,
             retarget_frames=None,
             moved=False,
+            recoveries=2 * (not s),
         )
         for n, s in [(1, True), (1, False), (2, True)]
     ]
     summ = aggregate(rs)
+    assert summ["overall"]["recoveries"] == 2 and summ["overall"]["trajectories_with_recovery"] == 1
+    assert "2 lifts in 1 trajectories" in markdown_table(summ, "t")
     assert summ["per_mug_count"]["1"]["GSS_percent"] == 50.0
     assert summ["overall"]["successes"] == 2 and np.isclose(summ["overall"]["u_mae"], 0.1)
     assert "| All |" in markdown_table(summ, "t")
@@ -81,10 +84,14 @@ def test_two_trajectory_oracle_run_and_scene_reuse():
     assert len(out["trajectories"]) == 2
     assert all(r["success"] for r in out["trajectories"]), out["trajectories"]
     assert out["summary"]["overall"]["GSS_percent"] == 100.0
+    assert [r["recoveries"] for r in out["trajectories"]] == [0, 0]  # the oracle is never blocked
     ev = Evaluator(None, True, PROTOCOLS["table3"])
     tr = trajectories(PROTOCOLS["table3"])[1]
-    r1, r2 = ev.run(tr), ev.run(tr)
+    seen = []  # the diagnostic hook sees every policy step, with the followed mug
+    r1 = ev.run(tr, on_frame=lambda follow, cmd, k, q, t: seen.append((k, cmd.chosen, q.shape)))
+    r2 = ev.run(tr)
     assert r1.success and r2.success and r1.frames == r2.frames and r1.protective_stops == 0
+    assert len(seen) == r1.frames and all(k == c and s == (6,) for k, c, s in seen)
 
 
 def test_control_overrides_parse_and_validate(tmp_path):
