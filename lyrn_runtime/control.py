@@ -70,17 +70,20 @@ class ControlConfig:
     # model: 92.5 % at 0.5 (4 mugs up from 75 to 85 %, 2 mugs down from 100 to 90 %), 90.0 % at 0.25, against
     # 92.5 % at 1; so it stays at 1.
     cluster_preference_scale: float = 1.0
-    # Blocked-motion recovery (off by default: stall_frames = 0). After a mid-reach move the arm, already
-    # low, can sweep into the moved mug's wall and push against it while the network's u agrees with the
-    # cLf's (benchmarks/dynamic_trace.py). The test is a following error (``blocked``): over the last
-    # stall_frames frames the commanded joint displacement (sum of qd dt) reached stall_commanded rad
-    # (inf-norm) but the arm covered less than stall_follow of it along the commanded direction. A slow
-    # approach (small commands) or a dither (commands that cancel out) never fires it. Then the tcp lifts
-    # straight up (base +z) at lift_speed m/s for lift_frames frames, and for hover_frames frames more the
-    # network's command runs with any tcp descent removed (``no_descent``) so the lateral error closes above
-    # the rim before the fingers go down again; the hover ends early once V_hat < hover_release (with the
-    # shaped cLf, 0.005 is the tcp about 14 cm straight above the goal, or less with a small lateral error).
-    stall_frames: int = 0  # frames (0: off)
+    # Blocked-motion recovery (session 6, on by default). After a mid-reach move the arm, already low, can
+    # sweep into the moved mug's wall and push against it while the network's u agrees with the cLf's
+    # (benchmarks/dynamic_trace.py). The test is a following error (``blocked``): over the last stall_frames
+    # frames the commanded joint displacement (sum of qd dt) reached stall_commanded rad (inf-norm) but the
+    # arm covered less than stall_follow of it along the commanded direction. A slow approach (small
+    # commands) or a dither (commands that cancel out) never fires it. Then the tcp lifts straight up (base
+    # +z) at lift_speed m/s for lift_frames frames (6 cm) and the network's command resumes. Optional
+    # hover: for hover_frames frames after the lift the network's command runs with any tcp descent removed
+    # (``no_descent``), ending early once V_hat < hover_release. Chosen on dev-dynamic with the round-4
+    # model: off 75.0 %, lift 87.5 % (lift 9 cm: 87.5 %), lift + 50-frame hover 82.5 % (the network's
+    # command drifts sideways above the mug), window 15 frames: 77.5-80.0 %. Then dev 97.5 % (off: 93.8 %),
+    # the dynamic protocol 95.0 % (off: 72.5 %), table3 93.8 % (off: 93.0 %). stall_frames = 0 turns it off
+    # (do so when the commands are not sent as returned, e.g. scaled: the test compares them with q).
+    stall_frames: int = 25  # frames (0: off)
     stall_commanded: float = 0.1  # rad
     stall_follow: float = 0.25  # dimensionless
     lift_speed: float = 0.1  # m/s

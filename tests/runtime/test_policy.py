@@ -311,7 +311,7 @@ def test_blocked_motion_recovery_lifts_hovers_then_resumes():
     assert "lifting" in out[3].reason
     assert np.all(np.abs(out[3].qd - out[2].qd) <= limited.qdd_max * limited.dt + 1e-12)
 
-    assert ControlConfig().stall_frames == 0 and ControlConfig().hover_frames == 0  # the defaults
+    assert ControlConfig().stall_frames == 25 and ControlConfig().hover_frames == 0  # the defaults
     with pytest.raises(ValueError, match="stall_frames"):
         ControlConfig(stall_frames=-1)
     with pytest.raises(ValueError, match="hover_frames"):
