@@ -5,6 +5,11 @@
 Replace ``read_joint_angles`` / ``send_joint_velocity`` with your robot's calls (e.g. ur_rtde's
 ``getActualQ`` / ``speedJ``). ``Policy.step`` never raises on bad input: it returns ``status="stopped"``
 with zero velocity and a reason, so your loop stays in control.
+
+Send ``cmd.qd`` as returned and pass the measured q: the policy's blocked-motion recovery compares the
+two (an arm that does not follow its commands is lifted 6 cm, ``Command.reason`` says so). With the
+placeholders below the arm never moves, so it reports a lift after about 0.5 s of tracking. If your
+controller scales or filters the commands, build the policy with ``ControlConfig(stall_frames=0)``.
 """
 
 import sys

@@ -2,7 +2,8 @@
 
 Stages (per ``Policy.step``): ``preprocess`` (crop + resize + RGB of a full camera frame), ``inference``
 (onnxruntime), ``postprocess`` (IoC threshold + affinity propagation + min-V selection), ``control``
-(momentum, gain, clamps) and ``end_to_end`` (the whole step). A random-weight network rarely keeps
+(momentum, gain, clamps), ``recovery`` (the blocked-motion test, and the lift when it fires) and
+``end_to_end`` (the whole step). A random-weight network rarely keeps
 cells, so ``postprocess`` and ``control`` are also timed on synthetic output grids with a given number
 of kept cells in 3 clusters (``postprocess@N``). Times in ms (p50, p99). JSON keys mirror the table.
 """
@@ -144,14 +145,15 @@ def run_bench(
         n_img = len(imgs)
         for i in range(20):  # warm-up
             policy.step(imgs[i % n_img], qs[i % len(qs)])
-        stages = {k: [] for k in ("preprocess", "inference", "postprocess", "control", "end_to_end")}
+        names = ("preprocess", "inference", "postprocess", "control", "recovery")
+        stages = {k: [] for k in (*names, "end_to_end")}
         kept: list[int] = []
         for i in range(frames):
             t = time.perf_counter()
             cmd = policy.step(imgs[i % n_img], qs[i % len(qs)])
             stages["end_to_end"].append(time.perf_counter() - t)
             kept.append(cmd.n_cells)
-            for k in ("preprocess", "inference", "postprocess", "control"):
+            for k in names:
                 stages[k].append(cmd.timings.get(k, 0.0))
         res = {
             "model": label,

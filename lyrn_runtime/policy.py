@@ -448,9 +448,11 @@ class Policy:
         t2 = time.perf_counter()
         qd_sent = self._state.qd_prev.copy()  # what went out last frame (postprocess overwrites qd_prev)
         cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_ok)
+        t3 = time.perf_counter()
         if self.control.stall_frames > 0:
             cmd = self._stall_guard(cmd, q_ok, qd_sent, dt)
-        cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, total=time.perf_counter() - t0)
+        t4 = time.perf_counter()
+        cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, recovery=t4 - t3, total=t4 - t0)
         return cmd
 
     def _stall_guard(self, cmd: Command, q: np.ndarray, qd_sent: np.ndarray, dt: float | None) -> Command:

@@ -155,7 +155,7 @@ def test_step_on_onnx_graph(const_model):
     pol = Policy.load(const_model(ioc, V, u), threads=1)
     c = pol.step(FRAME, Q)
     assert c.status == "tracking" and c.n_cells == 6 and c.clusters == 2 and np.isclose(c.clf, 0.1)
-    assert set(c.timings) >= {"preprocess", "inference", "postprocess", "control", "total"}
+    assert set(c.timings) >= {"preprocess", "inference", "postprocess", "control", "recovery", "total"}
     assert pol.step(np.zeros((768, 1280, 3), np.uint8), Q).status == "tracking"  # full-size frame
 
 
