@@ -75,7 +75,7 @@ class ControlConfig:
     # (benchmarks/dynamic_trace.py). The test is a following error (``blocked``): over the last stall_frames
     # frames the commanded joint displacement (sum of qd dt) reached stall_commanded rad (inf-norm) but the
     # arm covered less than stall_follow of it along the commanded direction. A slow approach (small
-    # commands) or a dither (commands that cancel out) never fires it. Then the tcp lifts straight up (base
+    # commands) or a dither (commands that cancel out) does not fire it. Then the tcp lifts straight up (base
     # +z) at lift_speed m/s for lift_frames frames (6 cm) and the network's command resumes. Optional
     # hover: for hover_frames frames after the lift the network's command runs with any tcp descent removed
     # (``no_descent``), ending early once V_hat < hover_release. Chosen on dev-dynamic with the round-4
