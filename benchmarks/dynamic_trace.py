@@ -25,7 +25,7 @@ import numpy as np
 from calibration.io import atomic_write_bytes
 from lyrn_runtime.kinematics import forward_kinematics
 from lyrn_runtime.lyapunov import clf_control
-from lyrn_runtime.policy import RECOVERY_REASON
+from lyrn_runtime.policy import recovery_phase
 from lyrn_train import closed_loop as cl
 
 PNG_SCALE = 0.4  # of the calibrated camera size, for the strip
@@ -76,8 +76,9 @@ def main(model, index, protocol, control_kv, png, at):
             row.update(V=float(V), u=float(np.abs(u).max()),
                        u_hat=None if cmd.u_hat is None else float(np.abs(cmd.u_hat).max()),
                        lateral=float(np.hypot(e[0], e[1])), axial=float(e[2]), contacts=sc.collisions())
-        if cmd.reason.startswith(RECOVERY_REASON):
-            row["recovery"] = cmd.reason[len(RECOVERY_REASON) + 2:]
+        phase = recovery_phase(cmd)
+        if phase is not None:
+            row["recovery"] = phase
         rows.append(row)
         if pending and sc.time >= pending[0] - 1e-6:
             pending.pop(0)

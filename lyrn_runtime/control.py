@@ -183,15 +183,21 @@ def decay(qd: np.ndarray, factor: float, zero_below: float) -> np.ndarray:
     return np.zeros(6) if float(np.max(np.abs(out))) < zero_below else out
 
 
+def _base_z_joint_velocity(T: np.ndarray, J: np.ndarray, v_z: float) -> np.ndarray:
+    """Least-squares joint velocities (6,) rad/s of the body twist ``(omega, v) = (0, R^T (0, 0, v_z))``:
+    the tcp translating along base z at ``v_z`` m/s without turning (``T``, ``J``: tcp pose and body
+    Jacobian)."""
+    twist = np.concatenate([np.zeros(3), T[:3, :3].T @ np.array([0.0, 0.0, v_z])])
+    return np.linalg.lstsq(J, twist, rcond=1e-3)[0]
+
+
 def lift_command(q: np.ndarray, T_flange_tcp: np.ndarray, speed: float, qd_prev: np.ndarray,
                  cfg: ControlConfig, dt: float | None = None) -> np.ndarray:
     """Joint velocities (6,) rad/s that move the tcp straight up (base +z) at ``speed`` m/s without turning
     it: the body twist ``(omega, v) = (0, R^T (0, 0, speed))`` through the body Jacobian (least squares),
     then the velocity and acceleration clamps."""
     T, J = fk_and_body_jacobian(np.asarray(q, float), T_flange_tcp)
-    twist = np.concatenate([np.zeros(3), T[:3, :3].T @ np.array([0.0, 0.0, float(speed)])])
-    qd = np.linalg.lstsq(J, twist, rcond=1e-3)[0]
-    qd = clamp_velocity(qd, cfg.qd_max)
+    qd = clamp_velocity(_base_z_joint_velocity(T, J, float(speed)), cfg.qd_max)
     return clamp_acceleration(qd, qd_prev, cfg.qdd_max, cfg.dt if dt is None else float(dt))
 
 
@@ -216,8 +222,7 @@ def no_descent(qd: np.ndarray, q: np.ndarray, T_flange_tcp: np.ndarray, qd_prev:
     qd = np.asarray(qd, float)
     v_z = float((T[:3, :3] @ (J[3:] @ qd))[2])  # m/s, base frame
     if v_z < 0.0:
-        twist = np.concatenate([np.zeros(3), T[:3, :3].T @ np.array([0.0, 0.0, -v_z])])
-        qd = qd + np.linalg.lstsq(J, twist, rcond=1e-3)[0]
+        qd = qd + _base_z_joint_velocity(T, J, -v_z)
     qd = clamp_velocity(qd, cfg.qd_max)
     return clamp_acceleration(qd, qd_prev, cfg.qdd_max, cfg.dt if dt is None else float(dt))
 

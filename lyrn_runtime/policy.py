@@ -265,9 +265,22 @@ def check_q(q) -> tuple[np.ndarray | None, str | None]:
     return a, None
 
 
-#: ``Command.reason`` prefixes of the blocked-motion recovery (``Policy._stall_guard``).
+#: ``Command.reason`` of the blocked-motion recovery (``Policy._stall_guard``): f"{RECOVERY_REASON}: {phase}
+#: ({n} frames left)" with phase LIFTING or NO_DESCENT; ``recovery_phase`` reads it back.
 RECOVERY_REASON = "blocked-motion recovery"
-LIFT_REASON = f"{RECOVERY_REASON}: lifting"
+LIFTING, NO_DESCENT = "lifting", "no descent"
+
+
+def _recovery_reason(phase: str, frames_left: int) -> str:
+    return f"{RECOVERY_REASON}: {phase} ({frames_left} frames left)"
+
+
+def recovery_phase(cmd: Command) -> str | None:
+    """``LIFTING`` or ``NO_DESCENT`` while the blocked-motion recovery drives ``cmd``, else None."""
+    head = f"{RECOVERY_REASON}: "
+    if not cmd.reason.startswith(head):
+        return None
+    return cmd.reason[len(head):].split(" (")[0]
 
 
 class _ControlState:
@@ -479,15 +492,14 @@ class Policy:
             s.lift_left -= 1
             qd = lift_command(q, self.T_flange_tcp, c.lift_speed, qd_sent, c, dt)
             s.u_bar, s.qd_prev = np.zeros(6), qd
-            return replace(cmd, qd=qd, reason=f"{LIFT_REASON} ({s.lift_left} frames left)")
+            return replace(cmd, qd=qd, reason=_recovery_reason(LIFTING, s.lift_left))
         if s.hover_left > 0 and cmd.clf is not None and cmd.clf < c.hover_release:
             s.hover_left = 0  # above the goal: descend as the network says
         if s.hover_left > 0:
             s.hover_left -= 1
             qd = no_descent(cmd.qd, q, self.T_flange_tcp, qd_sent, c, dt)
             s.qd_prev = qd
-            why = f"{RECOVERY_REASON}: no descent ({s.hover_left} frames left)"
-            return replace(cmd, qd=qd, reason=why)
+            return replace(cmd, qd=qd, reason=_recovery_reason(NO_DESCENT, s.hover_left))
         return cmd
 
     def _infer_perturbed(self, image_rgb: np.ndarray, q: np.ndarray):

@@ -21,7 +21,7 @@ import numpy as np
 
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
-from lyrn_runtime.policy import RECOVERY_REASON
+from lyrn_runtime.policy import recovery_phase
 
 PALETTE = [
     (60, 180, 75),
@@ -77,8 +77,9 @@ class VideoOverlay:
             cv2.line(trace, a, b, (0, 255, 255), 1)
         v = cmd.clf if cmd.clf is not None else float("nan")
         label = f"t {t:5.2f}s {cmd.status} V {v:.2e} cells {cmd.n_cells}"
-        if cmd.reason.startswith(RECOVERY_REASON):  # e.g. "blocked-motion recovery: lifting (3 frames left)"
-            label += " | " + cmd.reason[len(RECOVERY_REASON) + 2:].split(" (")[0]
+        phase = recovery_phase(cmd)
+        if phase is not None:
+            label += f" | {phase}"
         cv2.putText(trace, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
         cv2.putText(
             trace,

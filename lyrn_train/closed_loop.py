@@ -38,7 +38,7 @@ from calibration.io import atomic_write_text
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.lyapunov import clf_control
 from lyrn_runtime.objects import MUG
-from lyrn_runtime.policy import LIFT_REASON
+from lyrn_runtime.policy import LIFTING, recovery_phase
 from lyrn_runtime.preprocess import CropResize
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
@@ -274,7 +274,7 @@ class Evaluator:
         lifts = {"on": False, "n": 0}
 
         def record(frame, cmd, q, t):
-            lifting = cmd.reason.startswith(LIFT_REASON)
+            lifting = recovery_phase(cmd) == LIFTING
             lifts["n"] += int(lifting and not lifts["on"])
             lifts["on"] = lifting
             k = cmd.chosen if self.oracle else follow.of(cmd)

@@ -271,6 +271,7 @@ def test_blocked_motion_recovery_lifts_hovers_then_resumes():
     network's command resumes; an arm that follows, or the default (off), is left alone."""
     from lyrn_runtime.control import lift_command, no_descent
     from lyrn_runtime.kinematics import fk_and_body_jacobian
+    from lyrn_runtime.policy import LIFTING, NO_DESCENT, recovery_phase
 
     cells = [(0, 0), (0, 1), (1, 0)]
     ioc, V, u = grid_with_targets([(cells, 0.05, U_A)])
@@ -279,8 +280,9 @@ def test_blocked_motion_recovery_lifts_hovers_then_resumes():
     pol = Policy(make_meta(grid=GRID), control=cfg)
     q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
     out = [_guarded(pol, ioc, V, u, q) for _ in range(11)]
-    kinds = ["lift" if "lifting" in c.reason else "hover" if "no descent" in c.reason else "-" for c in out]
-    assert kinds == ["-"] * 3 + ["lift"] * 2 + ["hover"] * 2 + ["-"] * 3 + ["lift"]
+    kinds = [recovery_phase(c) for c in out]
+    assert kinds == [None] * 3 + [LIFTING] * 2 + [NO_DESCENT] * 2 + [None] * 3 + [LIFTING]
+    assert out[3].reason == "blocked-motion recovery: lifting (1 frames left)"
     lift = out[3].qd
     np.testing.assert_allclose(lift, lift_command(q, pol.T_flange_tcp, cfg.lift_speed, U_A, cfg), atol=1e-12)
     T, J = fk_and_body_jacobian(q, pol.T_flange_tcp)
@@ -295,20 +297,20 @@ def test_blocked_motion_recovery_lifts_hovers_then_resumes():
     qk = q.copy()
     for _ in range(12):
         cmd = _guarded(following, ioc, V, u, qk)
-        assert not cmd.reason.startswith("blocked-motion")
+        assert recovery_phase(cmd) is None
         qk = qk + cmd.qd * cfg.dt
 
     # close above the goal (V_hat < hover_release) the hover ends at once
     ioc2, V2, u2 = grid_with_targets([(cells, 0.003, U_A)])
     near = Policy(make_meta(grid=GRID), control=cfg)
-    kinds = [_guarded(near, ioc2, V2, u2, q).reason.split(":")[-1][:8] for _ in range(6)]
-    assert [k.startswith(" lifting") for k in kinds] == [False] * 3 + [True] * 2 + [False]
+    kinds = [recovery_phase(_guarded(near, ioc2, V2, u2, q)) for _ in range(6)]
+    assert kinds == [None] * 3 + [LIFTING] * 2 + [None]
 
     # the first lift frame respects the acceleration limit against the command sent the frame before
     limited = ControlConfig(eta=0.0, gain=1.0, stall_frames=3, stall_commanded=0.005)
     pol = Policy(make_meta(grid=GRID), control=limited)
     out = [_guarded(pol, ioc, V, u, q) for _ in range(5)]
-    assert "lifting" in out[3].reason
+    assert recovery_phase(out[3]) == LIFTING
     assert np.all(np.abs(out[3].qd - out[2].qd) <= limited.qdd_max * limited.dt + 1e-12)
 
     assert ControlConfig().stall_frames == 25 and ControlConfig().hover_frames == 0  # the defaults
