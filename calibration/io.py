@@ -16,11 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from lyrn_runtime.errors import LyrnError
+
 SCHEMA_VERSION = 1
 DEFAULT_PATH = Path(__file__).with_name("default_sim_camera.json")
 
 
-class CalibrationError(ValueError):
+class CalibrationError(LyrnError, ValueError):
     """A calibration file is missing, corrupt or has an invalid field (named in the message)."""
 
 

@@ -23,6 +23,7 @@ from scipy.optimize import least_squares
 
 from calibration.board import BoardConfig, Detection, corners_3d
 from calibration.io import Calibration
+from lyrn_runtime.errors import LyrnError
 from lyrn_runtime.kinematics import forward_kinematics
 from lyrn_runtime.se3 import matrix_to_rotvec, rotvec_to_matrix
 
@@ -30,7 +31,7 @@ FLANGE, TABLE = "flange", "table"
 _DIST_MODELS = {"none": 0, "k1k2": 2, "k1k2p": 4, "full": 5}
 
 
-class SolveError(ValueError):
+class SolveError(LyrnError, ValueError):
     """The calibration cannot be solved from the given views (the message says why)."""
 
 

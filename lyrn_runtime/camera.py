@@ -10,8 +10,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from lyrn_runtime.errors import LyrnError
 
-class CameraError(RuntimeError):
+
+class CameraError(LyrnError, RuntimeError):
     """A camera cannot be opened (the device or file is named in the message)."""
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from lyrn_runtime.cluster import affinity_propagation_result
 from lyrn_runtime.control import ControlConfig, blocked, command, lift_command, no_descent
+from lyrn_runtime.errors import LyrnError
 from lyrn_runtime.preprocess import CropResize, check_frame, preprocess, to_network_input
 
 STATUSES = ("tracking", "no_target", "converged", "stopped")
@@ -48,7 +49,7 @@ REQUIRED_KEYS = (
 )
 
 
-class PolicyLoadError(RuntimeError):
+class PolicyLoadError(LyrnError, RuntimeError):
     """The ONNX file is missing, unreadable, not a lyrn model, or lacks a metadata key (named)."""
 
 

@@ -14,13 +14,15 @@ import re
 from dataclasses import dataclass
 from urllib.parse import parse_qs, urlparse
 
+from lyrn_runtime.errors import LyrnError
+
 SCHEME = "ur-rtde"
 _HOSTNAME = re.compile(
     r"^(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$"
 )
 
 
-class RobotURLError(ValueError):
+class RobotURLError(LyrnError, ValueError):
     """A robot URL that cannot be used (the message says why and shows the expected form)."""
 
 

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 import torch
 
+from lyrn_runtime.errors import LyrnError
 from lyrn_train.presets import Preset
 
 SPLITS = {"train": 0, "val": 1}
@@ -45,7 +46,7 @@ IOC_FLOOR = 1e-3  # warped IoC below this is treated as empty
 _ARRAYS = ("image", "q", "V", "u", "ioc", "owner", "JtQJ")
 
 
-class DatasetError(ValueError):
+class DatasetError(LyrnError, ValueError):
     """A dataset folder is missing, incomplete or does not match the preset (named in the message)."""
 
 
