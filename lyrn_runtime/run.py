@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import click
@@ -93,28 +92,21 @@ class VideoOverlay:
         self.frames.append(np.vstack([img, trace]))
 
     def write(self, path: str | os.PathLike) -> None:
-        """Write the mp4 atomically (temporary file in the same folder, then rename)."""
+        """Write the mp4 atomically (temporary file in the same folder, then rename; mode 0644)."""
         import cv2
+
+        from lyrn_runtime.atomic import atomic_path
 
         if not self.frames:
             return
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".mp4")
-        os.close(fd)
-        try:
-            H, W = self.frames[0].shape[:2]
-            vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (W, H))
+        H, W = self.frames[0].shape[:2]
+        with atomic_path(path, suffix=Path(path).suffix or ".mp4") as tmp:
+            vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (W, H))
             if not vw.isOpened():
                 raise click.ClickException(f"OpenCV cannot write video {path}")
             for f in self.frames:
                 vw.write(f)
             vw.release()
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
 
 
 def sim_reach_probe(scene, tcp: np.ndarray):
@@ -164,7 +156,7 @@ def run_sim(
     scene=None,
 ) -> dict:
     """One simulated episode; returns the JSON-able summary. ``scene``: reuse a ``SimScene``."""
-    from calibration.io import load as load_calibration
+    from lyrn_runtime.calibration_file import load as load_calibration
     from lyrn_runtime.policy import OraclePolicy, Policy
     from lyrn_runtime.sim.oracle import random_start
     from lyrn_runtime.sim.rtde import connect_sim
@@ -242,7 +234,7 @@ def summary_line(d: dict) -> str:
 def run_robot(
     robot: str, camera: str, calibration: str, model: str, threads: int = 2, max_time: float = 30.0
 ) -> dict:
-    from calibration.io import load as load_calibration
+    from lyrn_runtime.calibration_file import load as load_calibration
     from lyrn_runtime.camera import OpenCVCamera
     from lyrn_runtime.policy import Policy
     from lyrn_runtime.preprocess import CropResize
@@ -313,7 +305,7 @@ def run_cmd(
     sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui, calibration, threads, max_time
 ):
     """Run the closed loop: reach the mug the policy follows, open the gripper inside it and lift."""
-    from calibration.io import atomic_write_text
+    from lyrn_runtime.atomic import atomic_write_text
 
     if sim == bool(robot):
         raise click.UsageError("choose exactly one of --sim or --robot ur-rtde://HOST")

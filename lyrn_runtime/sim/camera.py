@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration.io import Calibration
+from lyrn_runtime.calibration_file import Calibration
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 

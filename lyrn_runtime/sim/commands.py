@@ -54,7 +54,7 @@ def overview_image(scene, size: tuple[int, int]) -> np.ndarray:
 def snapshot(mugs, clutter, seed, scale, calib_path, output):
     import cv2
 
-    from calibration.io import load
+    from lyrn_runtime.calibration_file import load
     from lyrn_runtime.sim.scene import SimScene
 
     scene = SimScene(calib=load(calib_path) if calib_path else None)
@@ -107,7 +107,7 @@ def snapshot(mugs, clutter, seed, scale, calib_path, output):
     help="Write the summary (SI units) here, atomically.",
 )
 def grasp_check(trials, seed, frequency, json_path):
-    from calibration.io import atomic_write_text
+    from lyrn_runtime.atomic import atomic_write_text
     from lyrn_runtime.sim.oracle import GraspConfig, grasp_trial
     from lyrn_runtime.sim.scene import SimScene
 

@@ -30,8 +30,8 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 
-from calibration.io import Calibration
-from calibration.io import load as load_calibration
+from lyrn_runtime.calibration_file import Calibration
+from lyrn_runtime.calibration_file import load as load_calibration
 from lyrn_runtime.kinematics import Q_HOME
 from lyrn_runtime.objects import MUG, mug_goal
 from lyrn_runtime.sim.camera import Lighting, SimCamera
