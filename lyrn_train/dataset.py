@@ -32,6 +32,8 @@ an augmented batch has ~23 % more object cells than the stored maps (90 % of the
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from pathlib import Path
 
 import cv2
@@ -45,19 +47,225 @@ SPLITS = {"train": 0, "val": 1}
 IOC_FLOOR = 1e-3  # warped IoC below this is treated as empty
 _ARRAYS = ("image", "q", "V", "u", "ioc", "owner", "JtQJ")
 
+#: the documented shard arrays (docs/DESIGN.md): key -> (shape after the sample axis, allowed dtype kinds);
+#: "I" is the input size, "S" the grid and "K" the shard's instance slots. ``image`` must be uint8.
+SHARD_SPEC = {
+    "image": (("I", "I", 3), "u"),
+    "q": ((6,), "f"),
+    "V": (("K",), "f"),
+    "u": (("K", 6), "f"),
+    "T_base_goal": (("K", 4, 4), "f"),
+    "n_instances": ((), "iu"),
+    "ioc": (("S", "S"), "f"),
+    "owner": (("S", "S"), "i"),
+    "JtQJ": ((6, 6), "f"),
+    "followed": ((), "iu"),
+    "scene_id": ((), "iu"),
+    "split": ((), "iu"),
+}
+_SHARD_GLOB = "shard-*.npz"
+_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError)
+
 
 class DatasetError(LyrnError, ValueError):
-    """A dataset folder is missing, incomplete or does not match the preset (named in the message)."""
+    """A dataset folder is missing, incomplete, corrupt or does not match the preset (named in the
+    message)."""
 
 
+# ----------------------------------------------------------------------------- manifest
 def read_manifest(folder: str | Path) -> dict:
-    path = Path(folder) / "manifest.json"
+    """The folder's manifest.json, checked against the shard files: valid JSON, ``complete``, the keys
+    the loader needs, every listed shard present once, no unlisted ``shard-*.npz`` beside them, and
+    ``counts.samples`` (when given) equal to the sum of the shards' ``n``. Shard contents are checked
+    when ``LyrnDataset`` opens them."""
+    folder = Path(folder)
+    path = folder / "manifest.json"
     if not path.is_file():
         raise DatasetError(f"no manifest.json in {folder}")
-    m = json.loads(path.read_text())
+    try:
+        m = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path} is not valid JSON ({e})") from None
+    if not isinstance(m, dict):
+        raise DatasetError(f"{path} holds a {type(m).__name__}, not a JSON object")
     if not m.get("complete", False):
         raise DatasetError(f"dataset {folder} is incomplete (manifest 'complete' is not true)")
+    absent = [k for k in ("input_size", "grid", "shards") if k not in m]
+    if absent:
+        raise DatasetError(f"{path} lacks the key(s) {absent}")
+    _check_shard_list(folder, m)
     return m
+
+
+def _check_shard_list(folder: Path, m: dict) -> None:
+    path = folder / "manifest.json"
+    shards = m["shards"]
+    if not isinstance(shards, list) or not shards:
+        raise DatasetError(f"{path}: 'shards' must be a non-empty list, got {shards!r:.80}")
+    for i, sh in enumerate(shards):
+        ok = isinstance(sh, dict) and isinstance(sh.get("name"), str) and Path(sh["name"]).name == sh["name"]
+        if not ok or not isinstance(sh.get("n"), int) or sh["n"] < 0:
+            raise DatasetError(
+                f"{path}: shard entry {i} must be {{'name': file name, 'n': samples >= 0}}, got {sh!r:.120}"
+            )
+    names = [sh["name"] for sh in shards]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise DatasetError(f"{path} lists shard(s) more than once: {dup[:5]}")
+    missing = [n for n in names if not (folder / n).is_file()]
+    if missing:
+        raise DatasetError(f"shards listed in {path} are missing: {missing[:5]}")
+    unlisted = sorted({p.name for p in folder.glob(_SHARD_GLOB)} - set(names))
+    if unlisted:
+        raise DatasetError(
+            f"{folder} holds shard file(s) that {path.name} does not list: {unlisted[:5]} "
+            f"(a dataset written over another one, or a stale manifest)"
+        )
+    counts = m.get("counts") or {}
+    total = sum(sh["n"] for sh in shards)
+    if "samples" in counts and counts["samples"] != total:
+        raise DatasetError(
+            f"{path}: counts.samples is {counts['samples']} but its shards' 'n' add up to {total}"
+        )
+    if {"train", "val"} <= set(counts) and counts["train"] + counts["val"] != total:
+        raise DatasetError(
+            f"{path}: counts train {counts['train']} + val {counts['val']} != {total}, the samples its "
+            f"shards list"
+        )
+
+
+# ----------------------------------------------------------------------------- shards
+def shard_header(path: str | Path) -> dict[str, tuple[tuple, np.dtype]]:
+    """``key -> (shape, dtype)`` of every array in the ``.npz`` shard at ``path``, read from the npy
+    headers only (no array data is decompressed); a ``DatasetError`` names the shard when it is not a
+    readable npz archive (truncated, another kind of file)."""
+    path = Path(path)
+    out = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for name in zf.namelist():
+                if not name.endswith(".npy"):
+                    continue
+                with zf.open(name) as f:
+                    fmt = np.lib.format
+                    version = fmt.read_magic(f)
+                    read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+                    shape, _fortran, dtype = read(f)
+                out[name[: -len(".npy")]] = (tuple(shape), dtype)
+    except _READ_ERRORS as e:
+        raise DatasetError(
+            f"shard {path} is not a readable .npz archive (truncated or not a shard file): "
+            f"{type(e).__name__}: {e}"
+        ) from None
+    return out
+
+
+def check_shard_header(path: Path, header: dict, n: int, input_size: int, grid: int) -> int:
+    """Check a shard's arrays against ``SHARD_SPEC`` and the manifest (``n`` samples, input size, grid);
+    returns its instance slots K. The message names the shard, the array and the problem."""
+    missing = [k for k in SHARD_SPEC if k not in header]
+    if missing:
+        raise DatasetError(f"shard {path} lacks the array(s) {missing} (has {sorted(header)})")
+    if len(header["V"][0]) != 2:
+        raise DatasetError(f"shard {path}: V has shape {header['V'][0]}, expected (N, K)")
+    K = header["V"][0][1]
+    dims = {"I": input_size, "S": grid, "K": K}
+    for key, (tail, kinds) in SHARD_SPEC.items():
+        shape, dtype = header[key]
+        want = (n,) + tuple(dims.get(d, d) for d in tail)
+        if shape != want:
+            what = "sample count" if shape[:1] != (n,) else "shape"
+            raise DatasetError(
+                f"shard {path}: {key} has shape {shape}, expected {want} ({what} disagrees: manifest n "
+                f"{n}, input_size {input_size}, grid {grid}, K {K} from V)"
+            )
+        if dtype.kind not in kinds or (key == "image" and dtype != np.uint8):
+            expected = "uint8" if key == "image" else {"f": "float", "i": "signed int", "iu": "int"}[kinds]
+            raise DatasetError(f"shard {path}: {key} has dtype {dtype}, expected {expected}")
+    return int(K)
+
+
+def _read(z, path: Path, key: str, rows: np.ndarray | None = None) -> np.ndarray:
+    """``z[key]`` (optionally ``[rows]``), with a read failure named by shard and array."""
+    try:
+        a = z[key]
+    except _READ_ERRORS as e:
+        raise DatasetError(
+            f"shard {path}: array {key} cannot be read (truncated or corrupt): {type(e).__name__}: {e}"
+        ) from None
+    return a if rows is None else a[rows]
+
+
+def check_shard_split(path: Path, split: np.ndarray, scene_id: np.ndarray, val_every: int | None) -> None:
+    """``split`` holds only 0 (train) and 1 (val) and, when the manifest's config gives ``val_every``,
+    follows the scene-level rule ``scene_id % val_every == val_every - 1 -> val``."""
+    bad = np.flatnonzero((split != 0) & (split != 1))
+    if bad.size:
+        raise DatasetError(
+            f"shard {path}: split must be 0 (train) or 1 (val); sample {bad[0]} has {split[bad[0]]}"
+        )
+    if val_every:
+        want = (scene_id % val_every == val_every - 1).astype(split.dtype)
+        bad = np.flatnonzero(split != want)
+        if bad.size:
+            i = bad[0]
+            raise DatasetError(
+                f"shard {path}: sample {i} (scene {scene_id[i]}) has split {split[i]}, but the manifest's "
+                f"rule scene % {val_every} == {val_every - 1} -> val gives {want[i]}"
+            )
+
+
+def check_shard_values(path: Path, chunk: dict, rows: np.ndarray) -> None:
+    """Values the loss relies on (``chunk`` holds the shard's ``rows``): q and JtQJ finite, ioc in
+    [0, 1], owner in [-1, K), an owner for every cell with ioc > 0, and finite V and u for every instance
+    that owns a cell. NaN is allowed only in unused instance slots (padding) and in instances that own
+    no cell, as the format documents."""
+
+    def fail(mask_rows: np.ndarray, problem: str):
+        i = int(np.flatnonzero(mask_rows)[0])
+        raise DatasetError(f"shard {path}: sample {int(rows[i])}: {problem}")
+
+    for key in ("q", "JtQJ"):
+        ok = np.isfinite(chunk[key]).reshape(len(rows), -1).all(1)
+        if not ok.all():
+            fail(~ok, f"{key} is NaN or infinite")
+    ioc, owner, K = chunk["ioc"], chunk["owner"].astype(np.int64), chunk["V"].shape[1]
+    ok = ((ioc >= 0) & (ioc <= 1 + 1e-6)).reshape(len(rows), -1).all(1)  # NaN fails both
+    if not ok.all():
+        fail(~ok, "ioc is outside [0, 1] or NaN")
+    ok = ((owner >= -1) & (owner < K)).reshape(len(rows), -1).all(1)
+    if not ok.all():
+        fail(~ok, f"owner is outside [-1, {K - 1}] (K = {K} instance slots)")
+    ok = ~((ioc > 0) & (owner < 0)).reshape(len(rows), -1).any(1)
+    if not ok.all():
+        fail(~ok, "a cell with ioc > 0 has owner -1 (every object cell needs an owning instance)")
+    safe = np.clip(owner, 0, None)
+    b = np.arange(len(rows))[:, None, None]
+    used = owner >= 0
+    V_own = np.where(used, chunk["V"][b, safe], 0.0)
+    u_own = np.where(used[..., None], chunk["u"][b, safe], 0.0)
+    ok = np.isfinite(V_own).reshape(len(rows), -1).all(1) & np.isfinite(u_own).reshape(len(rows), -1).all(1)
+    if not ok.all():
+        fail(~ok, "V or u is NaN or infinite for an instance that owns a cell (its label must be finite)")
+
+
+def _check_split_totals(folder: Path, m: dict, n_split: list[int], n_scenes: list[int]) -> None:
+    """The manifest's ``counts.train`` / ``counts.val`` (samples) equal the shards' split counts, and
+    its ``split.train_scenes`` / ``split.val_scenes`` bound the scenes the shards hold (a scene whose
+    every start pose failed has no sample)."""
+    path = folder / "manifest.json"
+    counts, rule = m.get("counts") or {}, m.get("split") or {}
+    for name, c in SPLITS.items():
+        if name in counts and counts[name] != n_split[c]:
+            raise DatasetError(
+                f"{path}: counts.{name} is {counts[name]} but the shards hold {n_split[c]} {name} samples"
+            )
+        want = rule.get(f"{name}_scenes") if isinstance(rule, dict) else None
+        if isinstance(want, int) and n_scenes[c] > want:
+            raise DatasetError(
+                f"{path}: split.{name}_scenes is {want} but the shards hold samples of {n_scenes[c]} "
+                f"{name} scenes"
+            )
 
 
 class LyrnDataset:
@@ -67,7 +275,12 @@ class LyrnDataset:
     ``folder`` may be a sequence of dataset folders (e.g. the offline data and a ``lyrn dagger`` folder):
     their samples are concatenated in the given order; they must share the input size and grid, and K is
     the largest ``K_max`` among them (NaN-padded, like a scene with fewer mugs). ``manifest`` is the first
-    folder's, ``manifests`` all of them."""
+    folder's, ``manifests`` all of them.
+
+    Every load is checked (a ``DatasetError`` names the file and the problem): the manifest against the
+    shard files (``read_manifest``), each shard's array names, shapes, dtypes and sample count against the
+    format and its manifest entry (npy headers, on open), its split against the manifest's counts and
+    split rule, and the values of the loaded samples (``check_shard_values``)."""
 
     def __init__(
         self,
@@ -99,20 +312,33 @@ class LyrnDataset:
             )
         self.arrays = self._load(max_samples)
 
-    def _load(self, max_samples: int | None) -> dict:
-        """Two passes: count this split's samples per shard (reads only ``split``), then fill
-        preallocated arrays shard by shard (peak memory = final size + one shard)."""
-        code = SPLITS[self.split]
-        pairs = zip(self.folders, self.manifests, strict=True)
-        shards = [f / sh["name"] for f, m in pairs for sh in m["shards"]]
-        missing = [str(p) for p in shards if not p.is_file()]
-        if missing:
-            raise DatasetError(f"shards listed in manifest.json are missing: {missing[:5]}")
-        keeps, total, K = [], 0, 0
-        for path in shards:
+    def _scan_folder(self, folder: Path, m: dict) -> list[tuple[Path, np.ndarray, int]]:
+        """``(shard path, indices of this split's samples, K)`` per shard of one folder, after the header
+        and split checks; the split's totals are checked against the manifest's counts and scenes."""
+        code, val_every = SPLITS[self.split], (m.get("config") or {}).get("val_every")
+        val_every = val_every if isinstance(val_every, int) and val_every > 0 else None
+        out, n_split, scenes = [], [0, 0], [set(), set()]
+        for sh in m["shards"]:
+            path = folder / sh["name"]
+            K = check_shard_header(path, shard_header(path), sh["n"], self.input_size, self.grid)
             with np.load(path, allow_pickle=False) as z:
-                keep = np.flatnonzero(z["split"] == code)
-                K = max(K, int(z["V"].shape[1]))
+                s, scene = _read(z, path, "split"), _read(z, path, "scene_id")
+            check_shard_split(path, s, scene, val_every)
+            for c in (0, 1):
+                n_split[c] += int((s == c).sum())
+                scenes[c].update(np.unique(scene[s == c]).tolist())
+            out.append((path, np.flatnonzero(s == code), K))
+        _check_split_totals(folder, m, n_split, [len(x) for x in scenes])
+        return out
+
+    def _load(self, max_samples: int | None) -> dict:
+        """Two passes: check every shard's header and split, counting this split's samples per shard (reads
+        only ``split`` and ``scene_id``), then fill preallocated arrays shard by shard, checking the
+        values (peak memory = final size + one shard)."""
+        pairs = zip(self.folders, self.manifests, strict=True)
+        scans = [s for f, m in pairs for s in self._scan_folder(f, m)]
+        keeps, total, K = [], 0, max(k for _p, _keep, k in scans)
+        for _path, keep, _k in scans:
             if max_samples is not None:
                 keep = keep[: max(0, max_samples - total)]
             keeps.append(keep)
@@ -121,11 +347,12 @@ class LyrnDataset:
             names = ", ".join(str(f) for f in self.folders)
             raise DatasetError(f"dataset {names} has no {self.split!r} samples")
         out, filled = None, 0
-        for path, keep in zip(shards, keeps, strict=True):
+        for (path, _all, _k), keep in zip(scans, keeps, strict=True):
             if keep.size == 0:
                 continue
             with np.load(path, allow_pickle=False) as z:
-                chunk = {k: z[k][keep] for k in _ARRAYS}
+                chunk = {k: _read(z, path, k, keep) for k in _ARRAYS}
+            check_shard_values(path, chunk, keep)
             if out is None:
                 out = {k: np.empty((total,) + v.shape[1:], v.dtype) for k, v in chunk.items()}
                 out["V"] = np.full((total, K), np.nan, np.float32)
