@@ -152,9 +152,9 @@ def export_model(model, out: str | os.PathLike, meta: ModelMeta, opset: int = DE
 
 
 def export_checkpoint(ckpt_path: str | os.PathLike, out: str | os.PathLike, opset: int = DEFAULT_OPSET):
-    from lyrn_train.network import load_checkpoint
+    from lyrn_train.train import load_model  # a CheckpointError names a missing or corrupt file
 
-    model, ckpt = load_checkpoint(ckpt_path)
+    model, ckpt = load_model(ckpt_path)
     meta = make_meta(model.preset, ckpt.get("config"), ckpt.get("version", "0"), opset)
     return export_model(model, out, meta, opset), model, ckpt
 

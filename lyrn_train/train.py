@@ -22,6 +22,7 @@ import json
 import os
 import platform
 import time
+import zipfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -29,11 +30,17 @@ import click
 import numpy as np
 import torch
 
+from lyrn_runtime.errors import LyrnError
 from lyrn_train.dataset import Augment, LyrnDataset
 from lyrn_train.evaluate import offline_metrics
 from lyrn_train.loss import LossConfig, TrainStep, delta_schedule, lyrn_loss
-from lyrn_train.network import LyrnNet, load_pretrained_backbone, save_checkpoint
+from lyrn_train.network import LyrnNet, load_pretrained_backbone, preset_from_dict, save_checkpoint
 from lyrn_train.presets import get_preset
+
+#: layout of the checkpoint dict ``make_checkpoint`` builds; a file without ``format`` is format 1, and a
+#: loader refuses a newer format than it knows
+CHECKPOINT_FORMAT = 1
+RESUME_KEYS = ("model", "optimizer", "epoch", "step", "best_score", "config")
 
 
 @dataclass
@@ -104,6 +111,81 @@ def versions() -> dict:
     }
 
 
+# ----------------------------------------------------------------------------- checkpoints (loading)
+class CheckpointError(LyrnError, ValueError):
+    """A checkpoint file that is missing, unreadable, not a lyrn checkpoint or of a format or network this
+    lyrn does not know (the message names the file and the problem)."""
+
+
+def _first_line(e: BaseException, limit: int = 160) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:limit] if text else ''}".rstrip(": ")
+
+
+def read_checkpoint(path: str | os.PathLike, map_location="cpu", require: tuple = ("model",)) -> dict:
+    """The checkpoint dict at ``path`` (``torch.load(weights_only=True)``), checked to be a lyrn checkpoint:
+    a dict with ``config.preset`` and the keys ``require``, of a format this lyrn reads. Any failure is a
+    ``CheckpointError`` naming the file and the problem."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} is not a file")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch.load fails with many types (RuntimeError, UnpicklingError, EOFError, ...)
+        why = (
+            "not a zip archive: truncated, empty or another kind of file"
+            if not zipfile.is_zipfile(path)
+            else f"torch cannot read it as a checkpoint ({_first_line(e)})"
+        )
+        raise CheckpointError(f"checkpoint {path} cannot be loaded: {why}") from None
+    config = ck.get("config") if isinstance(ck, dict) else None
+    preset = config.get("preset") if isinstance(config, dict) else None
+    if not isinstance(preset, dict) or not isinstance(ck.get("model"), dict):
+        raise CheckpointError(
+            f"{path} is not a lyrn checkpoint (a dict with 'model' weights and 'config.preset'); a "
+            f"torchvision backbone state dict goes to --pretrained"
+        )
+    fmt = ck.get("format", 1)
+    if not isinstance(fmt, int) or not 1 <= fmt <= CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"checkpoint {path} has format {fmt!r} (written by lyrn {ck.get('version', '?')}); this lyrn "
+            f"reads formats 1 to {CHECKPOINT_FORMAT}"
+        )
+    missing = [k for k in require if k not in ck]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} lacks {missing} (written by lyrn {ck.get('version', '?')})")
+    return ck
+
+
+def load_weights(model: LyrnNet, ck: dict, path: str | os.PathLike) -> LyrnNet:
+    """``model.load_state_dict(ck["model"])``; a mismatch (another network version) is a
+    ``CheckpointError`` naming the file."""
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise CheckpointError(
+            f"checkpoint {path} (lyrn {ck.get('version', '?')}) does not fit this lyrn's "
+            f"{model.preset.name!r} network: {_first_line(e, 300)}"
+        ) from None
+    return model
+
+
+def load_model(path: str | os.PathLike, map_location="cpu") -> tuple[LyrnNet, dict]:
+    """(model in eval mode, checkpoint dict) of the checkpoint at ``path``, the network rebuilt from its
+    ``config.preset``; every failure is a ``CheckpointError`` naming the file."""
+    ck = read_checkpoint(path, map_location)
+    try:
+        preset = preset_from_dict(ck["config"]["preset"])
+    except (TypeError, KeyError, ValueError) as e:
+        raise CheckpointError(
+            f"checkpoint {path} (lyrn {ck.get('version', '?')}): its preset cannot be rebuilt by this lyrn "
+            f"({_first_line(e)})"
+        ) from None
+    return load_weights(LyrnNet(preset), ck, path).eval(), ck
+
+
 class _Dist:
     """Rank / world size and the wrapped training step (DDP when launched by torchrun)."""
 
@@ -151,14 +233,14 @@ def build_model(cfg: TrainConfig) -> LyrnNet:
     torch.manual_seed(cfg.seed)
     model = LyrnNet(get_preset(cfg.preset))
     if cfg.init:
-        ck = torch.load(cfg.init, map_location="cpu", weights_only=True)
-        preset = ck.get("config", {}).get("preset", {})
+        ck = read_checkpoint(cfg.init)
+        preset = ck["config"]["preset"]
         if preset != model.preset.to_dict():
-            raise click.ClickException(
+            raise CheckpointError(
                 f"--init {cfg.init} holds a {preset.get('name', '?')!r} model whose preset differs from "
                 f"{cfg.preset!r} ({preset} against {model.preset.to_dict()})"
             )
-        model.load_state_dict(ck["model"])
+        load_weights(model, ck, cfg.init)
         click.echo(f"init: weights of {cfg.init} (epoch {ck.get('epoch')})", err=True)
     if cfg.pretrained:
         rep = load_pretrained_backbone(model, cfg.pretrained)
@@ -190,6 +272,7 @@ def make_checkpoint(
         "epoch": epoch,
         "step": step,
         "config": config,
+        "format": CHECKPOINT_FORMAT,
         "version": versions()["lyrn"],
         "versions": versions(),
         "metrics": metrics,
@@ -251,8 +334,8 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, step, best = 0, 0, float("inf")
     if resume:
-        ck = torch.load(out / "last.pt", map_location=dist.device, weights_only=True)
-        model.load_state_dict(ck["model"])
+        ck = read_checkpoint(out / "last.pt", dist.device, require=RESUME_KEYS)
+        load_weights(model, ck, out / "last.pt")
         opt.load_state_dict(ck["optimizer"])
         start_epoch, step, best = ck["epoch"] + 1, ck["step"], ck["best_score"]
         if dist.main:
@@ -425,8 +508,19 @@ def train_cmd(out, resume, no_augment, **opts):
     if no_augment:
         given["augment"] = False
     if resume:
-        ck = torch.load(Path(out) / "last.pt", map_location="cpu", weights_only=True)
-        cfg = TrainConfig(**{**ck["config"]["train"], **given, "out": out})
+        last = Path(out) / "last.pt"
+        if not last.exists():
+            raise CheckpointError(f"--resume: {last} does not exist (no run to continue in {out})")
+        ck = read_checkpoint(last, require=RESUME_KEYS)
+        if not isinstance(ck["config"].get("train"), dict):
+            raise CheckpointError(f"--resume: {last} holds no training config ('config.train')")
+        try:
+            cfg = TrainConfig(**{**ck["config"]["train"], **given, "out": out})
+        except TypeError as e:  # a field this lyrn's TrainConfig lacks
+            raise CheckpointError(
+                f"--resume: the training config in {last} (lyrn {ck.get('version', '?')}) does not fit this "
+                f"lyrn's TrainConfig ({e})"
+            ) from None
     else:
         if "data" not in given:
             raise click.UsageError("--data is required (unless --resume)")

@@ -1,7 +1,6 @@
 import dataclasses
 import json
 
-import click
 import numpy as np
 import pytest
 import torch
@@ -12,7 +11,16 @@ from lyrn_train.evaluate import offline_cmd, offline_metrics
 from lyrn_train.loss import LossConfig, TrainStep, lyrn_loss
 from lyrn_train.network import LyrnNet, load_checkpoint
 from lyrn_train.presets import get_preset
-from lyrn_train.train import TrainConfig, train, train_cmd
+from lyrn_train.train import (
+    CheckpointError,
+    TrainConfig,
+    build_model,
+    load_model,
+    make_checkpoint,
+    read_checkpoint,
+    train,
+    train_cmd,
+)
 
 
 @pytest.mark.parametrize("kinematic_head", [True, False])
@@ -123,8 +131,6 @@ def test_cli_train_then_evaluate(tiny_data, tmp_path):
 
 
 def test_init_starts_from_a_checkpoint_and_refuses_another_preset(tiny_data, tmp_path):
-    from lyrn_train.train import build_model
-
     train(_cfg(tiny_data, tmp_path / "a", epochs=1), show_progress=False)
     ck = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
     fresh = build_model(_cfg(tiny_data, tmp_path / "b", seed=5))
@@ -133,7 +139,7 @@ def test_init_starts_from_a_checkpoint_and_refuses_another_preset(tiny_data, tmp
     for k, v in ck["model"].items():
         assert torch.equal(v, init.state_dict()[k]), k
     other = _cfg(tiny_data, tmp_path / "c", preset="edge", init=str(tmp_path / "a" / "last.pt"))
-    with pytest.raises(click.ClickException, match="preset differs"):
+    with pytest.raises(CheckpointError, match="preset differs"):
         build_model(other)
     with pytest.raises(ValueError, match="not both"):
         TrainConfig(init="x.pt", pretrained="y.pth")
@@ -153,3 +159,81 @@ def test_cli_trains_on_two_folders_from_an_init(tiny_data, tmp_path, dataset_wri
     assert [d["seed"] for d in ck["config"]["extra_datasets"]] == [7]
     row = json.loads((tmp_path / "ft" / "log.jsonl").read_text().splitlines()[0])
     assert row["samples"] == 32 + 16  # both training splits
+
+
+# ----------------------------------------------------------------------------- checkpoint loading
+@pytest.fixture
+def ckpt_file(tmp_path, tiny_data):
+    """A real (untrained) tiny checkpoint as ``make_checkpoint`` builds it."""
+    from lyrn_train.dataset import read_manifest
+    from lyrn_train.network import save_checkpoint
+
+    cfg = _cfg(tiny_data, tmp_path)
+    model = build_model(cfg)
+    opt = torch.optim.Adam(model.parameters())
+    ck = make_checkpoint(model, opt, cfg, 0, 0, {}, float("inf"), read_manifest(tiny_data))
+    save_checkpoint(tmp_path / "m.pt", ck)
+    return tmp_path / "m.pt"
+
+
+def test_checkpoint_round_trip(ckpt_file):
+    model, ck = load_model(ckpt_file)
+    assert ck["format"] == 1 and model.preset.name == "tiny" and not model.training
+
+
+def test_truncated_checkpoint_is_named(ckpt_file):
+    ckpt_file.write_bytes(ckpt_file.read_bytes()[: ckpt_file.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match=r"checkpoint .*m\.pt cannot be loaded: not a zip archive: tr"):
+        load_model(ckpt_file)
+
+
+def test_garbage_checkpoint_is_named(tmp_path):
+    (tmp_path / "g.pt").write_bytes(b"\x00garbage" * 64)
+    with pytest.raises(CheckpointError, match=r"g\.pt cannot be loaded: not a zip archive"):
+        read_checkpoint(tmp_path / "g.pt")
+    with open(tmp_path / "z.pt", "wb") as f:
+        np.savez(f, a=np.zeros(3))  # a zip archive, but not torch's
+    with pytest.raises(CheckpointError, match=r"z\.pt cannot be loaded: torch cannot read it as a checkpo"):
+        read_checkpoint(tmp_path / "z.pt")
+    with pytest.raises(CheckpointError, match=r"checkpoint .*nothing\.pt does not exist"):
+        read_checkpoint(tmp_path / "nothing.pt")
+
+
+def test_foreign_or_newer_checkpoints_are_refused(ckpt_file, tmp_path):
+    ck = torch.load(ckpt_file, weights_only=True)
+    torch.save(ck["model"], tmp_path / "sd.pt")  # a bare state dict
+    with pytest.raises(CheckpointError, match=r"sd\.pt is not a lyrn checkpoint"):
+        load_model(tmp_path / "sd.pt")
+    torch.save({**ck, "format": 99}, tmp_path / "new.pt")
+    with pytest.raises(CheckpointError, match=r"new\.pt has format 99 .*reads formats 1 to 1"):
+        load_model(tmp_path / "new.pt")
+    weights = dict(ck["model"])
+    weights.pop(next(iter(weights)))
+    torch.save({**ck, "model": weights}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match=r"other\.pt .*does not fit this lyrn's 'tiny' network"):
+        load_model(tmp_path / "other.pt")
+    torch.save({**ck, "config": {**ck["config"], "preset": {"name": "tiny", "unknown_field": 1}}},
+               tmp_path / "preset.pt")
+    with pytest.raises(CheckpointError, match=r"preset\.pt .*its preset cannot be rebuilt"):
+        load_model(tmp_path / "preset.pt")
+
+
+def test_init_and_resume_name_a_bad_checkpoint(ckpt_file, tiny_data, tmp_path):
+    ckpt_file.write_bytes(b"truncated")
+    with pytest.raises(CheckpointError, match=r"m\.pt cannot be loaded"):
+        build_model(_cfg(tiny_data, tmp_path / "x", init=str(ckpt_file)))
+    r = CliRunner().invoke(train_cmd, ["--out", str(tmp_path / "empty"), "--resume"])
+    assert isinstance(r.exception, CheckpointError) and "last.pt does not exist" in str(r.exception)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "last.pt").write_bytes(b"truncated")
+    r = CliRunner().invoke(train_cmd, ["--out", str(tmp_path / "bad"), "--resume"])
+    assert isinstance(r.exception, CheckpointError) and "last.pt cannot be loaded" in str(r.exception)
+
+
+def test_export_names_a_bad_checkpoint(ckpt_file, tmp_path):
+    from lyrn_train.export import export_checkpoint
+
+    ckpt_file.write_bytes(ckpt_file.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match=r"m\.pt cannot be loaded"):
+        export_checkpoint(ckpt_file, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
