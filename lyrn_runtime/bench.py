@@ -5,16 +5,20 @@ Stages (per ``Policy.step``): ``preprocess`` (crop + resize + RGB of a full came
 (momentum, gain, clamps), ``recovery`` (the blocked-motion test, and the lift when it fires) and
 ``end_to_end`` (the whole step). A random-weight network rarely keeps
 cells, so ``postprocess`` and ``control`` are also timed on synthetic output grids with a given number
-of kept cells in 3 clusters (``postprocess@N``). Times in ms (p50, p99). JSON keys mirror the table.
+of kept cells in 3 clusters (``postprocess@N``). Times in ms (p50, p99). JSON keys mirror the table;
+with several ``--model`` the JSON is ``{"runs": [one such object per model, in order]}``.
+
+Only ONNX files are timed here (no torch): ``lyrn bench-preset``, in the training half, exports a
+random-weight network of a preset and times it through ``run_bench``.
 """
 
 from __future__ import annotations
 
 import json
-import tempfile
+import os
 import time
 import warnings
-from pathlib import Path
+from collections.abc import Callable, Sequence
 
 import click
 import numpy as np
@@ -88,22 +92,6 @@ def bench_clustering(sizes=(5, 20, 50), reps: int = 100) -> dict:
     return out
 
 
-def _load_policy(model: str | None, threads: int, tmpdir: str):
-    from lyrn_runtime.policy import Policy
-
-    if model is not None:
-        return Policy.load(model, threads=threads), model
-    try:
-        from lyrn_train.export import random_model_onnx
-    except ImportError as e:
-        raise click.UsageError(
-            f"no --model given and a random edge graph needs torch ({e}); pass --model PATH"
-        ) from e
-    path = Path(tmpdir) / "random-edge.onnx"
-    random_model_onnx("edge", path)
-    return Policy.load(path, threads=threads), "random-init edge graph (built on the fly)"
-
-
 def sim_frames(scale: float, n: int = 8, seed: int = 0):
     """``(frames, qs)``: ``n`` camera frames of simulated scenes (1-4 mugs, the arm at a random start) and
     their joint angles, or None without pybullet. Rendered once, before timing."""
@@ -121,63 +109,87 @@ def sim_frames(scale: float, n: int = 8, seed: int = 0):
     return frames, np.array(qs)
 
 
+def bench_frames(meta, frame_scale: float, seed: int = 0) -> tuple[list, np.ndarray, str]:
+    """``(images, qs, source)`` at ``frame_scale`` of the model's full frame: simulator scenes with mugs
+    in view (so the kept cells and the clustering are realistic), or random noise without pybullet."""
+    W, H = int(round(meta.full_size[0] * frame_scale)), int(round(meta.full_size[1] * frame_scale))
+    sim = sim_frames(W / meta.full_size[0], n=8, seed=seed)
+    if sim is not None:
+        return sim[0], sim[1], "simulator scenes (1-4 mugs)"
+    rng = np.random.default_rng(seed)
+    imgs = [rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(4)]
+    return imgs, rng.uniform(-np.pi, np.pi, (8, 6)), "random noise (pybullet not installed)"
+
+
+STAGES = ("preprocess", "inference", "postprocess", "control", "recovery")
+
+
+def time_steps(policy, imgs: list, qs: np.ndarray, frames: int) -> tuple[dict, list[int]]:
+    """Per-stage times (s) of ``frames`` policy steps after a 20-step warm-up, and the kept cells."""
+    for i in range(20):
+        policy.step(imgs[i % len(imgs)], qs[i % len(qs)])
+    stages: dict[str, list[float]] = {k: [] for k in (*STAGES, "end_to_end")}
+    kept: list[int] = []
+    for i in range(frames):
+        t = time.perf_counter()
+        cmd = policy.step(imgs[i % len(imgs)], qs[i % len(qs)])
+        stages["end_to_end"].append(time.perf_counter() - t)
+        kept.append(cmd.n_cells)
+        for k in STAGES:
+            stages[k].append(cmd.timings.get(k, 0.0))
+    return stages, kept
+
+
+def time_synthetic(policy, cells: tuple, reps: int, seed: int = 0) -> dict:
+    """``postprocess@Ncells`` and ``control@Ncells`` (ms) on synthetic grids with N kept cells."""
+    out = {}
+    for n in cells:
+        ioc, V, u = synthetic_grid(policy.meta.grid, n, seed=seed)
+        post, ctrl = [], []
+        policy.reset()
+        for _ in range(reps):
+            cmd = policy.postprocess(ioc, V, u)
+            post.append(cmd.timings["postprocess"])
+            ctrl.append(cmd.timings["control"])
+        out[f"postprocess@{n}cells"] = _pct(post)
+        out[f"control@{n}cells"] = _pct(ctrl)
+    return out
+
+
 def run_bench(
-    model: str | None = None,
+    model: str | os.PathLike,
     frames: int = 1000,
     threads: int = 2,
     frame_scale: float = 1.0,
     cells: tuple = (10, 40),
     seed: int = 0,
+    label: str | None = None,
+    clustering: dict | None = None,
 ) -> dict:
-    with tempfile.TemporaryDirectory() as d:
-        policy, label = _load_policy(model, threads, d)
-        m = policy.meta
-        W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
-        rng = np.random.default_rng(seed)
-        sim = sim_frames(W / m.full_size[0], n=8, seed=seed)
-        if sim is not None:  # real scenes: mugs in view, so the kept cells and clustering are realistic
-            imgs, qs = sim
-            source = "simulator scenes (1-4 mugs)"
-        else:
-            imgs = [rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(4)]
-            qs = rng.uniform(-np.pi, np.pi, (8, 6))
-            source = "random noise (pybullet not installed)"
-        n_img = len(imgs)
-        for i in range(20):  # warm-up
-            policy.step(imgs[i % n_img], qs[i % len(qs)])
-        names = ("preprocess", "inference", "postprocess", "control", "recovery")
-        stages = {k: [] for k in (*names, "end_to_end")}
-        kept: list[int] = []
-        for i in range(frames):
-            t = time.perf_counter()
-            cmd = policy.step(imgs[i % n_img], qs[i % len(qs)])
-            stages["end_to_end"].append(time.perf_counter() - t)
-            kept.append(cmd.n_cells)
-            for k in names:
-                stages[k].append(cmd.timings.get(k, 0.0))
-        res = {
-            "model": label,
-            "threads": threads,
-            "frames": frames,
-            "frame_size": [W, H],
-            "frames_source": source,
-            "kept_cells_mean": float(np.mean(kept)),
-            "input_size": m.input_size,
-            "grid": m.grid,
-            "stages_ms": {k: _pct(v) for k, v in stages.items()},
-        }
-        for n in cells:
-            ioc, V, u = synthetic_grid(m.grid, n, seed=seed)
-            post, ctrl = [], []
-            policy.reset()
-            for _ in range(max(frames // 2, 50)):
-                cmd = policy.postprocess(ioc, V, u)
-                post.append(cmd.timings["postprocess"])
-                ctrl.append(cmd.timings["control"])
-            res["stages_ms"][f"postprocess@{n}cells"] = _pct(post)
-            res["stages_ms"][f"control@{n}cells"] = _pct(ctrl)
-    res["clustering"] = bench_clustering()
-    return res
+    """Time the ONNX ``model``, named ``label`` in the result (default: its path). ``clustering``: a
+    ``bench_clustering`` result to attach (computed when None, so several models can share one)."""
+    from lyrn_runtime.policy import Policy
+
+    policy = Policy.load(model, threads=threads)
+    m = policy.meta
+    imgs, qs, source = bench_frames(m, frame_scale, seed)
+    stages, kept = time_steps(policy, imgs, qs, frames)
+    W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
+    return {
+        "model": str(model) if label is None else label,
+        "threads": threads,
+        "frames": frames,
+        "frame_size": [W, H],
+        "frames_source": source,
+        "kept_cells_mean": float(np.mean(kept)),
+        "input_size": m.input_size,
+        "grid": m.grid,
+        "stages_ms": {
+            **{k: _pct(v) for k, v in stages.items()},
+            **time_synthetic(policy, cells, max(frames // 2, 50), seed),
+        },
+        "clustering": bench_clustering() if clustering is None else clustering,
+    }
 
 
 def format_table(res: dict) -> str:
@@ -204,41 +216,65 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def bench_options(f: Callable) -> Callable:
+    """The timing options shared by ``lyrn bench`` and ``lyrn bench-preset``."""
+    options = [
+        click.option(
+            "--frames",
+            default=1000,
+            show_default=True,
+            type=click.IntRange(10, 10**6),
+            help="Policy steps to time (>= 1000 for the reported numbers).",
+        ),
+        click.option(
+            "--threads",
+            default=2,
+            show_default=True,
+            type=click.IntRange(1, 64),
+            help="onnxruntime intra-op threads.",
+        ),
+        click.option(
+            "--frame-scale",
+            default=1.0,
+            show_default=True,
+            type=click.FloatRange(0.1, 2.0),
+            help="Camera frame size as a fraction of the model's full_size (1.0 = the real 1280x768 camera).",
+        ),
+        click.option(
+            "--json", "json_path", type=click.Path(dir_okay=False), help="Write the results here (JSON, ms)."
+        ),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def report(results: Sequence[dict], json_path: str | None) -> None:
+    """Print one table per result; write the JSON (one object, or ``{"runs": [...]}`` for several)."""
+    from lyrn_runtime.atomic import atomic_write_text
+
+    click.echo("\n\n".join(format_table(r) for r in results))
+    if json_path:
+        out = results[0] if len(results) == 1 else {"runs": list(results)}
+        atomic_write_text(json_path, json.dumps(out, indent=2) + "\n")
+
+
 @click.command("bench")
 @click.option(
     "--model",
+    "models",
+    multiple=True,
     type=click.Path(exists=True, dir_okay=False),
-    help="ONNX model; default: a random-weight edge graph built on the fly (needs torch).",
+    help="ONNX model to time; repeat to time several. A random-weight network of a preset: "
+    "'lyrn bench-preset' (needs torch).",
 )
-@click.option(
-    "--frames",
-    default=1000,
-    show_default=True,
-    type=click.IntRange(10, 10**6),
-    help="Policy steps to time (>= 1000 for the reported numbers).",
-)
-@click.option(
-    "--threads",
-    default=2,
-    show_default=True,
-    type=click.IntRange(1, 64),
-    help="onnxruntime intra-op threads.",
-)
-@click.option(
-    "--frame-scale",
-    default=1.0,
-    show_default=True,
-    type=click.FloatRange(0.1, 2.0),
-    help="Camera frame size as a fraction of the model's full_size (1.0 = the real 1280x768 camera).",
-)
-@click.option(
-    "--json", "json_path", type=click.Path(dir_okay=False), help="Write the results here (JSON, ms)."
-)
-def bench_cmd(model, frames, threads, frame_scale, json_path):
+@bench_options
+def bench_cmd(models, frames, threads, frame_scale, json_path):
     """Time every runtime stage (p50/p99 ms) and compare our affinity propagation with scikit-learn's."""
-    res = run_bench(model, frames, threads, frame_scale)
-    click.echo(format_table(res))
-    if json_path:
-        from calibration.io import atomic_write_text
-
-        atomic_write_text(json_path, json.dumps(res, indent=2) + "\n")
+    if not models:
+        raise click.UsageError(
+            "pass --model PATH (an ONNX file; repeatable); for a random-weight network of a preset "
+            "use 'lyrn bench-preset --preset edge' (needs torch)"
+        )
+    clustering = bench_clustering()
+    report([run_bench(m, frames, threads, frame_scale, clustering=clustering) for m in models], json_path)

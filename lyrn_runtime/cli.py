@@ -10,6 +10,7 @@ import click
 # name -> "module:attribute" of a click command or group; each lives next to the code it drives.
 _COMMANDS = {
     "bench": ("lyrn_runtime.bench:bench_cmd", "Latency of every runtime stage and of the clustering."),
+    "bench-preset": ("lyrn_train.bench_presets:bench_preset_cmd", "'lyrn bench' on a random-weight preset."),
     "calibrate": ("calibration.cli:calibrate", "Calibrate camera intrinsics, camera pose and table height."),
     "dagger": ("lyrn_train.dagger:dagger_cmd", "Label the states a policy visits in closed loop (DAgger)."),
     "datagen": ("lyrn_train.datagen:datagen_cmd", "Generate a labelled dataset in the simulator."),

@@ -1,4 +1,10 @@
+"""``lyrn bench`` on ONNX files (torch-free); the random-weight preset rows are tested in tests/train."""
+
+import json
+
+import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from lyrn_runtime import bench, cluster
 
@@ -21,3 +27,40 @@ def test_bench_clustering_rows_and_table():
 def test_synthetic_grid_keeps_the_requested_cells():
     ioc, V, u = bench.synthetic_grid(16, 40)
     assert int((ioc > 0.6).sum()) == 40 and V.shape == (16, 16) and u.shape == (16, 16, 6)
+
+
+@pytest.fixture
+def two_cluster_model(const_model):
+    from _onnx_graphs import grid_with_targets
+
+    targets = [([(0, 0), (0, 1)], 0.2, np.ones(6)), ([(3, 3)], 0.5, -np.ones(6))]
+    return const_model(*grid_with_targets(targets))
+
+
+def test_run_bench_times_an_onnx_file_without_torch(two_cluster_model):
+    res = bench.run_bench(two_cluster_model, frames=10, threads=1, frame_scale=0.1, cells=(4,),
+                          clustering={"5": {}})
+    assert res["model"] == str(two_cluster_model) and res["clustering"] == {"5": {}}
+    assert res["frames"] == 10 and res["frame_size"] == [128, 77] and res["kept_cells_mean"] == 3.0
+    expected = {*bench.STAGES, "end_to_end", "postprocess@4cells", "control@4cells"}
+    assert set(res["stages_ms"]) == expected
+    assert all(v["p50"] >= 0 and v["n"] >= 10 for v in res["stages_ms"].values())
+
+
+def test_bench_cmd_models_and_json(two_cluster_model, tmp_path, monkeypatch):
+    monkeypatch.setattr(bench, "bench_clustering", lambda: {})
+    args = ["--frames", "10", "--threads", "1", "--frame-scale", "0.1"]
+    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    r = CliRunner().invoke(bench.bench_cmd, ["--model", str(two_cluster_model), *args, "--json", str(one)])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    assert "stages_ms" in json.loads(one.read_text()) and one.stat().st_mode & 0o777 == 0o644
+    m = str(two_cluster_model)
+    r = CliRunner().invoke(bench.bench_cmd, ["--model", m, "--model", m, *args, "--json", str(two)])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    runs = json.loads(two.read_text())["runs"]
+    assert [x["model"] for x in runs] == [m, m]
+
+
+def test_bench_cmd_without_model_points_at_bench_preset():
+    r = CliRunner().invoke(bench.bench_cmd, [])
+    assert r.exit_code == 2 and "lyrn bench-preset" in r.output
