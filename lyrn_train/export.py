@@ -27,7 +27,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from calibration.io import atomic_write_bytes
+from lyrn_runtime.atomic import atomic_write_bytes
 from lyrn_runtime.policy import ModelMeta, Policy
 
 PARITY_TOL = 1e-4
@@ -343,7 +343,7 @@ def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 
 )
 def export_cmd(ckpt, out, opset, int8, calib_data, calib_samples, threads, json_path):
     """Export CKPT's single-branch network to ONNX with the runtime's metadata (parity-checked vs torch)."""
-    from calibration.io import atomic_write_text
+    from lyrn_runtime.atomic import atomic_write_text
 
     if int8 and not calib_data:
         raise click.UsageError("--int8 needs --calib-data DIR (a dataset folder written by 'lyrn datagen')")
