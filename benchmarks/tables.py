@@ -1,6 +1,6 @@
 """Print the Markdown tables of the model card and the ablation from the committed result JSON files.
 
-    .venv/bin/python benchmarks/tables.py exports/results/edge-table1.json ...
+    .venv/bin/python benchmarks/tables.py exports/results/edge-dagger4/table1.json ...
 
 Each argument is a result file of ``lyrn evaluate offline`` (Table I), ``lyrn evaluate closed-loop``
 (Table III), ``lyrn bench`` or ``lyrn export --json``; the kind is recognised from its keys.

@@ -1,9 +1,9 @@
 """Closed-loop data aggregation (DAgger; Ross, Gordon and Bagnell, AISTATS 2011) for the reaching policy.
 
 Why: ``lyrn datagen`` places every sample on a rollout of the *ground-truth* cLf controller. In closed
-loop the network's own errors take the arm off those rollouts, into states the data never showed: the
-shipped model's V_hat reads 3-10x low a few centimetres from the goal, so the arm stops or crawls there
-(exports/lyrn-edge.md, failure modes). DAgger closes that gap: run the trained policy, record the states
+loop the network's own errors take the arm off those rollouts, into states the data never showed: a
+network trained on the offline data alone reads V at 0.36-0.47 of the true value on the states it drives
+into, so the arm stops or crawls short of the goal (edge-r0 in docs/experiments.md). DAgger closes that gap: run the trained policy, record the states
 *it* visits, label them with the exact cLf (the expert), add them to the data and train again.
 
 What one scene does (seeded by ``scene_seed(seed, index, PURPOSE_DAGGER)``, a stream disjoint from the
@@ -81,7 +81,7 @@ class DaggerConfig(ShardedConfig):
 
     def to_dict(self) -> dict:
         d = super().to_dict()
-        if self.move_prob == 0.0:  # datasets collected before moves existed keep their digest
+        if self.move_prob == 0.0:  # without moves the move fields stay out of the digest (stable digests)
             for k in ("move_prob", "move_distance", "move_time"):
                 d.pop(k)
         return d
