@@ -1,11 +1,19 @@
 """The ``lyrn`` command. Subcommands are imported lazily, so ``lyrn --help`` and the runtime
-commands never import torch or pybullet unless the chosen command needs them."""
+commands never import torch or pybullet unless the chosen command needs them.
+
+One place turns the errors a user can fix into a one-line ``Error: ...`` on stderr with exit status 1
+(``LazyGroup.invoke``, through ``user_message``): every ``lyrn_runtime.errors.LyrnError`` (a bad dataset,
+calibration, model, checkpoint, camera, robot URL or connection, a failed solve), a file that is missing,
+unreadable or of the wrong kind, and a missing optional extra (with its ``pip install`` line). Any other
+exception is a bug and keeps its traceback."""
 
 from __future__ import annotations
 
 import importlib
 
 import click
+
+from lyrn_runtime.errors import LyrnError
 
 # name -> "module:attribute" of a click command or group; each lives next to the code it drives.
 _COMMANDS = {
@@ -27,6 +35,38 @@ _EVALUATE = {
 }
 
 
+#: top-level module of an optional dependency -> (distribution, the lyrn extra that installs it)
+_EXTRAS = {
+    "pybullet": ("pybullet", "sim"),
+    "torch": ("torch", "train"),
+    "onnx": ("onnx", "train"),
+    "rtde_control": ("ur_rtde", "rtde"),
+    "rtde_receive": ("ur_rtde", "rtde"),
+}
+_FILE_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
+
+
+def install_hint(e: ImportError) -> str | None:
+    """``"<dist> is not installed ...: pip install 'lyrn[<extra>]'"`` when ``e`` is the import of an optional
+    dependency, else None."""
+    dist_extra = _EXTRAS.get((e.name or "").split(".")[0])
+    if dist_extra is None:
+        return None
+    dist, extra = dist_extra
+    return f"{dist} is not installed (needed by this command): pip install 'lyrn[{extra}]'"
+
+
+def user_message(e: BaseException) -> str | None:
+    """The one-line message of an error the user can act on (see the module doc), None for a bug."""
+    if isinstance(e, LyrnError):
+        return str(e)
+    if isinstance(e, _FILE_ERRORS):
+        return f"{e.strerror}: {e.filename}" if e.filename and e.strerror else str(e)
+    if isinstance(e, ImportError):
+        return install_hint(e)
+    return None
+
+
 def _resolve(spec: str):
     module, attr = spec.split(":")
     return getattr(importlib.import_module(module), attr)
@@ -44,14 +84,19 @@ class LazyGroup(click.Group):
 
     def get_command(self, ctx, name):
         if name in self.lazy:
-            try:
-                return _resolve(self.lazy[name][0])
-            except ImportError as e:  # an optional extra is missing: say which
-                raise click.ClickException(
-                    f"'lyrn {name}' is unavailable: {e}. Install the extra it needs "
-                    f"(pip install 'lyrn[sim]' or 'lyrn[train]')."
-                ) from e
+            return _resolve(self.lazy[name][0])  # a missing extra is reported by ``invoke``
         return super().get_command(ctx, name)
+
+    def invoke(self, ctx):
+        """Run the chosen subcommand; a user error (``user_message``) becomes a ``click.ClickException``,
+        which click prints as one ``Error:`` line on stderr with exit status 1."""
+        try:
+            return super().invoke(ctx)
+        except Exception as e:
+            message = user_message(e)
+            if message is None:
+                raise
+            raise click.ClickException(message) from e
 
     def format_commands(self, ctx, formatter):
         rows = [(n, self.lazy[n][1]) for n in sorted(self.lazy)]

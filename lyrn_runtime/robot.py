@@ -26,6 +26,10 @@ class RobotURLError(LyrnError, ValueError):
     """A robot URL that cannot be used (the message says why and shows the expected form)."""
 
 
+class RobotConnectionError(LyrnError, ConnectionError):
+    """The arm at a valid URL does not answer or refuses the RTDE session (the message names the host)."""
+
+
 @dataclass(frozen=True)
 class RobotURL:
     host: str
@@ -65,7 +69,11 @@ def parse_url(url: str) -> RobotURL:
 
 
 def connect(url: str, frequency: float | None = None, watchdog: float | None = None):
-    """``(RTDEControlInterface, RTDEReceiveInterface)`` of the real arm at ``url``, watchdog set."""
+    """``(RTDEControlInterface, RTDEReceiveInterface)`` of the real arm at ``url``, watchdog set.
+
+    A bad URL is a ``RobotURLError``; an arm that does not answer, refuses the session or the watchdog is
+    a ``RobotConnectionError`` naming the host (a half-opened control session is closed first); a missing
+    ur_rtde is an ``ImportError`` with the install hint."""
     r = parse_url(url)
     if frequency is not None or watchdog is not None:
         r = RobotURL(
@@ -77,9 +85,31 @@ def connect(url: str, frequency: float | None = None, watchdog: float | None = N
         import rtde_control
         import rtde_receive
     except ImportError as e:
-        raise ImportError(f"connecting to a real UR5 needs ur_rtde: pip install 'lyrn[rtde]' ({e})") from e
-    control = rtde_control.RTDEControlInterface(r.host, r.frequency)
-    receive = rtde_receive.RTDEReceiveInterface(r.host, r.frequency)
-    if not control.setWatchdog(r.watchdog):
-        raise RuntimeError(f"could not set the RTDE watchdog to {r.watchdog} Hz on {r.host}")
+        raise ImportError(
+            f"connecting to a real UR5 needs ur_rtde: pip install 'lyrn[rtde]' ({e})", name=e.name
+        ) from e
+    where = f"the UR5 at {r.host} (RTDE, {r.frequency:g} Hz)"
+    try:  # ur_rtde raises RuntimeError when the controller does not answer or refuses the session
+        control = rtde_control.RTDEControlInterface(r.host, r.frequency)
+    except RuntimeError as e:
+        raise RobotConnectionError(f"cannot connect to {where}: {e}") from e
+    try:
+        receive = rtde_receive.RTDEReceiveInterface(r.host, r.frequency)
+        if not control.setWatchdog(r.watchdog):
+            raise RobotConnectionError(f"{where} refused the RTDE watchdog of {r.watchdog:g} Hz")
+    except RuntimeError as e:
+        _disconnect(control)
+        raise RobotConnectionError(f"cannot open the RTDE receive interface of {where}: {e}") from e
+    except RobotConnectionError:
+        _disconnect(control)
+        raise
     return control, receive
+
+
+def _disconnect(control) -> None:
+    """Stop the control script of a half-opened connection (best effort: the link may already be gone)."""
+    try:
+        control.stopScript()
+        control.disconnect()
+    except Exception:  # noqa: BLE001 - the error being reported is the connect failure
+        pass
