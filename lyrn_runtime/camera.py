@@ -43,9 +43,16 @@ class StaleFrameDetector:
         self.last_t: float | None = None
 
     def update(self, frame: np.ndarray | None, t: float) -> bool:
-        if frame is None or (self.last_t is not None and t <= self.last_t):
+        """Whether ``frame`` is a new frame: not None, with a finite timestamp later than the last one
+        (a NaN, repeated or backwards timestamp is not a new frame, so a camera sending only those goes
+        stale)."""
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
             return False
-        self.last_t = float(t)
+        if frame is None or not np.isfinite(t) or (self.last_t is not None and t <= self.last_t):
+            return False
+        self.last_t = t
         return True
 
     def stale(self, now: float) -> bool:
@@ -115,3 +122,37 @@ class OpenCVCamera:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class FrozenFrameDetector:
+    """A camera that keeps delivering the same pixels, whatever its timestamps say: ``update(frame, p)``
+    returns True once ``frames`` consecutive new frames are identical (compared on a 1-in-``stride``
+    pixel grid) while the tool moved more than ``motion`` m (``p`` (3,) m: the tcp position, inf-norm of
+    its change since the image last changed). The arm is in view, so a moving tool changes the image; an
+    arm at rest in a static scene may give identical frames, and it is not moving on stale information."""
+
+    def __init__(self, frames: int = 10, motion: float = 0.02, stride: int = 4):
+        if int(frames) != frames or frames < 1:
+            raise ValueError(f"frames must be an integer >= 1, got {frames}")
+        if not 0.0 < motion < 1.0 or int(stride) != stride or stride < 1:
+            raise ValueError(f"need 0 < motion < 1 m and an integer stride >= 1, got {motion}, {stride}")
+        self.frames, self.motion, self.stride = int(frames), float(motion), int(stride)
+        self.reset()
+
+    def reset(self) -> None:
+        self._sample: np.ndarray | None = None  # strided pixels of the last changed frame
+        self._p0: np.ndarray | None = None  # (3,) m tcp position when the image last changed
+        self.repeats = 0  # consecutive identical frames
+
+    def update(self, frame: np.ndarray, p: np.ndarray) -> bool:
+        s = self.stride
+        sample = np.ascontiguousarray(frame[::s, ::s])
+        p = np.asarray(p, float)
+        if self._sample is None or sample.shape != self._sample.shape or not np.array_equal(
+            sample, self._sample
+        ):
+            self._sample, self._p0, self.repeats = sample, p.copy(), 0
+            return False
+        self.repeats += 1
+        moved = float(np.max(np.abs(p - self._p0))) if p.shape == self._p0.shape else 0.0
+        return self.repeats >= self.frames and moved > self.motion  # NaN p compares False

@@ -156,6 +156,38 @@ class ControlConfig:
         return self.switch_ratio > 0.0 or self.switch_margin > 0.0
 
 
+#: A step period ``dt`` outside [DT_MIN, DT_MAX] s (or not a finite number) is replaced by the nominal
+#: ``ControlConfig.dt``: 0 or a negative value would freeze or invert the acceleration clamp, and a gap of
+#: more than 1 s says nothing about the next 20 ms.
+DT_MIN, DT_MAX = 1e-4, 1.0
+
+
+def step_period(dt, cfg: ControlConfig) -> tuple[float, bool]:
+    """``(dt s to use, whether the given dt was replaced)``: None means the nominal ``cfg.dt``; a dt that
+    is not a finite number in [DT_MIN, DT_MAX] s is replaced by ``cfg.dt``. ``enforce_limits`` caps the
+    period it allows at ``cfg.dt``, so a late frame never buys a larger change of speed."""
+    if dt is None:
+        return cfg.dt, False
+    try:
+        d = float(dt)
+    except (TypeError, ValueError, OverflowError):
+        return cfg.dt, True
+    if not (np.isfinite(d) and DT_MIN <= d <= DT_MAX):
+        return cfg.dt, True
+    return d, False
+
+
+def enforce_limits(qd, qd_prev: np.ndarray, cfg: ControlConfig, dt: float) -> np.ndarray | None:
+    """The last line of the safety contract: ``qd`` (6,) rad/s clipped to ``|qd_i| <= qd_max_i`` and to
+    ``|qd_i - qd_prev_i| <= qdd_max_i * dt`` (``dt`` s, at most ``cfg.dt``), or None when ``qd`` is not six
+    finite numbers (the caller stops). ``qd_prev`` is the command sent last (zero after a stop)."""
+    a = np.asarray(qd, dtype=float)
+    if a.shape != (6,) or not np.all(np.isfinite(a)):
+        return None
+    a = clamp_velocity(a, cfg.qd_max)
+    return clamp_velocity(clamp_acceleration(a, qd_prev, cfg.qdd_max, min(float(dt), cfg.dt)), cfg.qd_max)
+
+
 def momentum(u_bar_prev: np.ndarray, u_hat: np.ndarray, eta: float) -> np.ndarray:
     """``eta * u_bar_prev + (1 - eta) * u_hat`` (6,) rad/s."""
     return eta * np.asarray(u_bar_prev, float) + (1.0 - eta) * np.asarray(u_hat, float)

@@ -28,9 +28,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from lyrn_runtime.camera import StaleFrameDetector
-from lyrn_runtime.kinematics import QD_MAX, T_FLANGE_TCP, body_jacobian
-from lyrn_runtime.policy import Command
+from lyrn_runtime.camera import FrozenFrameDetector, StaleFrameDetector
+from lyrn_runtime.kinematics import QD_MAX, QDD_MAX, T_FLANGE_TCP, body_jacobian, forward_kinematics
+from lyrn_runtime.policy import Command, Status
 
 
 @dataclass
@@ -48,6 +48,8 @@ class LoopConfig:
     lift_height: float = 0.10  # m, along the tcp -z axis (up)
     lift_speed: float = 0.05  # m/s, Cartesian speed of the lift
     hold_time: float = 0.5  # s of robot time to hold after the lift before judging
+    frozen_frames: int = 10  # identical new frames while the tool moves: the camera is frozen (stop)
+    frozen_motion: float = 0.02  # m of tcp motion that must change the image
 
     def __post_init__(self):
         checks = [
@@ -65,6 +67,7 @@ class LoopConfig:
         for name, v, lo, hi, unit in checks:
             if not (lo <= float(v) <= hi):
                 raise ValueError(f"LoopConfig.{name} must be in [{lo}, {hi}] {unit}, got {v}")
+        FrozenFrameDetector(self.frozen_frames, self.frozen_motion)  # validates both
 
 
 @dataclass
@@ -99,6 +102,10 @@ class LoopResult:
             for k in ("trace_t", "trace_V", "trace_status"):
                 d.pop(k)
         return d
+
+
+class Refused(RuntimeError):
+    """The controller or the gripper refused a call (protective stop, watchdog, disconnected)."""
 
 
 def target_key(cmd: Command) -> tuple | None:
@@ -185,8 +192,10 @@ class LoopRunner:
         except KeyboardInterrupt:
             self.stop()
             raise
+        except Refused as e:
+            res.status, res.reason, res.grasped = "stopped", str(e), False
         except Exception as e:
-            res.status, res.reason = "error", f"{type(e).__name__}: {e}"
+            res.status, res.reason, res.grasped = "error", f"{type(e).__name__}: {e}", False
         finally:
             self.stop()
         res.wall_s = time.monotonic() - wall0
@@ -205,8 +214,10 @@ class LoopRunner:
     def _reach(self, res: LoopResult) -> None:
         cfg, c, r = self.config, self.c, self.r
         self.policy.reset()
-        c.setWatchdog(cfg.watchdog_hz)
+        if c.setWatchdog(cfg.watchdog_hz) is False:
+            raise Refused(f"setWatchdog({cfg.watchdog_hz}) refused by the controller")
         detector = StaleFrameDetector(cfg.frame_max_age)
+        frozen = FrozenFrameDetector(cfg.frozen_frames, cfg.frozen_motion)
         counts: Counter = Counter()
         qd = np.zeros(6)
         t_robot0 = float(r.getTimestamp())
@@ -218,8 +229,13 @@ class LoopRunner:
             frame, t_frame = self.camera.read()
             if detector.update(frame, t_frame):
                 q = np.asarray(r.getActualQ(), float)
-                dt = None if last_frame_t is None else max(t_frame - last_frame_t, 1e-3)
-                last_frame_t = t_frame
+                dt = None if last_frame_t is None else float(t_frame) - last_frame_t  # policy checks it
+                last_frame_t = float(t_frame)
+                if self._frozen(frozen, frame, q):
+                    res.status = "stopped"
+                    res.reason = (f"frozen camera: {frozen.repeats} identical frames while the tool moved "
+                                  f"more than {cfg.frozen_motion} m")
+                    break
                 cmd = self.policy.step(frame, q, dt)
                 t_now = float(r.getTimestamp()) - t_robot0
                 counts[cmd.status] += 1
@@ -233,8 +249,8 @@ class LoopRunner:
                 prev_key = key if key is not None else prev_key
                 if self.on_frame is not None:
                     self.on_frame(frame, cmd, q, t_now)
-                if cmd.status in ("stopped", "converged"):
-                    res.status, res.reason = cmd.status, cmd.reason
+                if cmd.status in (Status.STOPPED, Status.CONVERGED):
+                    res.status, res.reason = str(cmd.status), cmd.reason
                     break
                 qd = np.clip(np.nan_to_num(cmd.qd), -QD_MAX, QD_MAX)
             elif detector.stale(self.clock()):
@@ -249,7 +265,9 @@ class LoopRunner:
                 res.status = "stopped"
                 res.reason = "speedJ refused by the controller (protective stop or watchdog)"
                 break
-            c.kickWatchdog()
+            if c.kickWatchdog() is False:
+                res.status, res.reason = "stopped", "kickWatchdog refused by the controller"
+                break
             res.periods += 1
             c.waitPeriod(t_cycle)
             if float(r.getTimestamp()) - t_robot0 > cfg.max_time:
@@ -263,32 +281,52 @@ class LoopRunner:
         res.status_counts = dict(counts)
         res.q_final = [float(v) for v in r.getActualQ()]
 
-    def _hold(self, seconds: float, qd_fn: Callable[[], np.ndarray] | None = None) -> None:
-        """Run periods for ``seconds`` of robot time sending ``qd_fn()`` (or zero), kicking the watchdog."""
+    def _frozen(self, detector: FrozenFrameDetector, frame, q: np.ndarray) -> bool:
+        """Whether the camera is frozen (``FrozenFrameDetector`` on the tcp position); a q that is not six
+        finite numbers is left to the policy, which stops on it."""
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            return False
+        if not isinstance(frame, np.ndarray) or frame.ndim < 2:
+            return False
+        return detector.update(frame, forward_kinematics(q, self.tcp)[:3, 3])
+
+    def _hold(self, seconds: float, qd_fn: Callable[[], np.ndarray] | None = None,
+              what: str = "hold") -> None:
+        """Run periods for ``seconds`` of robot time sending ``qd_fn()`` (or zero), kicking the watchdog.
+        Raises ``Refused`` (naming ``what``) when the controller refuses a call."""
         cfg, c, r = self.config, self.c, self.r
         t_end = float(r.getTimestamp()) + seconds
         while float(r.getTimestamp()) < t_end - 1e-9:
             t_cycle = c.initPeriod()
             qd = np.zeros(6) if qd_fn is None else qd_fn()
-            c.speedJ(np.asarray(qd, float).tolist(), cfg.speedj_acceleration, cfg.period)
-            c.kickWatchdog()
+            if c.speedJ(np.asarray(qd, float).tolist(), cfg.speedj_acceleration, cfg.period) is False:
+                raise Refused(f"speedJ refused by the controller during the {what} (protective stop or "
+                              "watchdog); the grasp did not happen")
+            if c.kickWatchdog() is False:
+                raise Refused(f"kickWatchdog refused by the controller during the {what}")
             c.waitPeriod(t_cycle)
 
     def _lift_qd(self) -> np.ndarray:
-        """Joint velocities moving the tcp along its own -z at ``lift_speed`` (body twist (omega, v))."""
+        """Joint velocities moving the tcp along its own -z at ``lift_speed`` (body twist (omega, v)),
+        ramped from the previous lift command at ``QDD_MAX`` per control period."""
         q = np.asarray(self.r.getActualQ(), float)
         J = body_jacobian(q, self.tcp)
         twist = np.array([0.0, 0.0, 0.0, 0.0, 0.0, -self.config.lift_speed])
         qd = np.linalg.lstsq(J, twist, rcond=None)[0]
         m = float(np.max(np.abs(qd) / QD_MAX))
-        return qd / m if m > 1.0 else qd
+        qd = qd / m if m > 1.0 else qd
+        step = QDD_MAX * self.config.period
+        self._lift_prev = self._lift_prev + np.clip(qd - self._lift_prev, -step, step)
+        return self._lift_prev
 
     def _grasp_and_lift(self, res: LoopResult) -> None:
         cfg = self.config
-        self.gripper.open()
-        self._hold(cfg.gripper_settle)
-        self._hold(cfg.lift_height / cfg.lift_speed, self._lift_qd)
+        if self.gripper.open() is False:
+            raise Refused("gripper.open() refused; the grasp did not happen")
+        self._hold(cfg.gripper_settle, what="gripper settle")
+        self._lift_prev = np.zeros(6)
+        self._hold(cfg.lift_height / cfg.lift_speed, self._lift_qd, what="lift")
         self.stop()
         self._stopped = False
-        self._hold(cfg.hold_time)
+        self._hold(cfg.hold_time, what="hold after the lift")
         res.grasped = True

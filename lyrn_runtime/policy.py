@@ -7,147 +7,71 @@ means -> the cluster with minimum V (with hysteresis towards the cluster followe
 acceleration clamps (``lyrn_runtime.control``). Everything the policy needs is read from the ONNX file's
 ``metadata_props`` (keys in docs/DESIGN.md). No threads, no globals, no torch.
 
-``Policy.step`` never raises on bad input: a NaN or wrong-shaped ``q``, a frame of the wrong shape or
-dtype, or a non-finite network output give ``status="stopped"``, zero velocity and a ``reason``.
+``Policy.step`` never raises and never returns an unbounded command (its docstring states the contract):
+a bad ``q``, frame or network output gives ``status="stopped"``, zero velocity and a ``reason``.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
 
 from lyrn_runtime.cluster import affinity_propagation_result
-from lyrn_runtime.control import ControlConfig, blocked, command, lift_command, no_descent
-from lyrn_runtime.errors import LyrnError
-from lyrn_runtime.preprocess import CropResize, check_frame, preprocess, to_network_input
-
-STATUSES = ("tracking", "no_target", "converged", "stopped")
-
-#: metadata_props keys the runtime requires (all strings; JSON where structured), see docs/DESIGN.md.
-REQUIRED_KEYS = (
-    "lyrn.version",
-    "lyrn.preset",
-    "lyrn.input_size",
-    "lyrn.grid",
-    "lyrn.crop",
-    "lyrn.full_size",
-    "lyrn.resize",
-    "lyrn.channel_order",
-    "lyrn.normalisation",
-    "lyrn.ioc_threshold",
-    "lyrn.momentum_eta",
-    "lyrn.config_digest",
-    "lyrn.lambda_diff",
-    "lyrn.T_flange_tcp",
-    "lyrn.opset",
+from lyrn_runtime.control import (
+    ControlConfig,
+    blocked,
+    command,
+    enforce_limits,
+    lift_command,
+    no_descent,
+    step_period,
 )
-
-
-class PolicyLoadError(LyrnError, RuntimeError):
-    """The ONNX file is missing, unreadable, not a lyrn model, or lacks a metadata key (named)."""
-
+from lyrn_runtime.kinematics import Q_MAX, Q_MIN
+from lyrn_runtime.model_meta import (  # noqa: F401  (re-exported: the policy's public names)
+    DIGEST_KEY,
+    IOC_THRESHOLD,
+    REQUIRED_KEYS,
+    ModelMeta,
+    PolicyLoadError,
+    verify_digest,
+)
+from lyrn_runtime.preprocess import check_frame, preprocess, to_network_input
 
 #: Where the followed cluster's u comes from: the network's u head (the paper), the q-gradient of the
 #: predicted V through eq. 5 (``lyapunov.control_from_value_gradient``; one batch of 7 per frame), or the
 #: mean of both.
 U_SOURCES = ("network", "gradient", "blend")
 
-IOC_THRESHOLD = 0.6  #: cells kept by the runtime (paper: IoC > 0.6); written into every exported model
+
+class Status(str, Enum):
+    """``Command.status`` (str-valued: compares equal to, and serialises as, its value)."""
+
+    TRACKING = "tracking"  # following a target
+    NO_TARGET = "no_target"  # no cell above the IoC threshold: the command decays to zero
+    CONVERGED = "converged"  # the reach is over: zero command; stop the arm and grasp
+    STOPPED = "stopped"  # bad input or an internal fault: zero command; stop the arm (reason says why)
+
+    __str__ = str.__str__
+    __format__ = str.__format__
 
 
-@dataclass(frozen=True)
-class ModelMeta:
-    """The parsed ``metadata_props`` of a lyrn ONNX model."""
+class Phase(str, Enum):
+    """``Command.phase``: the blocked-motion recovery's phase while it drives the command."""
 
-    version: str
-    preset: str
-    input_size: int  # px, square network input
-    grid: int  # S, output cells per side
-    crop: tuple  # (x0, y0, w, h) px in the full frame
-    full_size: tuple  # (W, H) px of the full frame
-    resize: str
-    channel_order: str
-    normalisation: str
-    ioc_threshold: float
-    momentum_eta: float
-    config_digest: str
-    lambda_diff: float
-    T_flange_tcp: np.ndarray  # (4, 4)
-    opset: int
-    extra: dict = field(default_factory=dict)  # any other lyrn.* keys, as strings
+    LIFTING = "lifting"
+    NO_DESCENT = "no descent"
 
-    @classmethod
-    def from_props(cls, props: dict, source: str = "model") -> ModelMeta:
-        missing = [k for k in REQUIRED_KEYS if k not in props]
-        if missing:
-            raise PolicyLoadError(
-                f"{source}: metadata_props lacks {missing} (was it written by 'lyrn export'?)"
-            )
+    __str__ = str.__str__
+    __format__ = str.__format__
 
-        def parse(key, fn):
-            try:
-                return fn(props[key])
-            except (ValueError, TypeError, json.JSONDecodeError) as e:
-                raise PolicyLoadError(f"{source}: metadata {key}={props[key]!r} is invalid: {e}") from None
 
-        T = parse("lyrn.T_flange_tcp", lambda s: np.asarray(json.loads(s), dtype=float).reshape(4, 4))
-        meta = cls(
-            version=props["lyrn.version"],
-            preset=props["lyrn.preset"],
-            input_size=parse("lyrn.input_size", int),
-            grid=parse("lyrn.grid", int),
-            crop=parse("lyrn.crop", lambda s: tuple(int(v) for v in json.loads(s))),
-            full_size=parse("lyrn.full_size", lambda s: tuple(int(v) for v in json.loads(s))),
-            resize=props["lyrn.resize"],
-            channel_order=props["lyrn.channel_order"],
-            normalisation=props["lyrn.normalisation"],
-            ioc_threshold=parse("lyrn.ioc_threshold", float),
-            momentum_eta=parse("lyrn.momentum_eta", float),
-            config_digest=props["lyrn.config_digest"],
-            lambda_diff=parse("lyrn.lambda_diff", float),
-            T_flange_tcp=T,
-            opset=parse("lyrn.opset", int),
-            extra={k: v for k, v in props.items() if k.startswith("lyrn.") and k not in REQUIRED_KEYS},
-        )
-        if meta.channel_order != "RGB":
-            raise PolicyLoadError(f"{source}: lyrn.channel_order must be 'RGB', got {meta.channel_order!r}")
-        if len(meta.crop) != 4 or len(meta.full_size) != 2:
-            raise PolicyLoadError(f"{source}: lyrn.crop needs 4 values and lyrn.full_size 2")
-        if not 0.0 <= meta.ioc_threshold < 1.0 or not 0.0 <= meta.momentum_eta < 1.0:
-            raise PolicyLoadError(f"{source}: ioc_threshold and momentum_eta must be in [0, 1)")
-        return meta
-
-    def to_props(self) -> dict:
-        """The inverse of ``from_props`` (what ``lyrn export`` writes)."""
-        props = {
-            "lyrn.version": self.version,
-            "lyrn.preset": self.preset,
-            "lyrn.input_size": str(self.input_size),
-            "lyrn.grid": str(self.grid),
-            "lyrn.crop": json.dumps(list(self.crop)),
-            "lyrn.full_size": json.dumps(list(self.full_size)),
-            "lyrn.resize": self.resize,
-            "lyrn.channel_order": self.channel_order,
-            "lyrn.normalisation": self.normalisation,
-            "lyrn.ioc_threshold": repr(float(self.ioc_threshold)),
-            "lyrn.momentum_eta": repr(float(self.momentum_eta)),
-            "lyrn.config_digest": self.config_digest,
-            "lyrn.lambda_diff": repr(float(self.lambda_diff)),
-            "lyrn.T_flange_tcp": json.dumps(np.asarray(self.T_flange_tcp, float).tolist()),
-            "lyrn.opset": str(self.opset),
-        }
-        props.update(self.extra)
-        return props
-
-    @property
-    def crop_resize(self) -> CropResize:
-        return CropResize(crop=self.crop, full_size=self.full_size, input_size=self.input_size)
+LIFTING, NO_DESCENT = Phase.LIFTING, Phase.NO_DESCENT
 
 
 @dataclass
@@ -156,8 +80,10 @@ class Command:
 
     qd: np.ndarray  # (6,) rad/s joint velocity command (zeros unless tracking or decaying)
     clf: float | None  # predicted cLf value V of the followed cluster (None without a target)
-    status: str  # tracking | no_target | converged | stopped
+    status: Status  # tracking | no_target | converged | stopped
     reason: str = ""  # why (always set for stopped)
+    phase: Phase | None = None  # the blocked-motion recovery's phase, None when it is idle
+    dt: float = 0.0  # s, the step period the acceleration clamp used (ControlConfig.dt when dt was bad)
     n_cells: int = 0  # cells with IoC > threshold
     clusters: int = 0  # clusters among them
     chosen: int | None = None  # index of the followed cluster
@@ -263,25 +189,22 @@ def check_q(q) -> tuple[np.ndarray | None, str | None]:
         return None, f"q must have shape (6,) rad, got {a.shape}"
     if not np.all(np.isfinite(a)):
         return None, f"q contains NaN or inf: {a.tolist()}"
+    out = (a < Q_MIN) | (a > Q_MAX)
+    if np.any(out):
+        i = int(np.argmax(out))
+        return None, (f"q[{i}] = {a[i]:.4g} rad is outside the UR5 joint range "
+                      f"[{Q_MIN[i]:.4g}, {Q_MAX[i]:.4g}]")
     return a, None
 
 
-#: ``Command.reason`` of the blocked-motion recovery (``Policy._stall_guard``): f"{RECOVERY_REASON}: {phase}
-#: ({n} frames left)" with phase LIFTING or NO_DESCENT; ``recovery_phase`` reads it back.
-RECOVERY_REASON = "blocked-motion recovery"
-LIFTING, NO_DESCENT = "lifting", "no descent"
+def _recovery_reason(phase: Phase, frames_left: int) -> str:
+    return f"blocked-motion recovery: {phase.value} ({frames_left} frames left)"
 
 
-def _recovery_reason(phase: str, frames_left: int) -> str:
-    return f"{RECOVERY_REASON}: {phase} ({frames_left} frames left)"
-
-
-def recovery_phase(cmd: Command) -> str | None:
-    """``LIFTING`` or ``NO_DESCENT`` while the blocked-motion recovery drives ``cmd``, else None."""
-    head = f"{RECOVERY_REASON}: "
-    if not cmd.reason.startswith(head):
-        return None
-    return cmd.reason[len(head):].split(" (")[0]
+def recovery_phase(cmd: Command) -> Phase | None:
+    """``Phase.LIFTING`` or ``Phase.NO_DESCENT`` while the blocked-motion recovery drives ``cmd``, else
+    None."""
+    return cmd.phase
 
 
 class _ControlState:
@@ -305,12 +228,12 @@ class _ControlState:
 
     def stop(self, reason: str, **kw) -> Command:
         self.reset()
-        return Command(qd=np.zeros(6), clf=None, status="stopped", reason=reason, **kw)
+        return Command(qd=np.zeros(6), clf=None, status=Status.STOPPED, reason=reason, **kw)
 
     def _converged(self, u_hat: np.ndarray, clf: float, reason: str, **kw) -> Command:
         """Zero command and cleared momentum: the reach is over."""
         self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
-        return Command(qd=np.zeros(6), clf=clf, status="converged", u_hat=u_hat, reason=reason, **kw)
+        return Command(qd=np.zeros(6), clf=clf, status=Status.CONVERGED, u_hat=u_hat, reason=reason, **kw)
 
     def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None, **kw) -> Command:
         cfg = self.control
@@ -319,7 +242,7 @@ class _ControlState:
             qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
             self.qd_prev = qd
             return Command(
-                qd=qd, clf=None, status="no_target", reason="no cell above the IoC threshold", **kw
+                qd=qd, clf=None, status=Status.NO_TARGET, reason="no cell above the IoC threshold", **kw
             )
         self.n_below = self.n_below + 1 if cfg.v_converged > 0.0 and clf < cfg.v_converged else 0
         if self.n_below >= cfg.k_converged:
@@ -332,7 +255,23 @@ class _ControlState:
                       f"for {self.n_settled} frames")
             return self._converged(u_hat, clf, reason, **kw)
         self.qd_prev = qd
-        return Command(qd=qd, clf=clf, status="tracking", u_hat=u_hat, **kw)
+        return Command(qd=qd, clf=clf, status=Status.TRACKING, u_hat=u_hat, **kw)
+
+    def finish(self, cmd: Command, qd_sent: np.ndarray, dt: float, dt_replaced: bool) -> Command:
+        """Enforce the step contract on ``cmd`` (``control.enforce_limits`` against ``qd_sent``, the
+        command returned last step): a moving command within the speed and acceleration limits, or a stop.
+        ``dt`` s is the period the clamps used; ``dt_replaced`` whether the caller's dt was unusable."""
+        cmd.dt = float(dt)
+        if dt_replaced and not cmd.reason:
+            cmd.reason = f"dt replaced by the nominal {self.control.dt:g} s (not a number in range)"
+        if cmd.status in (Status.STOPPED, Status.CONVERGED):
+            return cmd
+        qd = enforce_limits(cmd.qd, qd_sent, self.control, dt)
+        if qd is None:
+            return self.stop(f"non-finite command {np.asarray(cmd.qd).tolist()}", timings=cmd.timings, dt=dt)
+        self.qd_prev = qd
+        cmd.qd = qd
+        return cmd
 
 
 def make_session_options(threads: int):
@@ -393,20 +332,27 @@ class Policy:
         u_source: str = "network",
         grad_step: float = 0.02,
     ) -> Policy:
-        """Open ``path`` with onnxruntime (``threads`` intra-op threads, all graph optimisations) and read
-        the lyrn metadata. Raises ``PolicyLoadError`` with the reason for a missing or corrupt file."""
+        """Open ``path`` with onnxruntime (``threads`` intra-op threads, all graph optimisations), read and
+        validate the lyrn metadata and check the model digest (``lyrn.model_sha256``). Raises
+        ``PolicyLoadError`` with the reason for a missing, corrupt, modified or invalid file."""
         import onnxruntime as ort
 
         path = Path(path)
         if not path.is_file():
             raise PolicyLoadError(f"model file {path} does not exist (export one with 'lyrn export')")
         try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise PolicyLoadError(f"cannot read model file {path}: {e}") from None
+        try:
             sess = ort.InferenceSession(
-                str(path), sess_options=make_session_options(threads), providers=list(providers)
+                data, sess_options=make_session_options(threads), providers=list(providers)
             )
         except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
             raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
-        meta = ModelMeta.from_props(dict(sess.get_modelmeta().custom_metadata_map), source=str(path))
+        props = dict(sess.get_modelmeta().custom_metadata_map)
+        meta = ModelMeta.from_props(props, source=str(path))
+        verify_digest(data, props, source=str(path))  # the very bytes onnxruntime loaded
         return cls(meta, session=sess, control=control, ioc_threshold=ioc_threshold, u_source=u_source,
                    grad_step=grad_step)
 
@@ -439,13 +385,33 @@ class Policy:
 
     def step(self, image_bgr: np.ndarray, q: np.ndarray, dt: float | None = None) -> Command:
         """One frame: (H, W, 3) uint8 BGR full camera frame (any scale of ``full_size``) and q (6,) rad
-        -> ``Command``. ``dt``: s since the previous step (acceleration clamp; default control.dt)."""
+        -> ``Command``. ``dt``: s since the previous step (default ``control.dt``).
+
+        The contract, for any inputs and any sequence of them: ``step`` never raises; ``qd`` is six finite
+        numbers with ``|qd_i| <= qd_max_i``; a ``tracking`` or ``no_target`` command differs from the
+        previous command by at most ``qdd_max_i * control.dt`` per joint; ``stopped`` and ``converged``
+        commands are zero (stop the arm with ``speedStop``) and the next command starts from zero. A dt
+        that is not a finite number in [1e-4, 1] s is replaced by ``control.dt`` (``Command.dt`` tells the
+        period used). A q that is not six finite numbers inside the UR5 joint range, a frame that is not
+        (H, W, 3) uint8 of the model's aspect, a failed inference or a non-finite network output stop
+        with a reason, and no bad step leaves state that changes later steps."""
         t0 = time.perf_counter()
+        qd_sent = self._state.qd_prev.copy()  # what went out last step (the clamps' reference)
+        dt_used, replaced = step_period(dt, self.control)
+        try:
+            cmd = self._step(image_bgr, q, dt_used, qd_sent, t0)
+        except Exception as e:  # a bug must not escape into a control loop
+            cmd = self._state.stop(f"internal error: {type(e).__name__}: {e}")
+        cmd = self._state.finish(cmd, qd_sent, dt_used, replaced)
+        cmd.timings["total"] = time.perf_counter() - t0
+        return cmd
+
+    def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
         q_ok, why = check_q(q)
         if why is None:
             why = check_frame(image_bgr)
         if why is not None:
-            return self._state.stop(why, timings={"total": time.perf_counter() - t0})
+            return self._state.stop(why)
         try:
             rgb = preprocess(image_bgr, self.crop_resize)
         except ValueError as e:
@@ -460,29 +426,27 @@ class Policy:
         except Exception as e:  # never raise inside the loop
             return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
         t2 = time.perf_counter()
-        qd_sent = self._state.qd_prev.copy()  # what went out last frame (postprocess overwrites qd_prev)
         cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_ok)
         t3 = time.perf_counter()
         if self.control.stall_frames > 0:
             cmd = self._stall_guard(cmd, q_ok, qd_sent, dt)
-        t4 = time.perf_counter()
-        cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, recovery=t4 - t3, total=t4 - t0)
+        cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, recovery=time.perf_counter() - t3)
         return cmd
 
-    def _stall_guard(self, cmd: Command, q: np.ndarray, qd_sent: np.ndarray, dt: float | None) -> Command:
+    def _stall_guard(self, cmd: Command, q: np.ndarray, qd_sent: np.ndarray, dt: float) -> Command:
         """Blocked-motion recovery (``ControlConfig.stall_frames``): a tracking arm that does not follow its
         commands (``control.blocked``) is lifted straight up for ``lift_frames`` frames, then tracks with no
         tcp descent for ``hover_frames`` frames. ``q`` (6,) rad now; ``qd_sent`` (6,) rad/s the command sent
         last frame (the acceleration clamp's reference); ``dt`` s since then."""
         c, s = self.control, self._state
-        if cmd.status != "tracking":
+        if cmd.status != Status.TRACKING:
             s.q_hist.clear()
             s.dq_cmd.clear()
             s.lift_left = s.hover_left = 0
             return cmd
         if s.lift_left == 0 and s.hover_left == 0:
             if s.q_hist:
-                s.dq_cmd.append(qd_sent * (c.dt if dt is None else float(dt)))
+                s.dq_cmd.append(qd_sent * dt)
             s.q_hist.append(q.copy())
             full = len(s.q_hist) == s.q_hist.maxlen
             if full and blocked(s.q_hist[-1] - s.q_hist[0], np.sum(s.dq_cmd, axis=0), c):
@@ -493,14 +457,14 @@ class Policy:
             s.lift_left -= 1
             qd = lift_command(q, self.T_flange_tcp, c.lift_speed, qd_sent, c, dt)
             s.u_bar, s.qd_prev = np.zeros(6), qd
-            return replace(cmd, qd=qd, reason=_recovery_reason(LIFTING, s.lift_left))
+            return replace(cmd, qd=qd, phase=LIFTING, reason=_recovery_reason(LIFTING, s.lift_left))
         if s.hover_left > 0 and cmd.clf is not None and cmd.clf < c.hover_release:
             s.hover_left = 0  # above the goal: descend as the network says
         if s.hover_left > 0:
             s.hover_left -= 1
             qd = no_descent(cmd.qd, q, self.T_flange_tcp, qd_sent, c, dt)
             s.qd_prev = qd
-            return replace(cmd, qd=qd, reason=_recovery_reason(NO_DESCENT, s.hover_left))
+            return replace(cmd, qd=qd, phase=NO_DESCENT, reason=_recovery_reason(NO_DESCENT, s.hover_left))
         return cmd
 
     def _infer_perturbed(self, image_rgb: np.ndarray, q: np.ndarray):
@@ -613,9 +577,22 @@ class OraclePolicy:
         return A
 
     def step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float | None = None) -> Command:
+        """One step under the same contract as ``Policy.step`` (never raises; bounded, finite commands)."""
+        t0 = time.perf_counter()
+        qd_sent = self._state.qd_prev.copy()
+        dt_used, replaced = step_period(dt, self.control)
+        try:
+            cmd = self._step(image_bgr, q, dt_used)
+        except Exception as e:  # a bug must not escape into a control loop
+            self._descending = None
+            cmd = self._state.stop(f"internal error: {type(e).__name__}: {e}")
+        cmd = self._state.finish(cmd, qd_sent, dt_used, replaced)
+        cmd.timings["total"] = time.perf_counter() - t0
+        return cmd
+
+    def _step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float) -> Command:
         from lyrn_runtime.lyapunov import clf_control
 
-        t0 = time.perf_counter()
         q_ok, why = check_q(q)
         if why is None and image_bgr is not None:
             why = check_frame(image_bgr)
@@ -639,7 +616,7 @@ class OraclePolicy:
             u = pre[k][1]
             if Va[k] < self.approach_V:
                 self._descending = k
-        cmd = self._state.advance(
+        return self._state.advance(
             np.asarray(u, float),
             float(Vs[k]),
             dt,
@@ -648,5 +625,3 @@ class OraclePolicy:
             chosen=k,
             cluster_V=Vs,
         )
-        cmd.timings["total"] = time.perf_counter() - t0
-        return cmd

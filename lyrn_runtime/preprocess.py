@@ -13,6 +13,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+#: ``lyrn.resize`` values the runtime implements: ``INTER_AREA`` when shrinking (``INTER_LINEAR`` when a
+#: frame is smaller than the network input), as ``preprocess`` does.
+RESIZE_METHODS = ("INTER_AREA",)
+
 
 @dataclass(frozen=True)
 class CropResize:

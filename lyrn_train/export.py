@@ -28,7 +28,8 @@ import click
 import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_bytes
-from lyrn_runtime.policy import ModelMeta, Policy
+from lyrn_runtime.model_meta import ModelMeta, stamp_digest
+from lyrn_runtime.policy import Policy
 
 PARITY_TOL = 1e-4
 DEFAULT_OPSET = 17
@@ -48,7 +49,7 @@ def make_meta(
     from lyrn_runtime.control import ControlConfig
     from lyrn_runtime.kinematics import T_FLANGE_TCP
     from lyrn_runtime.lyapunov import DEFAULT_CLF
-    from lyrn_runtime.policy import IOC_THRESHOLD
+    from lyrn_runtime.model_meta import IOC_THRESHOLD
 
     config = config or {}
     ds = config.get("dataset", {}) or {}
@@ -118,7 +119,7 @@ def _attach_metadata(onnx_bytes: bytes, meta: ModelMeta) -> bytes:
         m.metadata_props.add(key=k, value=v)
     m.producer_name = "lyrn"
     onnx.checker.check_model(m, full_check=True)
-    return m.SerializeToString()
+    return stamp_digest(m.SerializeToString())
 
 
 def parity(model, onnx_bytes: bytes, preset, n: int = 2, seed: int = 0) -> dict:
@@ -284,7 +285,7 @@ def quantize_int8(
     props["lyrn.quantization"] = "int8 static QDQ per-channel (onnxruntime)"
     for k, v in props.items():
         m.metadata_props.add(key=k, value=v)
-    atomic_write_bytes(out, m.SerializeToString())
+    atomic_write_bytes(out, stamp_digest(m.SerializeToString()))
 
 
 def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 2) -> dict:

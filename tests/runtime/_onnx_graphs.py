@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lyrn_runtime.policy import ModelMeta
+from lyrn_runtime.model_meta import ModelMeta, stamp_digest
 
 S_IN, GRID = 32, 4
 
@@ -60,7 +60,7 @@ def const_model_bytes(ioc, V, u, meta: ModelMeta | None = None, props: dict | No
     for k, v in (props if props is not None else meta.to_props()).items():
         m.metadata_props.add(key=k, value=v)
     onnx.checker.check_model(m)
-    return m.SerializeToString()
+    return stamp_digest(m.SerializeToString())
 
 
 def grid_with_targets(targets, S=GRID):

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from lyrn_runtime.camera import StaleFrameDetector, is_stale
+from lyrn_runtime.camera import FrozenFrameDetector, StaleFrameDetector, is_stale
 from lyrn_runtime.loop import LoopConfig, LoopRunner
 from lyrn_runtime.policy import Command
 
@@ -44,6 +44,8 @@ class FakeRobot:
 
 
 class FakeCamera:
+    """Frames at ``fps`` whose pixels change with the frame index (as a moving arm's would)."""
+
     def __init__(self, robot, fps=50.0, stop_after=None):
         self.robot, self.fps, self.stop_after = robot, fps, stop_after
 
@@ -51,7 +53,9 @@ class FakeCamera:
         tick = np.floor(self.robot.t * self.fps + 1e-9) / self.fps
         if self.stop_after is not None and tick > self.stop_after:
             tick = self.stop_after
-        return np.zeros((192, 320, 3), np.uint8), tick
+        frame = np.zeros((192, 320, 3), np.uint8)
+        frame[:4, :4] = int(round(tick * self.fps)) % 256
+        return frame, tick
 
 
 class ScriptPolicy:
@@ -133,3 +137,124 @@ def test_stale_helpers():
     assert (
         d.update(np.zeros(1), 0.0) and not d.update(np.zeros(1), 0.0) and not d.stale(0.05) and d.stale(0.2)
     )
+
+
+class RefusingRobot(FakeRobot):
+    """``speedJ`` returns False (a protective stop) once ``refuse_after`` s of robot time have passed."""
+
+    def __init__(self, refuse_after):
+        super().__init__()
+        self.refuse_after = refuse_after
+
+    def speedJ(self, qd, a, t):
+        if self.t >= self.refuse_after:
+            self.calls.append("refused")
+            return False
+        return super().speedJ(qd, a, t)
+
+
+def _run_with(robot, statuses, camera=None, gripper=None, **cfg):
+    g = gripper or FakeGripper()
+    config = LoopConfig(**{"max_time": 1.0, "gripper_settle": 0.01, "hold_time": 0.01, **cfg})
+    with LoopRunner(robot, robot, camera or FakeCamera(robot), ScriptPolicy(statuses), gripper=g,
+                    config=config, clock=lambda: robot.t,
+                    judge=lambda res: {"success": res.grasped}) as runner:
+        return runner.run(), g
+
+
+def test_a_refused_speedj_during_the_lift_is_a_stop_not_a_grasp():
+    r = RefusingRobot(refuse_after=0.2)  # converged at ~0.1 s; refused inside the 2 s lift
+    res, g = _run_with(r, ["tracking"] * 5 + ["converged"])
+    assert g.opened and res.status == "stopped" and not res.grasped and not res.success
+    assert "during the lift" in res.reason and r.calls.count("refused") == 1 and r.calls[-1] == "speedStop"
+
+
+def test_a_refused_gripper_is_a_stop():
+    class NoGripper(FakeGripper):
+        def open(self):
+            return False
+
+    res, _ = _run_with(FakeRobot(), ["tracking", "converged"], gripper=NoGripper())
+    assert res.status == "stopped" and "gripper" in res.reason and not res.grasped
+
+
+def test_a_refused_kick_is_a_stop():
+    class NoKick(FakeRobot):
+        def kickWatchdog(self):
+            return False
+
+    res, _ = _run_with(NoKick(), ["tracking"] * 10)
+    assert res.status == "stopped" and "kickWatchdog" in res.reason
+
+
+def test_the_lift_ramps_within_the_acceleration_limit():
+    from lyrn_runtime.kinematics import QDD_MAX
+
+    class Recording(FakeRobot):
+        sent = []
+
+        def speedJ(self, qd, a, t):
+            self.sent.append(np.asarray(qd, float))
+            return super().speedJ(qd, a, t)
+
+    r = Recording()
+    r.q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
+    res, _ = _run_with(r, ["converged"], lift_height=0.02)
+    assert res.grasped
+    sent = np.array(r.sent)
+    steps = np.abs(np.diff(sent, axis=0))
+    big = np.any(steps > QDD_MAX * 0.002 + 1e-9, axis=1)
+    assert np.max(np.abs(sent)) > 0.05  # the lift moved
+    assert np.all(sent[1:][big] == 0.0)  # only the stop after the lift (speedStop brakes it) jumps
+
+
+class FrozenCamera(FakeCamera):
+    """The same pixels from ``after`` s on; timestamps fresh (``fresh``) or repeated."""
+
+    def __init__(self, robot, after, fresh=True):
+        super().__init__(robot)
+        self.after, self.fresh, self.last = after, fresh, None
+
+    def read(self):
+        frame, t = super().read()
+        if t >= self.after:
+            self.last = frame if self.last is None else self.last
+            return self.last, (t if self.fresh else self.after)
+        return frame, t
+
+
+def test_a_frozen_camera_with_fresh_timestamps_stops_a_moving_arm():
+    r = FakeRobot()
+    r.q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
+    res, _ = _run_with(r, ["tracking"] * 200, camera=FrozenCamera(r, after=0.1), max_time=3.0)
+    assert res.status == "stopped" and "frozen camera" in res.reason
+
+
+def test_a_frozen_camera_with_old_timestamps_goes_stale():
+    r = FakeRobot()
+    res, _ = _run_with(r, ["tracking"] * 200, camera=FrozenCamera(r, after=0.1, fresh=False), max_time=3.0)
+    assert res.status == "stopped" and "stale frame" in res.reason
+
+
+def test_nan_and_backwards_timestamps_are_not_new_frames():
+    class BadClock(FakeCamera):
+        def read(self):
+            frame, t = super().read()
+            return frame, (float("nan") if t >= 0.1 else t)
+
+    r = FakeRobot()
+    res, _ = _run_with(r, ["tracking"] * 200, camera=BadClock(r), max_time=3.0)
+    assert res.status == "stopped" and "stale frame" in res.reason and res.time_s < 0.3
+    d = StaleFrameDetector(0.1)
+    assert d.update(np.zeros(1), 1.0) and not d.update(np.zeros(1), 0.5) and not d.update(np.zeros(1), "x")
+
+
+def test_frozen_detector_needs_motion_and_repeats():
+    f = FrozenFrameDetector(frames=3, motion=0.01)
+    img = np.zeros((8, 8, 3), np.uint8)
+    assert not any(f.update(img, np.zeros(3)) for _ in range(10))  # still arm, same image: fine
+    f.reset()
+    assert [f.update(img, np.array([0.005 * k, 0, 0])) for k in range(6)] == [False] * 3 + [True] * 3
+    img2 = img.copy()
+    img2[0, 0] = 1
+    assert not f.update(img2, np.array([1.0, 0, 0])) and f.repeats == 0

@@ -262,6 +262,7 @@ def test_paper_rule_is_off_by_default_and_on_for_the_oracle():
 def _guarded(pol, ioc, V, u, q, dt=None):
     """What ``Policy.step`` does after inference: postprocess, then the blocked-motion guard."""
     qd_sent = pol._state.qd_prev.copy()
+    dt = pol.control.dt if dt is None else dt
     return pol._stall_guard(pol.postprocess(ioc, V, u, dt=dt), q, qd_sent, dt)
 
 

@@ -120,7 +120,8 @@ def test_control_overrides_parse_and_validate(tmp_path):
 
 def test_dynamic_move_keeps_clear_of_mugs_distractors_and_the_arm():
     """The dynamic protocol's move: 10-20 cm, inside the workspace, clear of the other mugs and of every
-    distractor (the contact solver throws a mug teleported into one off the table), and the mug is really moved."""
+    distractor (the contact solver throws a mug teleported into one off the table), and the mug is really
+    moved."""
     pytest.importorskip("pybullet")
     from lyrn_runtime.objects import MUG
     from lyrn_runtime.sim.scene import SimScene
