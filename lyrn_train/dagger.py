@@ -4,7 +4,8 @@ Why: ``lyrn datagen`` places every sample on a rollout of the *ground-truth* cLf
 loop the network's own errors take the arm off those rollouts, into states the data never showed: a
 network trained on the offline data alone reads V at 0.36-0.47 of the true value on the states it drives
 into, so the arm stops or crawls short of the goal (edge-r0 in docs/experiments.md). DAgger closes that
-gap: run the trained policy, record the states *it* visits, label them with the exact cLf (the expert), add them to the data and train again.
+gap: run the trained policy, record the states *it* visits, label them with the exact cLf (the expert),
+add them to the data and train again.
 
 What one scene does (seeded by ``scene_seed(seed, index, PURPOSE_DAGGER)``, a stream disjoint from the
 offline data and from every evaluation protocol): ``mugs`` (1-3 by default) and clutter from the
