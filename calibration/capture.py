@@ -19,8 +19,9 @@ import cv2
 import numpy as np
 
 from calibration.board import BoardConfig, BoardDetector, corners_3d, outline_3d, render_board
-from calibration.io import Calibration, atomic_write_text
+from calibration.io import Calibration
 from calibration.solve import FLANGE, TABLE, T_base_table_board, View
+from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.kinematics import Q_HOME, forward_kinematics, inverse_kinematics, joint_frames
 from lyrn_runtime.se3 import rotvec_to_matrix
 

@@ -17,8 +17,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from calibration.io import CalibrationError, atomic_write_text, save
+from calibration.io import CalibrationError, save
 from calibration.io import load as load_calibration
+from lyrn_runtime.atomic import atomic_write_text
 
 TARGETS = {  # the accuracy targets in the simulator (noise-free rendering)
     "camera_position_mm": 2.0,

@@ -34,7 +34,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from calibration.io import atomic_write_text
+from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.lyapunov import clf_control
 from lyrn_runtime.objects import MUG

@@ -232,7 +232,7 @@ def collect(cfg: DaggerConfig, out: str | Path, workers: int = 1, progress: bool
     """Collect (or resume) the closed-loop dataset ``out``; returns its manifest."""
     m = generate(cfg, out, workers=workers, progress=progress, sampler_cls=DaggerSampler, label="dagger")
     m["dagger"] = {"model": cfg.model, "model_sha256": cfg.model_sha256, "purpose": PURPOSE_DAGGER}
-    from calibration.io import atomic_write_text
+    from lyrn_runtime.atomic import atomic_write_text
 
     atomic_write_text(Path(out) / "manifest.json", json.dumps(m, indent=1))
     return m

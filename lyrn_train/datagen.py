@@ -22,8 +22,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from calibration.io import atomic_write_bytes, atomic_write_text
 from lyrn_runtime import kinematics as kin
+from lyrn_runtime.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from lyrn_runtime.lyapunov import DEFAULT_CLF, MUG_SYMMETRY, clf_control, jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_train.labels import ioc_and_owner, mug_box_input
@@ -201,12 +201,8 @@ def shard_scenes(cfg: DatagenConfig, i: int) -> range:
 
 
 def write_npz_atomic(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def stack_samples(samples: list[dict]) -> dict:
@@ -302,7 +298,7 @@ def generate(
         old = json.loads(mpath.read_text())
         if old.get("config_digest") != cfg.digest():
             raise click.ClickException(f"{out} holds a dataset with another config; use a new --out folder")
-    for tmp in out.glob(".shard-*.tmp"):
+    for tmp in out.glob(".shard-*.tmp*"):
         tmp.unlink()
     calib = load_calibration(None)
     done = {}
