@@ -167,7 +167,7 @@ def load_weights(model: LyrnNet, ck: dict, path: str | os.PathLike) -> LyrnNet:
     except RuntimeError as e:
         raise CheckpointError(
             f"checkpoint {path} (lyrn {ck.get('version', '?')}) does not fit this lyrn's "
-            f"{model.preset.name!r} network: {_first_line(e, 300)}"
+            f"{model.preset.name!r} network: {' '.join(str(e).split())[:400]}"
         ) from None
     return model
 
