@@ -91,14 +91,11 @@ class Calibration:
 
 
 # --- checks ---------------------------------------------------------------------------------------
-def _show(value) -> str:
-    if isinstance(value, np.ndarray):
-        return np.array2string(value, precision=6, separator=", ", max_line_width=10**6)
-    return repr(value)
-
-
-def _fail(where: str, name: str, bound: str, got) -> None:
-    raise CalibrationError(f"{where}: field '{name}' must be {bound}, got {_show(got)}")
+def _fail(where: str, name: str, bound: str, got, part: str = "") -> None:
+    """Raise the ``CalibrationError`` of field ``name`` (``part``: the entry checked, e.g. fx)."""
+    shown = repr(got.tolist() if isinstance(got, np.ndarray) else got)
+    entry = f" {part}" if part else ""
+    raise CalibrationError(f"{where}: field '{name}'{entry} must be {bound}, got {shown}")
 
 
 def _is_real(x) -> bool:
@@ -161,14 +158,14 @@ def _check_K(K: np.ndarray, size: tuple, where: str, lim: CalibrationLimits) -> 
     if np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9 or K[1, 0] != 0:
         _fail(where, "K", "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]", K)
     lo, hi = lim.focal_min * W, lim.focal_max * W
-    for name, f in (("fx (K[0][0])", K[0, 0]), ("fy (K[1][1])", K[1, 1])):
+    for part, f in (("fx (K[0][0])", K[0, 0]), ("fy (K[1][1])", K[1, 1])):
         if not lo <= f <= hi:
-            bound = (f"{name} within [{lo:g}, {hi:g}] px ({lim.focal_min:g}x to {lim.focal_max:g}x "
-                     f"the image width {W})")
-            _fail(where, "K", bound, float(f))
+            width = f"{lim.focal_min:g}x to {lim.focal_max:g}x the image width {W}"
+            bound = f"within [{lo:g}, {hi:g}] px ({width})"
+            _fail(where, "K", bound, float(f), part)
     if not (0 <= K[0, 2] <= W and 0 <= K[1, 2] <= H):
-        _fail(where, "K", f"a principal point (cx, cy) inside the {W}x{H} image",
-              (float(K[0, 2]), float(K[1, 2])))
+        _fail(where, "K", f"inside the {W}x{H} image", (float(K[0, 2]), float(K[1, 2])),
+              "principal point (cx, cy)")
 
 
 def _check_dist(dist: np.ndarray, where: str, lim: CalibrationLimits) -> None:
@@ -191,16 +188,17 @@ def _check_T_base_cam(T: np.ndarray, table_height: float, where: str, lim: Calib
     R = T[:3, :3]
     ortho = float(np.abs(R.T @ R - np.eye(3)).max())
     if ortho > lim.rotation_tol:
-        _fail(where, "T_base_cam", f"a rigid transform (|R^T R - I| <= {lim.rotation_tol:g})", ortho)
+        _fail(where, "T_base_cam", f"orthonormal (|R^T R - I| <= {lim.rotation_tol:g})", ortho, "rotation")
     det = float(np.linalg.det(R))
     if abs(det - 1.0) > lim.rotation_tol:
-        _fail(where, "T_base_cam", f"a rotation with det R = +1 (within {lim.rotation_tol:g})", det)
+        _fail(where, "T_base_cam", f"+1 within {lim.rotation_tol:g} (a rotation, not a reflection)", det,
+              "det R")
     t = T[:3, 3]
     if np.linalg.norm(t) >= lim.max_translation:
-        _fail(where, "T_base_cam", f"a camera position with |t| < {lim.max_translation:g} m", t)
+        _fail(where, "T_base_cam", f"within |t| < {lim.max_translation:g} m of the base", t, "translation t")
     if t[2] <= table_height:
-        _fail(where, "T_base_cam", f"a camera above the table (z > table_height = {table_height:g} m)",
-              float(t[2]))
+        _fail(where, "T_base_cam", f"above the table (z > table_height = {table_height:g} m)", float(t[2]),
+              "camera z")
 
 
 def _check_crop(crop: tuple, size: tuple, where: str) -> None:

@@ -24,7 +24,8 @@ def test_round_trip(tmp_path, synthetic):
         np.testing.assert_allclose(getattr(c2, k), getattr(c, k), atol=1e-12)
     assert c2.image_size == c.image_size and c2.crop == c.crop and c2.table_height == c.table_height
     assert c2.residuals["rms_px"] == c.residuals["rms_px"] and c2.provenance["board"] == board.to_dict()
-    assert not list(tmp_path.glob(".*tmp"))  # atomic write left no temp file
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic write left no temp file
+    assert p.stat().st_mode & 0o777 == 0o644
 
 
 def _write(tmp_path, d):
@@ -69,3 +70,37 @@ def test_not_json_and_missing_file(tmp_path):
         load(p)
     with pytest.raises(CalibrationError, match="cannot read"):
         load(tmp_path / "nope.json")
+
+
+def test_atomic_writers_are_the_runtimes():
+    import lyrn_runtime.atomic
+    from calibration import io
+
+    assert io.atomic_write_text is lyrn_runtime.atomic.atomic_write_text
+    assert io.atomic_write_bytes is lyrn_runtime.atomic.atomic_write_bytes
+
+
+def test_atomic_write_replaces_whole_files_mode_0644(tmp_path):
+    from lyrn_runtime.atomic import atomic_write_bytes, atomic_write_text
+
+    p = tmp_path / "sub" / "a.json"
+    atomic_write_text(p, "old")
+    atomic_write_bytes(p, b"new")
+    assert p.read_bytes() == b"new" and p.stat().st_mode & 0o777 == 0o644
+    assert sorted(x.name for x in p.parent.iterdir()) == ["a.json"]
+
+
+def test_atomic_path_keeps_the_suffix_and_the_old_file_on_error(tmp_path):
+    from lyrn_runtime.atomic import atomic_path
+
+    p = tmp_path / "v.mp4"
+    p.write_text("old")
+    with pytest.raises(RuntimeError), atomic_path(p) as tmp:
+        assert tmp.parent == tmp_path and tmp.suffix == ".mp4" and tmp.name.startswith(".v.")
+        tmp.write_text("half")
+        raise RuntimeError("writer failed")
+    assert p.read_text() == "old" and sorted(x.name for x in tmp_path.iterdir()) == ["v.mp4"]
+    with atomic_path(tmp_path / "noext", suffix=".png") as tmp:
+        assert tmp.suffix == ".png"
+        tmp.write_bytes(b"x")
+    assert (tmp_path / "noext").read_bytes() == b"x"

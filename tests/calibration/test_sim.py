@@ -11,6 +11,7 @@ pytest.importorskip("lyrn_runtime.sim.scene")
 
 from calibration import load  # noqa: E402
 from calibration.cli import calibrate  # noqa: E402
+from lyrn_runtime.calibration_file import load as runtime_load  # noqa: E402
 
 TARGETS = {
     "camera_position_mm": 2.0,
@@ -49,7 +50,8 @@ def test_sim_calibration_meets_targets(sim_run):
     for k, limit in TARGETS.items():
         assert s["errors"][k] <= limit, (k, s["errors"][k])
     assert s["passed"]
-    c = load(d / "calib.json")
+    c = load(d / "calib.json")  # the 'lyrn calibrate --sim' result passes the loader's checks
+    assert runtime_load(d / "calib.json").to_dict() == c.to_dict()
     truth = np.asarray(s["truth"]["T_base_cam"])
     nominal = load()
     assert np.linalg.norm(truth[:3, 3] - nominal.T_base_cam[:3, 3]) > 0.01  # the camera really moved
