@@ -276,5 +276,8 @@ def bench_cmd(models, frames, threads, frame_scale, json_path):
             "pass --model PATH (an ONNX file; repeatable); for a random-weight network of a preset "
             "use 'lyrn bench-preset --preset edge' (needs torch)"
         )
-    clustering = bench_clustering()
-    report([run_bench(m, frames, threads, frame_scale, clustering=clustering) for m in models], json_path)
+    results: list[dict] = []
+    for m in models:  # the clustering rows are timed once, after the first model loads
+        clustering = results[0]["clustering"] if results else None
+        results.append(run_bench(m, frames, threads, frame_scale, clustering=clustering))
+    report(results, json_path)

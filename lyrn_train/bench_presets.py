@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from lyrn_runtime.bench import bench_clustering, bench_options, report, run_bench
+from lyrn_runtime.bench import bench_options, report, run_bench
 from lyrn_train.export import random_model_onnx
 from lyrn_train.presets import PRESETS
 
@@ -45,12 +45,11 @@ def run_preset_bench(
 @bench_options
 def bench_preset_cmd(presets, seed, frames, threads, frame_scale, json_path):
     """Time every runtime stage (p50/p99 ms) of a random-weight preset network, as 'lyrn bench' does."""
-    clustering = bench_clustering()
+    results: list[dict] = []
     try:
-        results = [
-            run_preset_bench(p, frames, threads, frame_scale, seed, clustering=clustering)
-            for p in presets or ("edge",)
-        ]
+        for p in presets or ("edge",):  # the clustering rows are timed once, with the first preset
+            clustering = results[0]["clustering"] if results else None
+            results.append(run_preset_bench(p, frames, threads, frame_scale, seed, clustering=clustering))
     except ImportError as e:  # the export needs torch and onnx
         raise click.ClickException(
             f"'lyrn bench-preset' needs the train extra ({e}): pip install 'lyrn[train]'"

@@ -18,7 +18,7 @@ def test_preset_row_is_labelled_and_timed():
 
 
 def test_bench_preset_cmd_json(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench_presets, "bench_clustering", lambda: {})
+    monkeypatch.setattr("lyrn_runtime.bench.bench_clustering", lambda: {})
     out = tmp_path / "b.json"
     args = ["--preset", "tiny", "--frames", "10", "--threads", "1", "--frame-scale", "0.1"]
     r = CliRunner().invoke(bench_presets.bench_preset_cmd, [*args, "--json", str(out)])
