@@ -125,6 +125,22 @@ def trajectories(cfg: ProtocolConfig) -> list[Trajectory]:
 
 
 @dataclass
+class Episode:
+    """What one closed-loop trajectory runs on: the scene, the ur_rtde-style control / receive pair, the
+    gripper, the camera, the policy, the loop configuration and the trajectory's random generator. A
+    perturbation replaces some of them (``Evaluator.run(perturb=...)``)."""
+
+    scene: object
+    control: object
+    receive: object
+    gripper: object
+    camera: object
+    policy: object
+    config: object  # LoopConfig
+    rng: np.random.Generator
+
+
+@dataclass
 class TrajectoryResult:
     index: int
     scene: int
@@ -148,6 +164,7 @@ class TrajectoryResult:
     moved: bool = False
     recoveries: int = 0  # blocked-motion recoveries (lifts) the policy started
     wall_s: float = 0.0
+    perturbation: dict | None = None  # what the episode's perturbation measured (``Evaluator.run``)
 
     def summary(self) -> dict:
         d = asdict(self)
@@ -242,10 +259,13 @@ class Evaluator:
         crop_w = self.scene.camera.calib.crop[2]
         self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
 
-    def run(self, tr: Trajectory, on_frame: Callable | None = None) -> TrajectoryResult:
+    def run(self, tr: Trajectory, on_frame: Callable | None = None, perturb=None) -> TrajectoryResult:
         """One trajectory. ``on_frame(follow, cmd, k, q, t)``, if given, is called after each policy step
         with the ``FollowedInstance`` map, the ``Command``, the followed mug ``k`` (or None), q (6,) rad
-        and the robot time (s): the hook of the diagnostic scripts under ``benchmarks/``."""
+        and the robot time (s): the hook of the diagnostic scripts under ``benchmarks/``. ``perturb``, if
+        given, is an object whose ``wrap(episode)`` returns the ``Episode`` the loop runs on (the interfaces
+        it wants to replace, e.g. ``lyrn_train.faults``' injected faults) and whose ``result(res, episode)``
+        returns a dict stored as ``TrajectoryResult.perturbation``."""
         from lyrn_runtime.loop import LoopConfig, LoopRunner
         from lyrn_runtime.run import sim_judge, sim_reach_probe
         from lyrn_runtime.sim.rtde import connect_sim
@@ -296,14 +316,17 @@ class Evaluator:
 
         self._follow = follow
         cfg = LoopConfig(period=ctrl.robot.period, max_time=p.max_time)
+        ep = Episode(scene, ctrl, recv, grip, scene.camera, self.policy, cfg, rng)
+        if perturb is not None:
+            ep = perturb.wrap(ep)
         t0 = time.monotonic()
         with LoopRunner(
-            ctrl,
-            recv,
-            scene.camera,
-            self.policy,
-            gripper=grip,
-            config=cfg,
+            ep.control,
+            ep.receive,
+            ep.camera,
+            ep.policy,
+            gripper=ep.gripper,
+            config=ep.config,
             clock=lambda: scene.time,
             on_frame=record,
             judge=sim_judge(scene, table),
@@ -331,6 +354,7 @@ class Evaluator:
             moved=dyn["moved"],
             recoveries=lifts["n"],
             wall_s=time.monotonic() - t0,
+            perturbation=None if perturb is None else perturb.result(res, ep),
             **errs,
         )
 

@@ -22,6 +22,7 @@ PURPOSE_DYNAMIC = 2
 PURPOSE_DAGGER = 3  # closed-loop data collection (lyrn_train.dagger): training scenes of their own
 PURPOSE_DEV = 4  # the 'dev' closed-loop protocol: scenes for tuning deployment settings, never for reporting
 PURPOSE_DEV_DYNAMIC = 5  # 'dev-dynamic': the dynamic protocol on scenes for tuning, never for reporting
+PURPOSE_FAULTS = 6  # the fault-injection campaign (lyrn_train.faults)
 
 #: tool pointing straight down (tcp z = -base z), tcp x = base x
 R_TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
