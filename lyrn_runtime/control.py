@@ -39,15 +39,15 @@ class ControlConfig:
     # inside the cavity. The oracle uses it (``run.ORACLE_CONTROL``). v_converged = 0 disables it, the
     # network policy's default: a learned V_hat scatters by ~+-0.002 between cells a few centimetres out
     # (it dips below 0), so the min-V cluster can pass 1e-4 while the arm still moves at 0.2 rad/s, 5-9 cm
-    # short. On the 80 'dev' trajectories (not the reported scenes) turning it off lifted the DAgger model
-    # from 78.8 % to 86.2 % grasp success; convergence is then the settled-arm rule below.
+    # short. On dev (80 trajectories, not the reported scenes) with edge-dagger2, off: 78.8 -> 86.2 % grasp
+    # success; convergence is then the settled-arm rule below (docs/experiments.md names the models).
     v_converged: float = 0.0
     k_converged: int = 5  # consecutive converged frames to report ``converged`` (>= 1)
     # Settled arm: also ``converged`` when V < v_settle and the command's max |qd_i| < qd_settle (rad/s)
     # for k_settle consecutive frames (0.5 s at 50 Hz): a learned u field can bring the arm to rest a
     # little short of V < v_converged, and waiting there only runs out the clock. On the first 40 Table III
-    # trajectories it lifted the pre-DAgger model from 20 % to 40 % (v_converged 1e-3 alone: 30 %, with
-    # more grasps opened while still moving). v_settle = 0 disables the rule.
+    # trajectories with edge-r0: 20 -> 40 % (v_converged 1e-3 alone: 30 %, with more grasps opened while
+    # still moving). v_settle = 0 disables the rule.
     v_settle: float = 1e-3
     qd_settle: float = 0.01
     k_settle: int = 25
@@ -55,8 +55,8 @@ class ControlConfig:
     # V (far from the goal two mugs' V differ by a median 11 %, and MRE V is ~0.4) the arm dithers
     # between neighbours and runs out the clock. Hysteresis keeps following the cluster nearest (within
     # track_radius grid cells) to the centroid of the one followed last frame while its mean V is at most
-    # switch_ratio * |V_min| + switch_margin above the minimum. Chosen on the 'dev' protocol with the
-    # round-3 DAgger model: 90.0 % without, 92.5 % with (2 timeouts fixed, none lost). Both 0 restores
+    # switch_ratio * |V_min| + switch_margin above the minimum. Chosen on dev with edge-dagger3:
+    # 90.0 -> 92.5 % (2 timeouts fixed, none lost). Both 0 restores
     # the paper's rule.
     switch_ratio: float = 0.5  # dimensionless
     switch_margin: float = 0.002  # V units
@@ -66,11 +66,11 @@ class ControlConfig:
     cluster_position_weight: float = 0.0
     # Affinity propagation's preference as a multiple of the median similarity (1 = scikit-learn's and the
     # paper's default). Similarities are negative, so a scale below 1 makes exemplars cheaper: more, smaller
-    # clusters, and two adjacent mugs with similar (V, u) less often share one. On 'dev' with the round-3
-    # model: 92.5 % at 0.5 (4 mugs up from 75 to 85 %, 2 mugs down from 100 to 90 %), 90.0 % at 0.25, against
+    # clusters, and two adjacent mugs with similar (V, u) less often share one. On dev with edge-dagger3:
+    # 92.5 % at 0.5 (4 mugs up from 75 to 85 %, 2 mugs down from 100 to 90 %), 90.0 % at 0.25, against
     # 92.5 % at 1; so it stays at 1.
     cluster_preference_scale: float = 1.0
-    # Blocked-motion recovery (session 6, on by default). After a mid-reach move the arm, already low, can
+    # Blocked-motion recovery (on by default). After a mid-reach move the arm, already low, can
     # sweep into the moved mug's wall and push against it while the network's u agrees with the cLf's
     # (benchmarks/dynamic_trace.py). The test is a following error (``blocked``): over the last stall_frames
     # frames the commanded joint displacement (sum of qd dt) reached stall_commanded rad (inf-norm) but the
@@ -78,11 +78,11 @@ class ControlConfig:
     # commands) or a dither (commands that cancel out) does not fire it. Then the tcp lifts straight up (base
     # +z) at lift_speed m/s for lift_frames frames (6 cm) and the network's command resumes. Optional
     # hover: for hover_frames frames after the lift the network's command runs with any tcp descent removed
-    # (``no_descent``), ending early once V_hat < hover_release. Chosen on dev-dynamic with the round-4
-    # model: off 75.0 %, lift 87.5 % (lift 9 cm: 87.5 %), lift + 50-frame hover 82.5 % (the network's
-    # command drifts sideways above the mug), window 15 frames: 77.5-80.0 %. Then dev 97.5 % (off: 93.8 %),
-    # the dynamic protocol 95.0 % (off: 72.5 %), table3 93.8 % (off: 93.0 %). stall_frames = 0 turns it off
-    # (do so when the commands are not sent as returned, e.g. scaled: the test compares them with q).
+    # (``no_descent``), ending early once V_hat < hover_release. Chosen on dev-dynamic with edge-dagger4:
+    # off 75.0 %, lift 87.5 % (lift 9 cm: 87.5 %), lift + 50-frame hover 82.5 % (the network's
+    # command drifts sideways above the mug), window 15 frames: 77.5-80.0 %. Checked on dev: 97.5 %
+    # (off: 93.8 %), the dynamic protocol 95.0 % (off: 72.5 %), table3 93.8 % (off: 93.0 %).
+    # stall_frames = 0 turns it off (do so when the commands are not sent as returned, e.g. scaled: the test compares them with q).
     stall_frames: int = 25  # frames (0: off)
     stall_commanded: float = 0.1  # rad
     stall_follow: float = 0.25  # dimensionless

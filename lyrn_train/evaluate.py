@@ -170,10 +170,10 @@ def offline_cmd(ckpt, data, split, json_path, batch_size, delta, max_samples, th
     import json
 
     from calibration.io import atomic_write_text
-    from lyrn_train.network import load_checkpoint
+    from lyrn_train.train import load_model
 
     torch.set_num_threads(threads)
-    model, ck = load_checkpoint(ckpt)
+    model, ck = load_model(ckpt)
     ds = LyrnDataset(data, split, preset=model.preset, max_samples=max_samples)
     m = offline_metrics(model, ds, batch_size=batch_size, delta=delta)
     m.update(

@@ -29,13 +29,12 @@ H = ``preset.head_hidden``.
 from __future__ import annotations
 
 import os
-import tempfile
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lyrn_runtime.atomic import atomic_path
 from lyrn_train.kinematic_layer import KIN_FEATURE_DIM, kinematic_features
 from lyrn_train.presets import Preset
 
@@ -234,23 +233,7 @@ def preset_from_dict(d: dict) -> Preset:
 
 
 def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
-    """``torch.save`` to a temporary file in the same folder, then ``os.replace`` (atomic)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    """``torch.save`` through ``lyrn_runtime.atomic.atomic_path`` (temporary file, fsync, mode 0644,
+    rename). ``lyrn_train.train.load_model`` reads it back."""
+    with atomic_path(path) as tmp:
         torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple[LyrnNet, dict]:
-    """(model in eval mode, checkpoint dict); the preset is rebuilt from ``ckpt["config"]["preset"]``."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    model = LyrnNet(preset_from_dict(ckpt["config"]["preset"]))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt

@@ -3,7 +3,7 @@
 Outputs in ``OUT``: ``log.jsonl`` (one JSON line per epoch: mean train loss terms, validation metrics of
 ``lyrn_train.evaluate.offline_metrics``, lr, perturbation, seconds), ``last.pt`` and ``best.pt``
 (lowest validation ``score``), each written atomically every epoch and loadable with
-``torch.load(weights_only=True)`` / ``lyrn_train.network.load_checkpoint``.
+``torch.load(weights_only=True)`` / ``lyrn_train.train.load_model``.
 
 Exact resume: all randomness of epoch e (sample order, augmentation) comes from
 ``np.random.default_rng([seed, e])`` and the model initialisation from ``torch.manual_seed(seed)``, so

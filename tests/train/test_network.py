@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from lyrn_train.network import LyrnNet, load_checkpoint, load_pretrained_backbone, save_checkpoint
+from lyrn_train.network import LyrnNet, load_pretrained_backbone, save_checkpoint
 from lyrn_train.presets import get_preset
+from lyrn_train.train import load_model
 
 # torchvision.models.resnet18().state_dict(): conv weights and batch-norm prefixes (with channels),
 # written out by hand; every batch norm holds weight, bias, running_mean, running_var (C,) and
@@ -150,7 +151,7 @@ def test_checkpoint_round_trip(tmp_path):
     }
     save_checkpoint(tmp_path / "m.pt", ck)
     assert [f.name for f in tmp_path.iterdir()] == ["m.pt"]  # no temp file left
-    loaded, ck2 = load_checkpoint(tmp_path / "m.pt")
+    loaded, ck2 = load_model(tmp_path / "m.pt")
     x, q = torch.rand(2, 3, 64, 64), torch.rand(2, 6)
     with torch.no_grad():
         for a, b in zip(model(x, q), loaded(x, q), strict=True):

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from lyrn_train.dataset import Augment, LyrnDataset
 from lyrn_train.evaluate import offline_cmd, offline_metrics
 from lyrn_train.loss import LossConfig, TrainStep, lyrn_loss
-from lyrn_train.network import LyrnNet, load_checkpoint
+from lyrn_train.network import LyrnNet
 from lyrn_train.presets import get_preset
 from lyrn_train.train import (
     CheckpointError,
@@ -65,7 +65,7 @@ def test_resume_continues_step_count_schedule_and_weights(tiny_data, tmp_path):
 
 def test_checkpoint_contents_and_best(tiny_data, tmp_path):
     train(_cfg(tiny_data, tmp_path, epochs=1, lambda_diff=0.0), show_progress=False)
-    model, ck = load_checkpoint(tmp_path / "best.pt")
+    model, ck = load_model(tmp_path / "best.pt")
     assert ck["config"]["preset"]["name"] == "tiny" and ck["config"]["train"]["lambda_diff"] == 0.0
     assert ck["config"]["loss"]["lambda_diff"] == 0.0 and ck["step"] == 4 and "torch" in ck["versions"]
     assert set(ck["optimizer"]) == {"state", "param_groups"}
