@@ -82,7 +82,8 @@ class ControlConfig:
     # off 75.0 %, lift 87.5 % (lift 9 cm: 87.5 %), lift + 50-frame hover 82.5 % (the network's
     # command drifts sideways above the mug), window 15 frames: 77.5-80.0 %. Checked on dev: 97.5 %
     # (off: 93.8 %), the dynamic protocol 95.0 % (off: 72.5 %), table3 93.8 % (off: 93.0 %).
-    # stall_frames = 0 turns it off (do so when the commands are not sent as returned, e.g. scaled: the test compares them with q).
+    # stall_frames = 0 turns it off (do so when the commands are not sent as returned, e.g. scaled: the
+    # test compares them with q).
     stall_frames: int = 25  # frames (0: off)
     stall_commanded: float = 0.1  # rad
     stall_follow: float = 0.25  # dimensionless
