@@ -126,19 +126,14 @@ def sim_reach_probe(scene, tcp: np.ndarray):
     return probe
 
 
-def sim_judge(scene, table_height: float, min_lift: float = 0.05):
-    """``judge(result)``: success = converged, grasped, and the followed mug's bottom >= ``min_lift`` m above
-    the table after the lift and hold; the reach errors come from ``sim_reach_probe``."""
+def sim_judge(scene, table_height: float, config=None):
+    """``judge(result)``: the simulator's grasp judge (``lyrn_runtime.sim.judge.judge_grasp``): success =
+    converged, grasped, and over the judge's hold window the followed mug lifted, touched by both fingers
+    and upright, by the thresholds of ``config`` (a ``JudgeConfig``; its defaults when None); the reach
+    errors come from ``sim_reach_probe``."""
+    from lyrn_runtime.sim.judge import grasp_judge
 
-    def judge(res: LoopResult) -> dict:
-        out = {"success": False, **(res.reach or {})}
-        if "mug" not in out:
-            return out
-        h = float(scene.mug_poses()[out["mug"]][2, 3] - table_height)
-        out.update(mug_height_m=h, success=bool(res.status == "converged" and res.grasped and h >= min_lift))
-        return out
-
-    return judge
+    return grasp_judge(scene, table_height, config)
 
 
 def run_sim(
