@@ -4,11 +4,19 @@
 evaluation stream (``sampling.PURPOSE_EVAL``, disjoint from every training seed), 10 start poses per scene
 from the data generator's start-pose sampler: 400 trajectories. Each runs the full runtime path (camera
 frames through ``Policy.step``, the ur_rtde-style simulator, ``LoopRunner``) for at most 15 s of simulated
-time at 50 Hz, then the inner grasp and a 10 cm lift. Success: the mug's bottom at least 5 cm above the
-table after the hold.
+time at 50 Hz, then the inner grasp and a 10 cm lift. Success (``lyrn_runtime.sim.judge``): the reach
+converged, the grasp sequence completed and, over the judge's hold window, the followed mug's bottom at least
+5 cm above the table, both fingers touching it and its axis within 20 deg of the vertical; each
+trajectory's ``judge`` holds the details and the failures.
 
 ``dynamic``: 40 trajectories (10 per mug count) in which the followed mug is moved 10-20 cm to a free place
-at a random time mid-reach; reports success and the frames the policy took to re-target.
+at a random time mid-reach; reports success and the frames the policy took to re-target. The targets are
+planned with the protocol (``move_plans``): for every mug of every scene, spots drawn from the scene's own
+seed, inside the workspace and clear of the other mugs and the distractors; a scene in which some mug has
+fewer than ``move_spots_min`` spots is replaced by the next seed of the protocol's stream (recorded in
+``Trajectory.redrawn_from``), so every trajectory has somewhere to move its followed mug, whichever it is.
+At the move the first planned spot that is still clear and does not touch the arm is used; each
+trajectory's ``move`` records where it went, or why it did not happen.
 
 ``dev``: table3's 40-scene shape with 2 starts per scene (80 trajectories) on scenes of their own
 (``sampling.PURPOSE_DEV``): where deployment settings such as ``--control`` are chosen, so that the table3
@@ -28,7 +36,8 @@ import multiprocessing as mp
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache
 from pathlib import Path
 
 import click
@@ -65,6 +74,10 @@ class ProtocolConfig:
     seed: int = 2026  # base seed of the evaluation stream
     move_distance: tuple = (0.10, 0.20)  # m (dynamic)
     move_time: tuple = (0.4, 1.6)  # s after the start (dynamic): mid-reach (the oracle converges in ~3.5 s)
+    move_clearance: float = 0.01  # m between the moved mug's footprint and the other mugs' and distractors'
+    move_spots: int = 8  # planned target spots kept per mug (dynamic), tried in order at the move
+    move_spots_min: int = 3  # a scene with a mug of fewer spots is redrawn (the arm may cover some of them)
+    move_draws: int = 400  # random (direction, distance) draws per mug when planning
 
     def __post_init__(self):
         if self.name not in _PURPOSES:
@@ -73,6 +86,16 @@ class ProtocolConfig:
             raise ValueError(f"mug counts must lie in 1..4, got {self.mug_counts}")
         if self.scenes_per_count < 1 or self.starts_per_scene < 1 or self.max_time <= 0:
             raise ValueError("scenes_per_count, starts_per_scene and max_time must be positive")
+        lo, hi = self.move_distance
+        if not (0.0 < lo <= hi <= 0.5):
+            raise ValueError(f"move_distance must be (low, high) m, 0 < low <= high <= 0.5, got {(lo, hi)}")
+        if not (0.0 <= self.move_clearance <= 0.1):
+            raise ValueError(f"move_clearance must be in [0, 0.1] m, got {self.move_clearance}")
+        if not (1 <= self.move_spots_min <= self.move_spots <= self.move_draws):
+            raise ValueError(
+                "need 1 <= move_spots_min <= move_spots <= move_draws, got "
+                f"{self.move_spots_min}, {self.move_spots}, {self.move_draws}"
+            )
 
     @property
     def moves_mug(self) -> bool:
@@ -103,25 +126,115 @@ class Trajectory:
     n_mugs: int
     scene_seed: int
     start: int  # start-pose index within the scene
+    move_spots: tuple = ()  # dynamic: per mug, the planned target spots ((x, y) m, base frame) in order
+    redrawn_from: tuple = ()  # dynamic: the stream's seeds this scene replaced (too few spots for a mug)
 
 
 def trajectories(cfg: ProtocolConfig) -> list[Trajectory]:
     """The protocol's trajectories in a fixed order (scene-major; mug counts interleaved so that
-    ``--limit N`` covers every count)."""
+    ``--limit N`` covers every count); the dynamic protocols' carry their move plan (``move_plans``)."""
     purpose = _PURPOSES[cfg.name]
+    plans = move_plans(cfg) if cfg.moves_mug else None
     out = []
     scene = 0
     for _ in range(cfg.scenes_per_count):
         for n in cfg.mug_counts:
-            seed = scene_seed(cfg.seed, scene, purpose)
-            out.extend(Trajectory(0, scene, n, seed, s) for s in range(cfg.starts_per_scene))
+            seed, spots, redrawn = plans[scene] if plans else (scene_seed(cfg.seed, scene, purpose), (), ())
+            out.extend(Trajectory(0, scene, n, seed, s, spots, redrawn) for s in range(cfg.starts_per_scene))
             scene += 1
     # interleave starts across scenes so that a prefix is a balanced sample
     order = sorted(range(len(out)), key=lambda i: (out[i].start, out[i].scene))
-    return [
-        Trajectory(k, out[i].scene, out[i].n_mugs, out[i].scene_seed, out[i].start)
-        for k, i in enumerate(order)
-    ]
+    return [replace(out[i], index=k) for k, i in enumerate(order)]
+
+
+_MOVE_TAG = 17  # the move plan's random stream of a scene: default_rng([scene seed, _MOVE_TAG, mug])
+MAX_REDRAWS = 100  # seeds tried for one scene before the plan gives up (a config with no room to move)
+
+
+@lru_cache(maxsize=8)
+def move_plans(cfg: ProtocolConfig) -> tuple:
+    """Per scene of a dynamic protocol, ``(scene seed, spots per mug, seeds redrawn)``: every mug gets up to
+    ``move_spots`` target spots (``plan_spots``); a scene in which a mug has fewer than ``move_spots_min``
+    is replaced by the next unused seed of the protocol's stream (indices from the scene count on). With
+    the defaults 11 of the 40 ``dynamic`` scenes are redrawn (some mug of theirs has no spot 10-20 cm
+    away clear of the others: all but one of them have 3 or 4 mugs). Deterministic; builds one simulator."""
+    from lyrn_runtime.sim.scene import SimScene
+
+    purpose, n_scenes = _PURPOSES[cfg.name], cfg.scenes_per_count * len(cfg.mug_counts)
+    spare, plans = n_scenes, []
+    with SimScene() as sim:
+        for scene in range(n_scenes):
+            n = cfg.mug_counts[scene % len(cfg.mug_counts)]
+            seed, redrawn = scene_seed(cfg.seed, scene, purpose), []
+            spots = plan_spots(sim, seed, n, cfg)
+            while min(len(s) for s in spots) < cfg.move_spots_min:
+                if len(redrawn) >= MAX_REDRAWS:
+                    raise RuntimeError(f"no scene with room to move each of {n} mugs in {MAX_REDRAWS} seeds")
+                redrawn.append(seed)
+                seed, spare = scene_seed(cfg.seed, spare, purpose), spare + 1
+                spots = plan_spots(sim, seed, n, cfg)
+            plans.append((seed, spots, tuple(redrawn)))
+    return tuple(plans)
+
+
+def plan_spots(scene, seed: int, n_mugs: int, cfg: ProtocolConfig) -> tuple:
+    """For each mug of the scene ``seed`` (reset here), up to ``cfg.move_spots`` target spots ``(x, y)`` m:
+    ``move_distance`` away in a random direction (``cfg.move_draws`` draws from the scene's own seed), each
+    ``spot_clear`` with the scene as sampled."""
+    scene.reset(seed, n_mugs=n_mugs)
+    out = []
+    for i, T0 in enumerate(scene.mug_poses()):
+        rng, spots = np.random.default_rng([seed, _MOVE_TAG, i]), []
+        for _ in range(cfg.move_draws):
+            a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*cfg.move_distance)
+            T = T0.copy()
+            T[:2, 3] += d * np.array([np.cos(a), np.sin(a)])
+            if spot_clear(scene, i, T, cfg.move_clearance):
+                spots.append((float(T[0, 3]), float(T[1, 3])))
+                if len(spots) == cfg.move_spots:
+                    break
+        out.append(tuple(spots))
+    return tuple(out)
+
+
+def mug_footprint(T_base_mug: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """``(centre (2,), radius)`` discs of a standing mug: its body and its handle (along the mug's x), the
+    footprint ``SimScene`` places mugs by."""
+    xy, x = T_base_mug[:2, 3], T_base_mug[:2, 0] / max(np.linalg.norm(T_base_mug[:2, 0]), 1e-9)
+    return [(xy, MUG.outer_radius), (xy + (MUG.outer_radius + MUG.handle_reach / 2) * x, MUG.handle_width)]
+
+
+def spot_clear(scene, i: int, T_base_mug: np.ndarray, clearance: float) -> bool:
+    """Whether mug ``i`` at ``T_base_mug`` stands inside the workspace with its footprint ``clearance`` m
+    from the other mugs' (where they stand now) and the distractors'. The arm is not checked here. Scene
+    footprints, not ``free_spot``'s disc of radius body + handle around each mug: with that disc some
+    mug has no spot in 18 of the 40 dynamic scenes (every 4-mug one), with the footprints in 9."""
+    cfg = scene.config
+    x, y = T_base_mug[0, 3], T_base_mug[1, 3]
+    if not (cfg.workspace_x[0] <= x <= cfg.workspace_x[1] and cfg.workspace_y[0] <= y <= cfg.workspace_y[1]):
+        return False
+    others = [d for k, P in enumerate(scene.mug_poses()) if k != i for d in mug_footprint(P)]
+    others += scene.clutter_footprints()
+    mine = mug_footprint(T_base_mug)
+    return all(np.linalg.norm(a - b) >= ra + rb + clearance for a, ra in mine for b, rb in others)
+
+
+def planned_move(scene, i: int, spots, clearance: float) -> tuple[int, np.ndarray] | None:
+    """Move mug ``i`` to the first of its planned ``spots`` that is still ``spot_clear`` and where the mug
+    does not touch the arm or the gripper; returns ``(spot index, T_base_mug)``, or None (mug left in
+    place: the arm covers every spot now)."""
+    T0 = scene.mug_poses()[i]
+    for j, (x, y) in enumerate(spots):
+        T = T0.copy()
+        T[0, 3], T[1, 3] = x, y
+        if not spot_clear(scene, i, T, clearance):
+            continue
+        scene.move_mug(i, T)
+        if f"mug{i}" in scene.collisions():
+            scene.move_mug(i, T0)
+            continue
+        return j, T
+    return None
 
 
 @dataclass
@@ -165,6 +278,8 @@ class TrajectoryResult:
     recoveries: int = 0  # blocked-motion recoveries (lifts) the policy started
     wall_s: float = 0.0
     perturbation: dict | None = None  # what the episode's perturbation measured (``Evaluator.run``)
+    judge: dict | None = None  # the grasp judge's details (``lyrn_runtime.sim.judge.judge_grasp``)
+    move: dict | None = None  # dynamic: where the followed mug went and when, or why it did not move
 
     def summary(self) -> dict:
         d = asdict(self)
@@ -237,18 +352,27 @@ def free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarra
 
 
 class Evaluator:
-    """Runs trajectories with one simulator and one policy (one per worker process)."""
+    """Runs trajectories with one policy (one per worker process).
+
+    Every trajectory runs in a fresh simulator from ``scene_factory`` (default ``SimScene()``): a PyBullet
+    client reused across resets keeps contact and solver state from the trajectories before, so the same
+    trajectory's outcome depended on which ones a worker had run first (trajectory 53 of table3: a
+    converged miss alone, a timeout after trajectory 0). A fresh client costs about 0.25 s."""
 
     def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
-                 u_source: str = "network", control: dict | None = None):
+                 u_source: str = "network", control: dict | None = None,
+                 scene_factory: Callable[[], object] | None = None):
         from lyrn_runtime.policy import OraclePolicy, Policy
         from lyrn_runtime.run import ORACLE_CONTROL
         from lyrn_runtime.sim.scene import SimScene
 
         self.protocol, self.oracle = protocol, oracle
-        self.scene = SimScene()
+        self.scene_factory = scene_factory or SimScene
+        self.scene = self.scene_factory()
+        self._scene_used = False
         if oracle:
-            self.policy = OraclePolicy(self.scene.mug_goals, control=ControlConfig(**ORACLE_CONTROL))
+            self.policy = OraclePolicy(lambda: self.scene.mug_goals(),
+                                       control=ControlConfig(**ORACLE_CONTROL))
             edge = get_preset("edge")  # the oracle sees no image; its cells are labelled at the edge grid
             self.grid, self.input_size = edge.grid, edge.input_size
         else:
@@ -256,8 +380,13 @@ class Evaluator:
                 model, threads=threads, u_source=u_source, control=ControlConfig(**(control or {}))
             )
             self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
-        crop_w = self.scene.camera.calib.crop[2]
-        self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
+        calib = self.scene.camera.calib
+        self.crop_resize = (
+            CropResize(calib.crop, calib.image_size, self.input_size) if oracle else self.policy.crop_resize
+        )
+        # crop-only frames (lyrn_runtime/sim/camera.py): the network's pixels up to resampling, about half
+        # the render time; False renders full frames at network_render_scale
+        self.crop_only = True
 
     def run(self, tr: Trajectory, on_frame: Callable | None = None, perturb=None) -> TrajectoryResult:
         """One trajectory. ``on_frame(follow, cmd, k, q, t)``, if given, is called after each policy step
@@ -270,6 +399,10 @@ class Evaluator:
         from lyrn_runtime.run import sim_judge, sim_reach_probe
         from lyrn_runtime.sim.rtde import connect_sim
 
+        if self._scene_used:  # a fresh simulator: no state carried over from the trajectories before
+            self.scene.close()
+            self.scene = self.scene_factory()
+        self._scene_used = True
         scene, p = self.scene, self.protocol
         scene.reset(tr.scene_seed, n_mugs=tr.n_mugs)
         rng = np.random.default_rng([tr.scene_seed, tr.start])
@@ -284,11 +417,12 @@ class Evaluator:
             raise RuntimeError(f"no start pose for trajectory {tr.index}")
         scene.set_q(q0)
         ctrl, recv, grip = connect_sim(scene)
-        scene.camera.scale = self.render_scale
+        scene.camera.set_network_view(self.crop_resize, self.crop_only)
         follow = FollowedInstance(scene, self.grid, self.input_size)
         tcp = self.policy.T_flange_tcp
         errs = {"V_abs": [], "V_rel": [], "u_abs": [], "u_rel": []}
-        dyn = {"t_move": rng.uniform(*p.move_time), "moved": False, "frames_since": 0, "retarget": None}
+        dyn = {"t_move": rng.uniform(*p.move_time), "moved": False, "frames_since": 0, "retarget": None,
+               "spots": tr.move_spots, "blocked": 0}
 
         switches = {"prev": None, "n": 0}
         lifts = {"on": False, "n": 0}
@@ -355,21 +489,55 @@ class Evaluator:
             recoveries=lifts["n"],
             wall_s=time.monotonic() - t0,
             perturbation=None if perturb is None else perturb.result(res, ep),
+            judge=res.judge,
+            move=_move_record(dyn, tr, res) if p.moves_mug else None,
             **errs,
         )
 
     def _dynamic_step(self, dyn: dict, cmd, k: int | None, t: float, rng) -> None:
+        """The move: at the first frame at or after ``t_move`` on which the policy follows a mug, that mug
+        goes to its first usable planned spot (``planned_move``; a trajectory without a plan draws one with
+        ``free_spot``); while the arm covers every spot, the next frames try again. Then the re-target
+        count: frames until the chosen cluster lies on a mug again."""
         if not dyn["moved"]:
             if t >= dyn["t_move"] and k is not None:
-                T = free_spot(self.scene, k, rng, self.protocol.move_distance)  # moves the mug
-                if T is not None:
-                    self._follow.refresh()
-                    dyn.update(moved=True, moved_mug=k)
+                T0 = self.scene.mug_poses()[k]
+                if dyn["spots"]:
+                    spots = dyn["spots"][k] if k < len(dyn["spots"]) else ()
+                    hit = planned_move(self.scene, k, spots, self.protocol.move_clearance)
+                else:
+                    T = free_spot(self.scene, k, rng, self.protocol.move_distance)  # moves the mug
+                    hit = None if T is None else (None, T)
+                if hit is None:
+                    dyn["blocked"] += 1
+                    return
+                self._follow.refresh()
+                dyn.update(moved=True, moved_mug=k, t_moved=t, spot=hit[0], from_xy=T0[:2, 3],
+                           to_xy=hit[1][:2, 3])
             return
         if dyn["retarget"] is None:
             dyn["frames_since"] += 1
             if k is not None:  # the chosen cluster lies on a mug again (at its current place)
                 dyn["retarget"] = dyn["frames_since"]
+
+
+def _move_record(dyn: dict, tr: Trajectory, res) -> dict:
+    """``TrajectoryResult.move``: the plan's seed record, the move (time s, mug, spot index, from / to xy m,
+    distance m, frames on which the arm covered every spot) or ``why_not``."""
+    out = {"scene_seed": tr.scene_seed, "redrawn_from": list(tr.redrawn_from), "planned": bool(tr.move_spots),
+           "t_move_s": float(dyn["t_move"]), "blocked_frames": int(dyn["blocked"])}
+    if dyn["moved"]:
+        a, b = np.asarray(dyn["from_xy"], float), np.asarray(dyn["to_xy"], float)
+        return {**out, "moved": True, "t_s": float(dyn["t_moved"]), "mug": int(dyn["moved_mug"]),
+                "spot": dyn["spot"], "from_xy": a.tolist(), "to_xy": b.tolist(),
+                "distance_m": float(np.linalg.norm(b - a))}
+    if dyn["blocked"]:
+        why = f"the arm covered every planned spot on {dyn['blocked']} frames until the reach ended"
+    elif res.time_s < dyn["t_move"]:
+        why = f"the reach ended ({res.status}) at {res.time_s:.2f} s, before the move time"
+    else:
+        why = "the policy followed no mug from the move time to the end of the reach"
+    return {**out, "moved": False, "why_not": why}
 
 
 # --- aggregation -------------------------------------------------------------------------------------
