@@ -91,6 +91,14 @@ class ControlConfig:
     lift_frames: int = 30
     hover_frames: int = 0  # frames (0: no hover)
     hover_release: float = 0.005  # V units
+    # Progress test (``no_progress``, ``recovery.MotionWindow``): the same lift also starts when, over the
+    # last progress_frames frames, the arm followed less than stall_follow of a commanded displacement of at
+    # least progress_commanded rad while V_hat did not fall by progress_drop of its value and stayed above
+    # v_settle: a finger on the rim, whose small commands (~0.045 rad/s) the blocked test above ignores.
+    # progress_frames = 0 turns it off.
+    progress_frames: int = 0  # frames (0: off)
+    progress_commanded: float = 0.015  # rad
+    progress_drop: float = 0.1  # dimensionless fraction of V_hat
 
     def __post_init__(self):
         if not 0.0 <= self.eta < 1.0:
@@ -148,6 +156,13 @@ class ControlConfig:
                 f"need 0 < stall_commanded < 10 rad, 0 < stall_follow < 1, 0 < lift_speed <= 0.25 m/s and "
                 f"hover_release >= 0, got {self.stall_commanded}, {self.stall_follow}, {self.lift_speed}, "
                 f"{self.hover_release}"
+            )
+        if int(self.progress_frames) != self.progress_frames or not 0 <= self.progress_frames <= 1000:
+            raise ValueError(f"progress_frames must be an integer in [0, 1000], got {self.progress_frames!r}")
+        if not (0.0 < self.progress_commanded < 10.0 and 0.0 < self.progress_drop < 1.0):
+            raise ValueError(
+                f"need 0 < progress_commanded < 10 rad and 0 < progress_drop < 1, got "
+                f"{self.progress_commanded}, {self.progress_drop}"
             )
         if not 0.0 < self.track_radius <= 64.0:
             raise ValueError(f"track_radius must be in (0, 64] grid cells, got {self.track_radius}")
@@ -243,6 +258,25 @@ def blocked(dq_actual: np.ndarray, dq_commanded: np.ndarray, cfg: ControlConfig)
     if float(np.max(np.abs(c))) < cfg.stall_commanded:
         return False
     return float(np.dot(np.asarray(dq_actual, float), c) / np.dot(c, c)) < cfg.stall_follow
+
+
+def no_progress(dq_actual: np.ndarray, dq_commanded: np.ndarray, V: np.ndarray, cfg: ControlConfig) -> bool:
+    """Progress test over a window: ``dq_actual`` (6,) rad moved, ``dq_commanded`` (6,) rad commanded,
+    ``V`` (n,) the followed cluster's V_hat per frame (NaN without a target). True when the commanded
+    displacement reached ``cfg.progress_commanded`` (inf-norm), the arm covered less than
+    ``cfg.stall_follow`` of it, and V_hat neither fell by ``cfg.progress_drop`` (the smallest V_hat of the
+    window's second half against its first half) nor reached ``cfg.v_settle``."""
+    c = np.asarray(dq_commanded, float)
+    if float(np.max(np.abs(c))) < cfg.progress_commanded:
+        return False
+    if float(np.dot(np.asarray(dq_actual, float), c) / np.dot(c, c)) >= cfg.stall_follow:
+        return False
+    V = np.asarray(V, float)
+    h = V.size // 2
+    if h < 1 or not (np.all(np.isfinite(V[:h])) and np.all(np.isfinite(V[h:]))):
+        return False  # the target was lost in the window: not a stall against it
+    v1, v2 = float(np.min(V[:h])), float(np.min(V[h:]))
+    return v2 > cfg.v_settle and v2 > v1 - cfg.progress_drop * abs(v1)
 
 
 def no_descent(qd: np.ndarray, q: np.ndarray, T_flange_tcp: np.ndarray, qd_prev: np.ndarray,

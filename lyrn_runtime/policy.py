@@ -14,7 +14,6 @@ a bad ``q``, frame or network output gives ``status="stopped"``, zero velocity a
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -25,7 +24,6 @@ import numpy as np
 from lyrn_runtime.cluster import affinity_propagation_result
 from lyrn_runtime.control import (
     ControlConfig,
-    blocked,
     command,
     enforce_limits,
     lift_command,
@@ -42,6 +40,7 @@ from lyrn_runtime.model_meta import (  # noqa: F401  (re-exported: the policy's 
     verify_digest,
 )
 from lyrn_runtime.preprocess import check_frame, preprocess, to_network_input
+from lyrn_runtime.recovery import MotionWindow
 
 #: Where the followed cluster's u comes from: the network's u head (the paper), the q-gradient of the
 #: predicted V through eq. 5 (``lyapunov.control_from_value_gradient``; one batch of 7 per frame), or the
@@ -220,9 +219,7 @@ class _ControlState:
         self.n_below = 0  # consecutive frames with V < v_converged
         self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
         self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
-        # blocked-motion recovery: recent q (6,) rad and commanded displacements qd_sent dt (6,) rad
-        self.q_hist = deque(maxlen=self.control.stall_frames + 1)
-        self.dq_cmd = deque(maxlen=self.control.stall_frames)
+        self.motion = MotionWindow(self.control)  # blocked-motion and progress tests (recovery.py)
         self.lift_left = 0  # frames of lifting left
         self.hover_left = 0  # frames of no-descent tracking left after the lift
 
@@ -428,7 +425,7 @@ class Policy:
         t2 = time.perf_counter()
         cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_ok)
         t3 = time.perf_counter()
-        if self.control.stall_frames > 0:
+        if self.control.stall_frames > 0 or self.control.progress_frames > 0:
             cmd = self._stall_guard(cmd, q_ok, qd_sent, dt)
         cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, recovery=time.perf_counter() - t3)
         return cmd
@@ -440,18 +437,12 @@ class Policy:
         last frame (the acceleration clamp's reference); ``dt`` s since then."""
         c, s = self.control, self._state
         if cmd.status != Status.TRACKING:
-            s.q_hist.clear()
-            s.dq_cmd.clear()
+            s.motion.reset()
             s.lift_left = s.hover_left = 0
             return cmd
         if s.lift_left == 0 and s.hover_left == 0:
-            if s.q_hist:
-                s.dq_cmd.append(qd_sent * dt)
-            s.q_hist.append(q.copy())
-            full = len(s.q_hist) == s.q_hist.maxlen
-            if full and blocked(s.q_hist[-1] - s.q_hist[0], np.sum(s.dq_cmd, axis=0), c):
-                s.q_hist.clear()
-                s.dq_cmd.clear()
+            dq = qd_sent * dt if s.motion.q else None
+            if s.motion.update(q, dq, cmd.clf) is not None:
                 s.lift_left, s.hover_left = c.lift_frames, c.hover_frames
         if s.lift_left > 0:
             s.lift_left -= 1
