@@ -153,6 +153,7 @@ def run_sim(
     """One simulated episode; returns the JSON-able summary. ``scene``: reuse a ``SimScene``."""
     from lyrn_runtime.calibration_file import load as load_calibration
     from lyrn_runtime.policy import OraclePolicy, Policy
+    from lyrn_runtime.preprocess import CropResize
     from lyrn_runtime.sim.oracle import random_start
     from lyrn_runtime.sim.rtde import connect_sim
     from lyrn_runtime.sim.scene import SimScene
@@ -172,12 +173,14 @@ def run_sim(
         else:
             policy = Policy.load(model, threads=threads, control=control)
             crop, grid, input_size = policy.meta.crop, policy.meta.grid, policy.meta.input_size
-        # render just large enough for the network input (TinyRenderer cost grows with the pixel count)
-        scale = render_scale or min(1.0, max(0.1, 1.05 * input_size / crop[2]))
-        if video and render_scale is None:
-            scale = max(scale, 0.3)
-        scene.camera.scale = scale
-        scene.camera.reset()
+        # without a video or a set scale only the crop is rendered, at the network input (sim/camera.py);
+        # otherwise the full frame, just large enough (TinyRenderer cost grows with the pixel count)
+        crop_only = video is None and render_scale is None
+        cr = CropResize(crop, calib.image_size, input_size) if oracle else policy.crop_resize
+        scene.camera.set_network_view(cr, crop_only)
+        if not crop_only:
+            scene.camera.scale = render_scale or max(scene.camera.scale, 0.3)
+        scale = input_size / crop[2] if crop_only else scene.camera.scale  # the frames' scale
         overlay = VideoOverlay(crop, calib.image_size, grid) if video else None
         cfg = LoopConfig(period=ctrl.robot.period, max_time=max_time)
         tcp = policy.T_flange_tcp

@@ -136,9 +136,9 @@ class DaggerSampler:
                 f"model {cfg.model} has input {self.policy.meta.input_size}, grid {self.policy.meta.grid}; "
                 f"preset {cfg.preset!r} needs {self.preset.input_size}, {self.preset.grid}"
             )
-        crop_w = self.scene.camera.calib.crop[2]
-        # the closed-loop evaluation's render scale: the frames the policy sees there
-        self.render_scale = min(1.0, max(0.1, 1.05 * self.preset.input_size / crop_w))
+        # the closed-loop evaluation's frames (closed_loop.Evaluator): crop-only (lyrn_runtime/sim/camera.py),
+        # or with crop_only False the full frame at network_render_scale
+        self.crop_only = True
         self.stats = {"trajectories": 0, "frames": 0, "records": 0, "ends": {}}
 
     def _collides(self, q) -> bool:
@@ -194,7 +194,7 @@ class DaggerSampler:
                     move["done"] = True
                     goals, ioc, owner = self._labels(cr)
                     self.stats["moves"] = self.stats.get("moves", 0) + 1
-            frame = self.scene.render(self.render_scale)
+            frame = self.scene.camera.network_frame(cr, self.crop_only)
             cmd = self.policy.step(frame, q, cfg.dt)
             q_next = q + cfg.dt * np.asarray(cmd.qd, float)
             final = f == n_frames - 1 or cmd.status in ("converged", "stopped")

@@ -26,6 +26,7 @@ from lyrn_runtime import kinematics as kin
 from lyrn_runtime.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from lyrn_runtime.lyapunov import DEFAULT_CLF, MUG_SYMMETRY, clf_control, jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
+from lyrn_runtime.sim.camera import network_render_scale
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
 from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
@@ -130,7 +131,10 @@ class SceneSampler:
         self.scene = scene if scene is not None else SimScene()
         calib = self.scene.camera.calib
         self.cr = CropResize(calib.crop, calib.image_size, self.preset.input_size)
-        self.render_scale = self.preset.input_size / calib.crop[2]
+        # crop-only frames (lyrn_runtime/sim/camera.py): the same labels, the network image within
+        # resampling of the full frame's, in about half the render time; False renders full frames
+        self.crop_only = True
+        self.render_scale = network_render_scale(self.preset.input_size, calib.crop[2])  # full frames
 
     def _collides(self, q) -> bool:
         self.scene.set_q(q)
@@ -158,7 +162,7 @@ class SceneSampler:
                 q = rollout(q0, goals[k], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout)
                 if self._collides(q):
                     continue
-                image = preprocess(self.scene.render(self.render_scale), self.cr)
+                image = preprocess(self.scene.camera.network_frame(self.cr, self.crop_only), self.cr)
                 s = instance_labels(q, goals, cfg.k_max)
                 s.update(
                     image=image,

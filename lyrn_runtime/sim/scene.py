@@ -8,6 +8,7 @@ Ready API (docs/DESIGN.md, stable):
     scene.set_q(q (6,) rad) / scene.get_q() -> (6,)  # kinematic reset / read of the arm joints
     scene.in_collision() -> bool                     # arm or gripper vs table, mugs, clutter, itself
     scene.render(scale) -> (H,W,3) uint8 BGR         # full calibrated frame (1280x768 * scale)
+    scene.camera.crop_frame(cr) -> (H,W,3) uint8 BGR # only the crop rendered, at cr.input_size (camera.py)
     scene.camera (SimCamera: .calib, .read() -> (frame_bgr, t)), scene.move_mug(i, T_base_mug)
     scene.client, scene.robot_id, scene.flange_link, scene.p (the pybullet module)
     scene.step(n=1) advances physics by n steps of config.time_step (scene.time in s)
@@ -307,6 +308,7 @@ class SimScene:
         for cl, T in clutter_T:
             self._place(cl.body, T)
         self._randomize(rng)
+        self._hide_parked()
         self.set_q(Q_HOME)
         self.gripper.reset_closed()
 
@@ -380,6 +382,18 @@ class SimScene:
         T[:3, :3] = Rotation.from_rotvec(draws["cam_dr"]).as_matrix() @ T[:3, :3]
         T[:3, 3] += draws["cam_dp"]
         self.camera.T_base_cam = T
+
+    def _hide_parked(self) -> None:
+        """Make the parked bodies transparent: TinyRenderer skips bodies of alpha 0, and although the parked
+        ones lie outside the view it transforms their vertices on every frame (2.3 ms of a 13 ms frame at
+        224x134 with the full pool; the pixels are the same). ``_apply_colors`` restores the active ones."""
+        pb_, c = self.p, self.client
+        for body in self.mug_pool[len(self.active_mugs) :]:
+            self.mug_model.set_color(body, (1.0, 1.0, 1.0, 0.0))
+        active = {cl.body for cl in self.active_clutter}
+        for cl in self.clutter_pool:
+            if cl.body not in active:
+                pb_.changeVisualShape(cl.body, -1, rgbaColor=(1.0, 1.0, 1.0, 0.0), physicsClientId=c)
 
     def _apply_colors(self, d: dict | None) -> None:
         pb_, c = self.p, self.client
