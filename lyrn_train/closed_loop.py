@@ -156,8 +156,9 @@ def move_plans(cfg: ProtocolConfig) -> tuple:
     """Per scene of a dynamic protocol, ``(scene seed, spots per mug, seeds redrawn)``: every mug gets up to
     ``move_spots`` target spots (``plan_spots``); a scene in which a mug has fewer than ``move_spots_min``
     is replaced by the next unused seed of the protocol's stream (indices from the scene count on). With
-    the defaults 11 of the 40 ``dynamic`` scenes are redrawn (some mug of theirs has no spot 10-20 cm
-    away clear of the others: all but one of them have 3 or 4 mugs). Deterministic; builds one simulator."""
+    the defaults 9 of the 40 ``dynamic`` scenes are redrawn, 7 of the ten 4-mug ones and 2 of the 3-mug
+    ones (24 seeds skipped): so its crowded scenes are those with room to move any mug. Deterministic;
+    builds one simulator (about 3 s)."""
     from lyrn_runtime.sim.scene import SimScene
 
     purpose, n_scenes = _PURPOSES[cfg.name], cfg.scenes_per_count * len(cfg.mug_counts)
@@ -198,25 +199,44 @@ def plan_spots(scene, seed: int, n_mugs: int, cfg: ProtocolConfig) -> tuple:
 
 
 def mug_footprint(T_base_mug: np.ndarray) -> list[tuple[np.ndarray, float]]:
-    """``(centre (2,), radius)`` discs of a standing mug: its body and its handle (along the mug's x), the
-    footprint ``SimScene`` places mugs by."""
+    """``(centre (2,), radius)`` discs covering a standing mug: its body and its handle (along the mug's x;
+    the disc holds the whole handle, ``handle_reach`` long and ``handle_width`` wide)."""
     xy, x = T_base_mug[:2, 3], T_base_mug[:2, 0] / max(np.linalg.norm(T_base_mug[:2, 0]), 1e-9)
-    return [(xy, MUG.outer_radius), (xy + (MUG.outer_radius + MUG.handle_reach / 2) * x, MUG.handle_width)]
+    r_handle = float(np.hypot(MUG.handle_reach / 2, MUG.handle_width / 2))
+    return [(xy, MUG.outer_radius), (xy + (MUG.outer_radius + MUG.handle_reach / 2) * x, r_handle)]
+
+
+def _clutter_boxes(scene) -> list[tuple[np.ndarray, np.ndarray]]:
+    """World-frame ``(low (2,), high (2,))`` xy bounds of every active distractor where it stands now (all
+    its links): its real extent, where ``clutter_footprints``' disc about the base origin misses the parts
+    of the duck and the lego brick off their origin (up to 2.2 cm)."""
+    p, c, out = scene.p, scene.client, []
+    for cl in scene.active_clutter:
+        boxes = [p.getAABB(cl.body, link, physicsClientId=c) for link in range(-1, p.getNumJoints(cl.body,
+                 physicsClientId=c))]
+        out.append((np.min([b[0][:2] for b in boxes], axis=0), np.max([b[1][:2] for b in boxes], axis=0)))
+    return out
 
 
 def spot_clear(scene, i: int, T_base_mug: np.ndarray, clearance: float) -> bool:
-    """Whether mug ``i`` at ``T_base_mug`` stands inside the workspace with its footprint ``clearance`` m
-    from the other mugs' (where they stand now) and the distractors'. The arm is not checked here. Scene
-    footprints, not ``free_spot``'s disc of radius body + handle around each mug: with that disc some
-    mug has no spot in 18 of the 40 dynamic scenes (every 4-mug one), with the footprints in 9."""
+    """Whether mug ``i`` at ``T_base_mug`` stands inside the workspace with its footprint (``mug_footprint``)
+    ``clearance`` m from the other mugs' footprints (where they stand now) and from the distractors' xy
+    bounds. The arm is not checked here. These footprints rather than ``free_spot``'s disc of radius body +
+    handle about every mug: with that disc some mug has no spot in 18 of the 40 dynamic scenes (every 4-mug
+    one)."""
     cfg = scene.config
     x, y = T_base_mug[0, 3], T_base_mug[1, 3]
     if not (cfg.workspace_x[0] <= x <= cfg.workspace_x[1] and cfg.workspace_y[0] <= y <= cfg.workspace_y[1]):
         return False
-    others = [d for k, P in enumerate(scene.mug_poses()) if k != i for d in mug_footprint(P)]
-    others += scene.clutter_footprints()
     mine = mug_footprint(T_base_mug)
-    return all(np.linalg.norm(a - b) >= ra + rb + clearance for a, ra in mine for b, rb in others)
+    others = [d for k, P in enumerate(scene.mug_poses()) if k != i for d in mug_footprint(P)]
+    if any(np.linalg.norm(a - b) < ra + rb + clearance for a, ra in mine for b, rb in others):
+        return False
+    for lo, hi in _clutter_boxes(scene):
+        for a, ra in mine:
+            if np.linalg.norm(np.maximum(np.maximum(lo - a, a - hi), 0.0)) < ra + clearance:
+                return False
+    return True
 
 
 def planned_move(scene, i: int, spots, clearance: float) -> tuple[int, np.ndarray] | None:
@@ -352,27 +372,18 @@ def free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarra
 
 
 class Evaluator:
-    """Runs trajectories with one policy (one per worker process).
-
-    Every trajectory runs in a fresh simulator from ``scene_factory`` (default ``SimScene()``): a PyBullet
-    client reused across resets keeps contact and solver state from the trajectories before, so the same
-    trajectory's outcome depended on which ones a worker had run first (trajectory 53 of table3: a
-    converged miss alone, a timeout after trajectory 0). A fresh client costs about 0.25 s."""
+    """Runs trajectories with one simulator and one policy (one per worker process)."""
 
     def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
-                 u_source: str = "network", control: dict | None = None,
-                 scene_factory: Callable[[], object] | None = None):
+                 u_source: str = "network", control: dict | None = None):
         from lyrn_runtime.policy import OraclePolicy, Policy
         from lyrn_runtime.run import ORACLE_CONTROL
         from lyrn_runtime.sim.scene import SimScene
 
         self.protocol, self.oracle = protocol, oracle
-        self.scene_factory = scene_factory or SimScene
-        self.scene = self.scene_factory()
-        self._scene_used = False
+        self.scene = SimScene()
         if oracle:
-            self.policy = OraclePolicy(lambda: self.scene.mug_goals(),
-                                       control=ControlConfig(**ORACLE_CONTROL))
+            self.policy = OraclePolicy(self.scene.mug_goals, control=ControlConfig(**ORACLE_CONTROL))
             edge = get_preset("edge")  # the oracle sees no image; its cells are labelled at the edge grid
             self.grid, self.input_size = edge.grid, edge.input_size
         else:
@@ -380,13 +391,8 @@ class Evaluator:
                 model, threads=threads, u_source=u_source, control=ControlConfig(**(control or {}))
             )
             self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
-        calib = self.scene.camera.calib
-        self.crop_resize = (
-            CropResize(calib.crop, calib.image_size, self.input_size) if oracle else self.policy.crop_resize
-        )
-        # crop-only frames (lyrn_runtime/sim/camera.py): the network's pixels up to resampling, about half
-        # the render time; False renders full frames at network_render_scale
-        self.crop_only = True
+        crop_w = self.scene.camera.calib.crop[2]
+        self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
 
     def run(self, tr: Trajectory, on_frame: Callable | None = None, perturb=None) -> TrajectoryResult:
         """One trajectory. ``on_frame(follow, cmd, k, q, t)``, if given, is called after each policy step
@@ -399,10 +405,6 @@ class Evaluator:
         from lyrn_runtime.run import sim_judge, sim_reach_probe
         from lyrn_runtime.sim.rtde import connect_sim
 
-        if self._scene_used:  # a fresh simulator: no state carried over from the trajectories before
-            self.scene.close()
-            self.scene = self.scene_factory()
-        self._scene_used = True
         scene, p = self.scene, self.protocol
         scene.reset(tr.scene_seed, n_mugs=tr.n_mugs)
         rng = np.random.default_rng([tr.scene_seed, tr.start])
@@ -417,7 +419,7 @@ class Evaluator:
             raise RuntimeError(f"no start pose for trajectory {tr.index}")
         scene.set_q(q0)
         ctrl, recv, grip = connect_sim(scene)
-        scene.camera.set_network_view(self.crop_resize, self.crop_only)
+        scene.camera.scale = self.render_scale
         follow = FollowedInstance(scene, self.grid, self.input_size)
         tcp = self.policy.T_flange_tcp
         errs = {"V_abs": [], "V_rel": [], "u_abs": [], "u_rel": []}

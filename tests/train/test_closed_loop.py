@@ -146,3 +146,66 @@ def test_dynamic_move_keeps_clear_of_mugs_distractors_and_the_arm():
                 assert np.hypot(*(T[:2, 3] - c)) >= r_mug + rc + 0.01 - 1e-9
             assert "mug0" not in scene.collisions()
         assert moved >= 3
+
+
+def test_dynamic_plan_gives_every_trajectory_somewhere_to_move():
+    """Both dynamic protocols: 40 trajectories on 40 distinct seeds; for every mug of every scene at least
+    ``move_spots_min`` planned spots 10-20 cm away, inside the workspace, with no other mug or distractor
+    within half the clearance of the moved mug's real geometry (PyBullet's closest points on a fresh
+    simulator, independent of the footprint discs of the plan); the redrawn seeds are recorded and never
+    used; the plan is reproducible."""
+    pytest.importorskip("pybullet")
+    from lyrn_runtime.sim.scene import SimScene
+    from lyrn_train.closed_loop import move_plans
+
+    with SimScene() as scene:
+        p, c = scene.p, scene.client
+        for name in ("dynamic", "dev-dynamic"):
+            cfg = PROTOCOLS[name]
+            trs = trajectories(cfg)
+            used = {t.scene_seed for t in trs}
+            assert len(trs) == 40 and len(used) == 40
+            assert not {s for t in trs for s in t.redrawn_from} & used
+            assert move_plans.__wrapped__(cfg) == move_plans(cfg)
+            ws = scene.config
+            for t in trs:
+                scene.reset(t.scene_seed, n_mugs=t.n_mugs)
+                poses = scene.mug_poses()
+                assert len(t.move_spots) == t.n_mugs
+                for i, spots in enumerate(t.move_spots):
+                    assert cfg.move_spots_min <= len(spots) <= cfg.move_spots, (name, t.index, i)
+                    for x, y in spots:
+                        assert 0.10 - 1e-9 <= np.hypot(x - poses[i][0, 3], y - poses[i][1, 3]) <= 0.20 + 1e-9
+                        assert ws.workspace_x[0] <= x <= ws.workspace_x[1]
+                        assert ws.workspace_y[0] <= y <= ws.workspace_y[1]
+                        T = poses[i].copy()
+                        T[0, 3], T[1, 3] = x, y
+                        scene.move_mug(i, T)
+                        others = [b for k, b in enumerate(scene.active_mugs) if k != i]
+                        others += [cl.body for cl in scene.active_clutter]
+                        for b in others:
+                            near = p.getClosestPoints(scene.active_mugs[i], b, cfg.move_clearance / 2,
+                                                      physicsClientId=c)
+                            assert not near, (name, t.index, i, (x, y))
+                    scene.move_mug(i, poses[i])
+
+
+@pytest.mark.slow
+def test_dynamic_oracle_moves_the_followed_mug_in_crowded_scenes():
+    """The first two 4-mug dynamic trajectories (both on redrawn seeds) through the full path: the followed
+    mug moves to a planned spot mid-reach, and each result carries the move and the judge's details."""
+    pytest.importorskip("pybullet")
+    from lyrn_train.closed_loop import Evaluator
+
+    cfg = PROTOCOLS["dynamic"]
+    trs = [t for t in trajectories(cfg) if t.n_mugs == 4][:2]
+    ev = Evaluator(None, True, cfg)
+    for tr in trs:
+        assert tr.redrawn_from
+        r = ev.run(tr)
+        m = r.move
+        assert r.moved and m["moved"] and m["planned"] and m["scene_seed"] == tr.scene_seed, m
+        assert m["t_s"] >= m["t_move_s"] and 0.09 <= m["distance_m"] <= 0.21
+        assert tuple(m["to_xy"]) == pytest.approx(tr.move_spots[m["mug"]][m["spot"]])
+        assert set(r.judge) >= {"success", "failures", "contacts", "max_tilt_deg", "min_height_m"}
+        assert r.summary()["judge"] == r.judge
