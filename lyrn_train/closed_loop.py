@@ -372,18 +372,27 @@ def free_spot(scene, i: int, rng: np.random.Generator, dist: tuple) -> np.ndarra
 
 
 class Evaluator:
-    """Runs trajectories with one simulator and one policy (one per worker process)."""
+    """Runs trajectories with one policy (one per worker process).
+
+    Every trajectory runs in a fresh simulator from ``scene_factory`` (default ``SimScene()``): a PyBullet
+    client reused across resets keeps contact and solver state from the trajectories before, so the same
+    trajectory's outcome depended on which ones a worker had run first (trajectory 53 of table3: a
+    converged miss alone, a timeout after trajectory 0). A fresh client costs about 0.25 s."""
 
     def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
-                 u_source: str = "network", control: dict | None = None):
+                 u_source: str = "network", control: dict | None = None,
+                 scene_factory: Callable[[], object] | None = None):
         from lyrn_runtime.policy import OraclePolicy, Policy
         from lyrn_runtime.run import ORACLE_CONTROL
         from lyrn_runtime.sim.scene import SimScene
 
         self.protocol, self.oracle = protocol, oracle
-        self.scene = SimScene()
+        self.scene_factory = scene_factory or SimScene
+        self.scene = self.scene_factory()
+        self._scene_used = False
         if oracle:
-            self.policy = OraclePolicy(self.scene.mug_goals, control=ControlConfig(**ORACLE_CONTROL))
+            self.policy = OraclePolicy(lambda: self.scene.mug_goals(),
+                                       control=ControlConfig(**ORACLE_CONTROL))
             edge = get_preset("edge")  # the oracle sees no image; its cells are labelled at the edge grid
             self.grid, self.input_size = edge.grid, edge.input_size
         else:
@@ -391,8 +400,13 @@ class Evaluator:
                 model, threads=threads, u_source=u_source, control=ControlConfig(**(control or {}))
             )
             self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
-        crop_w = self.scene.camera.calib.crop[2]
-        self.render_scale = min(1.0, max(0.1, 1.05 * self.input_size / crop_w))
+        calib = self.scene.camera.calib
+        self.crop_resize = (
+            CropResize(calib.crop, calib.image_size, self.input_size) if oracle else self.policy.crop_resize
+        )
+        # crop-only frames (lyrn_runtime/sim/camera.py): the network's pixels up to resampling, about half
+        # the render time; False renders full frames at network_render_scale
+        self.crop_only = True
 
     def run(self, tr: Trajectory, on_frame: Callable | None = None, perturb=None) -> TrajectoryResult:
         """One trajectory. ``on_frame(follow, cmd, k, q, t)``, if given, is called after each policy step
@@ -405,6 +419,10 @@ class Evaluator:
         from lyrn_runtime.run import sim_judge, sim_reach_probe
         from lyrn_runtime.sim.rtde import connect_sim
 
+        if self._scene_used:  # a fresh simulator: no state carried over from the trajectories before
+            self.scene.close()
+            self.scene = self.scene_factory()
+        self._scene_used = True
         scene, p = self.scene, self.protocol
         scene.reset(tr.scene_seed, n_mugs=tr.n_mugs)
         rng = np.random.default_rng([tr.scene_seed, tr.start])
@@ -419,7 +437,7 @@ class Evaluator:
             raise RuntimeError(f"no start pose for trajectory {tr.index}")
         scene.set_q(q0)
         ctrl, recv, grip = connect_sim(scene)
-        scene.camera.scale = self.render_scale
+        scene.camera.set_network_view(self.crop_resize, self.crop_only)
         follow = FollowedInstance(scene, self.grid, self.input_size)
         tcp = self.policy.T_flange_tcp
         errs = {"V_abs": [], "V_rel": [], "u_abs": [], "u_rel": []}
