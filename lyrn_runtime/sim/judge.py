@@ -48,9 +48,10 @@ class JudgeConfig:
 
     ``max_tilt_deg`` = 20: a mug (inner radius 0.040 m) filled to 1.5 cm below its rim spills past
     atan(0.015 / 0.040) = 20.6 deg, while a mug held in the paper's inner grasp stays within a few
-    degrees of upright, so 20 deg separates a grasp from a mug swinging on the fingers. ``min_lift`` = 5 cm of the 10 cm lift, as the paper's success
-    criterion. ``contact_distance``: a finger touches the mug when a contact point is closer than this (a
-    pressing finger sits at about -1e-5 m; the solver's speculative points lie 0.1-1 mm apart)."""
+    degrees of upright, so 20 deg separates a grasp from a mug swinging on the fingers. ``min_lift`` = 5 cm
+    of the 10 cm lift, the paper's success criterion. ``contact_distance``: a finger touches the mug when
+    a contact point is closer than this (a pressing finger sits at about -1e-5 m; the solver's speculative
+    points lie 0.1-1 mm apart)."""
 
     min_lift: float = 0.05  # m, mug bottom above the table
     max_tilt_deg: float = 20.0  # deg, mug axis from the vertical
@@ -101,7 +102,8 @@ def judge_grasp(scene, res: LoopResult, table_height: float, config: JudgeConfig
     """Judge one loop result on the simulator's state (see the module docstring).
 
     Returns ``success``, the reach errors of ``res.reach`` (``mug``, ``pos_error_m``, ``axis_error_deg``),
-    ``mug_height_m`` (bottom above the table at the end of the window), ``min_height_m`` and
+    ``mug_height_m`` (bottom above the table at the end of the loop, before the window: what a height-only
+    judge reads), ``final_height_m`` (at the end of the window), ``min_height_m`` and
     ``max_tilt_deg`` over the window, ``contacts`` (per finger link, the fewest touching contact points
     over the window), ``other_links`` (robot links other than the fingers that touched the mug),
     ``samples``, ``hold_s`` (the window sampled) and ``failures`` (``JudgeFailure`` values, empty on
@@ -137,7 +139,8 @@ def judge_grasp(scene, res: LoopResult, table_height: float, config: JudgeConfig
     out.update(
         success=not failures,
         mug=i,
-        mug_height_m=heights[-1],
+        mug_height_m=heights[0],
+        final_height_m=heights[-1],
         min_height_m=min(heights),
         max_tilt_deg=max(tilts),
         contacts=contacts,

@@ -60,7 +60,7 @@ def test_mug_dropped_by_closing_the_fingers_fails(grasped, scene):
     j = judge_grasp(scene, GRASPED, scene.calib.table_height)  # the mug falls during the hold window
     assert not j["success"]
     assert JudgeFailure.NOT_LIFTED in j["failures"] and JudgeFailure.NOT_HELD in j["failures"], j
-    assert j["mug_height_m"] < 0.01
+    assert j["mug_height_m"] >= 0.05 and j["final_height_m"] < 0.01 and j["min_height_m"] < 0.01
     restore()
 
 
