@@ -14,23 +14,29 @@ a bad ``q``, frame or network output gives ``status="stopped"``, zero velocity a
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
-from enum import Enum
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from lyrn_runtime.cluster import affinity_propagation_result
+from lyrn_runtime.command import (  # noqa: F401  (re-exported: the policy's public names)
+    LIFTING,
+    NO_DESCENT,
+    Command,
+    Phase,
+    Status,
+    check_q,
+    recovery_phase,
+    recovery_reason,
+)
 from lyrn_runtime.control import (
     ControlConfig,
-    command,
-    enforce_limits,
     lift_command,
     no_descent,
     step_period,
 )
-from lyrn_runtime.kinematics import Q_MAX, Q_MIN
+from lyrn_runtime.control_state import ControlState
 from lyrn_runtime.model_meta import (  # noqa: F401  (re-exported: the policy's public names)
     DIGEST_KEY,
     IOC_THRESHOLD,
@@ -39,236 +45,20 @@ from lyrn_runtime.model_meta import (  # noqa: F401  (re-exported: the policy's 
     PolicyLoadError,
     verify_digest,
 )
+from lyrn_runtime.oracle_policy import OraclePolicy  # noqa: F401  (re-exported)
 from lyrn_runtime.preprocess import check_frame, preprocess, to_network_input
-from lyrn_runtime.recovery import MotionWindow
+from lyrn_runtime.selection import (  # noqa: F401  (re-exported)
+    AP_DAMPING,
+    AP_MAX_ITER,
+    Selection,
+    keep_target,
+    select_target,
+)
 
 #: Where the followed cluster's u comes from: the network's u head (the paper), the q-gradient of the
 #: predicted V through eq. 5 (``lyapunov.control_from_value_gradient``; one batch of 7 per frame), or the
 #: mean of both.
 U_SOURCES = ("network", "gradient", "blend")
-
-
-class Status(str, Enum):
-    """``Command.status`` (str-valued: compares equal to, and serialises as, its value)."""
-
-    TRACKING = "tracking"  # following a target
-    NO_TARGET = "no_target"  # no cell above the IoC threshold: the command decays to zero
-    CONVERGED = "converged"  # the reach is over: zero command; stop the arm and grasp
-    STOPPED = "stopped"  # bad input or an internal fault: zero command; stop the arm (reason says why)
-
-    __str__ = str.__str__
-    __format__ = str.__format__
-
-
-class Phase(str, Enum):
-    """``Command.phase``: the blocked-motion recovery's phase while it drives the command."""
-
-    LIFTING = "lifting"
-    NO_DESCENT = "no descent"
-
-    __str__ = str.__str__
-    __format__ = str.__format__
-
-
-LIFTING, NO_DESCENT = Phase.LIFTING, Phase.NO_DESCENT
-
-
-@dataclass
-class Command:
-    """One policy step's output. ``qd`` is what to send with ``speedJ``."""
-
-    qd: np.ndarray  # (6,) rad/s joint velocity command (zeros unless tracking or decaying)
-    clf: float | None  # predicted cLf value V of the followed cluster (None without a target)
-    status: Status  # tracking | no_target | converged | stopped
-    reason: str = ""  # why (always set for stopped)
-    phase: Phase | None = None  # the blocked-motion recovery's phase, None when it is idle
-    dt: float = 0.0  # s, the step period the acceleration clamp used (ControlConfig.dt when dt was bad)
-    n_cells: int = 0  # cells with IoC > threshold
-    clusters: int = 0  # clusters among them
-    chosen: int | None = None  # index of the followed cluster
-    u_hat: np.ndarray | None = None  # (6,) rad/s raw mean u of the followed cluster (before momentum)
-    cluster_V: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,) mean V per cluster
-    cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))  # (n, 2) (row, col)
-    labels: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (n,) cluster per cell
-    timings: dict = field(default_factory=dict)  # stage -> seconds (preprocess, inference, postprocess, ...)
-
-
-@dataclass(frozen=True)
-class Selection:
-    """Result of threshold + clustering + min-V selection on one output grid."""
-
-    cells: np.ndarray  # (n, 2) (row, col) of cells with IoC > threshold
-    labels: np.ndarray  # (n,) cluster of each kept cell
-    cluster_V: np.ndarray  # (M,) mean V
-    cluster_u: np.ndarray  # (M, 6) mean u, rad/s
-    chosen: int | None  # argmin cluster_V, None when n = 0
-    centroids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2) mean (row, col), cells
-
-
-#: Affinity-propagation damping used by the policy. scikit-learn's default 0.5 oscillates on the tight
-#: groups of >= 40 near-identical cells a mug produces (200 iterations, 16 clusters for 3 groups,
-#: measured); 0.6 converges in ~25 iterations to the 3 groups. ``max_iter`` bounds the latency.
-AP_DAMPING = 0.6
-AP_MAX_ITER = 100
-
-
-def select_target(
-    ioc: np.ndarray,
-    V: np.ndarray,
-    u: np.ndarray,
-    threshold: float,
-    damping: float = AP_DAMPING,
-    max_iter: int = AP_MAX_ITER,
-    position_weight: float = 0.0,
-    preference_scale: float = 1.0,
-) -> Selection:
-    """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
-    average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
-    If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster.
-    ``position_weight`` > 0 appends ``position_weight * (row, col)`` (grid cells) to the clustered vectors
-    (9-vectors), so that two adjacent mugs with similar (V, u) are less likely to share a cluster; 0 is
-    the paper's 7-vector. The means are of (V, u) either way. ``preference_scale`` multiplies affinity
-    propagation's median preference (1: the paper's; below 1: more, smaller clusters)."""
-    rows, cols = np.nonzero(ioc > threshold)
-    n = rows.size
-    if n == 0:
-        return Selection(
-            np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None,
-            np.zeros((0, 2)),
-        )
-    X = np.empty((n, 9 if position_weight > 0.0 else 7))
-    X[:, 0] = V[rows, cols]
-    X[:, 1:7] = u[rows, cols]
-    if position_weight > 0.0:
-        X[:, 7] = position_weight * rows
-        X[:, 8] = position_weight * cols
-    labels = affinity_propagation_result(X, damping=damping, max_iter=max_iter,
-                                         preference_scale=preference_scale).labels
-    if labels.size and labels[0] < 0:
-        labels = np.arange(n)
-    M = int(labels.max()) + 1
-    onehot = (labels[None, :] == np.arange(M)[:, None]).astype(np.float64)  # (M, n)
-    counts = onehot.sum(axis=1, keepdims=True)
-    means = (onehot @ X[:, :7]) / counts  # (M, 7)
-    cells = np.stack([rows, cols], 1).astype(np.int64)
-    centroids = (onehot @ cells) / counts  # (M, 2) grid cells
-    chosen = int(np.argmin(means[:, 0]))
-    return Selection(cells, labels, means[:, 0], means[:, 1:], chosen, centroids)
-
-
-def keep_target(
-    cluster_V: np.ndarray,
-    centroids: np.ndarray,
-    prev: np.ndarray | None,
-    radius: float,
-    ratio: float,
-    margin: float,
-) -> int:
-    """Target hysteresis: the cluster to follow, given the centroid ``prev`` (2,) (grid cells) of the one
-    followed last frame. The cluster whose centroid is nearest ``prev``, if within ``radius`` cells and
-    its V is at most ``ratio * |V_min| + margin`` above the minimum; otherwise the min-V cluster.
-    ``cluster_V`` (M,), ``centroids`` (M, 2), M >= 1."""
-    best = int(np.argmin(cluster_V))
-    if prev is None:
-        return best
-    d = np.hypot(centroids[:, 0] - prev[0], centroids[:, 1] - prev[1])
-    k = int(np.argmin(d))
-    if d[k] <= radius and cluster_V[k] <= cluster_V[best] + ratio * abs(cluster_V[best]) + margin:
-        return k
-    return best
-
-
-def check_q(q) -> tuple[np.ndarray | None, str | None]:
-    """``(q (6,) float64, None)`` when usable, else ``(None, reason)``."""
-    try:
-        a = np.asarray(q, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        return None, f"q is not numeric: {e}"
-    if a.shape != (6,):
-        return None, f"q must have shape (6,) rad, got {a.shape}"
-    if not np.all(np.isfinite(a)):
-        return None, f"q contains NaN or inf: {a.tolist()}"
-    out = (a < Q_MIN) | (a > Q_MAX)
-    if np.any(out):
-        i = int(np.argmax(out))
-        return None, (f"q[{i}] = {a[i]:.4g} rad is outside the UR5 joint range "
-                      f"[{Q_MIN[i]:.4g}, {Q_MAX[i]:.4g}]")
-    return a, None
-
-
-def _recovery_reason(phase: Phase, frames_left: int) -> str:
-    return f"blocked-motion recovery: {phase.value} ({frames_left} frames left)"
-
-
-def recovery_phase(cmd: Command) -> Phase | None:
-    """``Phase.LIFTING`` or ``Phase.NO_DESCENT`` while the blocked-motion recovery drives ``cmd``, else
-    None."""
-    return cmd.phase
-
-
-class _ControlState:
-    """Momentum and convergence bookkeeping shared by the network policy and the oracle."""
-
-    def __init__(self, control: ControlConfig):
-        self.control = control
-        self.reset()
-
-    def reset(self) -> None:
-        self.u_bar = np.zeros(6)  # (6,) rad/s momentum state
-        self.qd_prev = np.zeros(6)  # (6,) rad/s last command
-        self.n_below = 0  # consecutive frames with V < v_converged
-        self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
-        self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
-        self.motion = MotionWindow(self.control)  # blocked-motion and progress tests (recovery.py)
-        self.lift_left = 0  # frames of lifting left
-        self.hover_left = 0  # frames of no-descent tracking left after the lift
-
-    def stop(self, reason: str, **kw) -> Command:
-        self.reset()
-        return Command(qd=np.zeros(6), clf=None, status=Status.STOPPED, reason=reason, **kw)
-
-    def _converged(self, u_hat: np.ndarray, clf: float, reason: str, **kw) -> Command:
-        """Zero command and cleared momentum: the reach is over."""
-        self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
-        return Command(qd=np.zeros(6), clf=clf, status=Status.CONVERGED, u_hat=u_hat, reason=reason, **kw)
-
-    def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None, **kw) -> Command:
-        cfg = self.control
-        if u_hat is None:
-            self.n_below = self.n_settled = 0
-            qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
-            self.qd_prev = qd
-            return Command(
-                qd=qd, clf=None, status=Status.NO_TARGET, reason="no cell above the IoC threshold", **kw
-            )
-        self.n_below = self.n_below + 1 if cfg.v_converged > 0.0 and clf < cfg.v_converged else 0
-        if self.n_below >= cfg.k_converged:
-            return self._converged(u_hat, clf, f"V < {cfg.v_converged:g} for {self.n_below} frames", **kw)
-        qd, self.u_bar = command(u_hat, self.u_bar, self.qd_prev, cfg, dt)
-        settled = cfg.v_settle > 0.0 and clf < cfg.v_settle and float(np.max(np.abs(qd))) < cfg.qd_settle
-        self.n_settled = self.n_settled + 1 if settled else 0
-        if self.n_settled >= cfg.k_settle:
-            reason = (f"settled: V < {cfg.v_settle:g} and max|qd| < {cfg.qd_settle:g} rad/s "
-                      f"for {self.n_settled} frames")
-            return self._converged(u_hat, clf, reason, **kw)
-        self.qd_prev = qd
-        return Command(qd=qd, clf=clf, status=Status.TRACKING, u_hat=u_hat, **kw)
-
-    def finish(self, cmd: Command, qd_sent: np.ndarray, dt: float, dt_replaced: bool) -> Command:
-        """Enforce the step contract on ``cmd`` (``control.enforce_limits`` against ``qd_sent``, the
-        command returned last step): a moving command within the speed and acceleration limits, or a stop.
-        ``dt`` s is the period the clamps used; ``dt_replaced`` whether the caller's dt was unusable."""
-        cmd.dt = float(dt)
-        if dt_replaced and not cmd.reason:
-            cmd.reason = f"dt replaced by the nominal {self.control.dt:g} s (not a number in range)"
-        if cmd.status in (Status.STOPPED, Status.CONVERGED):
-            return cmd
-        qd = enforce_limits(cmd.qd, qd_sent, self.control, dt)
-        if qd is None:
-            return self.stop(f"non-finite command {np.asarray(cmd.qd).tolist()}", timings=cmd.timings, dt=dt)
-        self.qd_prev = qd
-        cmd.qd = qd
-        return cmd
 
 
 def make_session_options(threads: int):
@@ -313,7 +103,7 @@ class Policy:
         if not 0.0 <= self.ioc_threshold < 1.0:
             raise ValueError(f"ioc_threshold must be in [0, 1), got {self.ioc_threshold}")
         self.crop_resize = meta.crop_resize
-        self._state = _ControlState(self.control)
+        self._state = ControlState(self.control)
         if session is not None:
             self._check_session(session)
 
@@ -448,14 +238,14 @@ class Policy:
             s.lift_left -= 1
             qd = lift_command(q, self.T_flange_tcp, c.lift_speed, qd_sent, c, dt)
             s.u_bar, s.qd_prev = np.zeros(6), qd
-            return replace(cmd, qd=qd, phase=LIFTING, reason=_recovery_reason(LIFTING, s.lift_left))
+            return replace(cmd, qd=qd, phase=LIFTING, reason=recovery_reason(LIFTING, s.lift_left))
         if s.hover_left > 0 and cmd.clf is not None and cmd.clf < c.hover_release:
             s.hover_left = 0  # above the goal: descend as the network says
         if s.hover_left > 0:
             s.hover_left -= 1
             qd = no_descent(cmd.qd, q, self.T_flange_tcp, qd_sent, c, dt)
             s.qd_prev = qd
-            return replace(cmd, qd=qd, phase=NO_DESCENT, reason=_recovery_reason(NO_DESCENT, s.hover_left))
+            return replace(cmd, qd=qd, phase=NO_DESCENT, reason=recovery_reason(NO_DESCENT, s.hover_left))
         return cmd
 
     def _infer_perturbed(self, image_rgb: np.ndarray, q: np.ndarray):
@@ -523,96 +313,3 @@ class Policy:
         cmd.timings.update(postprocess=t1 - t0, control=time.perf_counter() - t1)
         return cmd
 
-
-class OraclePolicy:
-    """Follows the ground-truth cLf control (the ``--oracle`` mode) with the same momentum, gain, clamps and
-    statuses as ``Policy``. ``goals()`` returns the current goal frames ``T_base_goal`` (4, 4); the image is
-    only checked, not used.
-
-    By default (``approach=0``) it follows the real goals directly, choosing the min-V mug each frame, as the
-    network does: the approach-shaped cLf (``lyapunov.DEFAULT_CLF``) already aligns the tcp over the mug
-    before it descends. Optional pre-grasp waypoint: with ``approach > 0`` the oracle first follows the goal
-    ``approach`` m above each goal (along the goal's -z), and once that V drops below ``approach_V`` it
-    follows the mug's real goal down into the cavity (needed with the paper's unshaped cLf, whose straight
-    path lets the fingers hit the rim).
-    ``Command.clf`` is always V of the real goal of the followed mug.
-    """
-
-    def __init__(
-        self,
-        goals: Callable[[], Sequence[np.ndarray]],
-        tcp: np.ndarray | None = None,
-        control: ControlConfig | None = None,
-        approach: float = 0.0,
-        approach_V: float = 2e-4,
-    ):
-        from lyrn_runtime.kinematics import T_FLANGE_TCP
-
-        if not 0.0 <= approach <= 0.3:
-            raise ValueError(f"approach must be in [0, 0.3] m, got {approach}")
-        self.goals = goals
-        self.tcp = T_FLANGE_TCP if tcp is None else np.asarray(tcp, float)
-        self.control = control if control is not None else ControlConfig()
-        self.approach, self.approach_V = float(approach), float(approach_V)
-        self._state = _ControlState(self.control)
-        self.T_flange_tcp = self.tcp
-        self.reset()
-
-    def reset(self) -> None:
-        self._state.reset()
-        self._descending: int | None = None  # mug index once the approach point was reached
-
-    def _lifted(self, T: np.ndarray) -> np.ndarray:
-        A = np.array(T, float)
-        A[:3, 3] -= self.approach * A[:3, 2]
-        return A
-
-    def step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float | None = None) -> Command:
-        """One step under the same contract as ``Policy.step`` (never raises; bounded, finite commands)."""
-        t0 = time.perf_counter()
-        qd_sent = self._state.qd_prev.copy()
-        dt_used, replaced = step_period(dt, self.control)
-        try:
-            cmd = self._step(image_bgr, q, dt_used)
-        except Exception as e:  # a bug must not escape into a control loop
-            self._descending = None
-            cmd = self._state.stop(f"internal error: {type(e).__name__}: {e}")
-        cmd = self._state.finish(cmd, qd_sent, dt_used, replaced)
-        cmd.timings["total"] = time.perf_counter() - t0
-        return cmd
-
-    def _step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float) -> Command:
-        from lyrn_runtime.lyapunov import clf_control
-
-        q_ok, why = check_q(q)
-        if why is None and image_bgr is not None:
-            why = check_frame(image_bgr)
-        if why is not None:
-            self._descending = None
-            return self._state.stop(why)
-        goals = [np.asarray(T, float) for T in self.goals()]
-        if not goals:
-            return self._state.advance(None, None, dt)
-        real = [clf_control(q_ok, T, tcp=self.tcp) for T in goals]
-        Vs = np.array([v for v, _ in real])
-        if self.approach <= 0:
-            k, u = int(np.argmin(Vs)), real[int(np.argmin(Vs))][1]
-        elif self._descending is not None and self._descending < len(goals):
-            k = self._descending
-            u = real[k][1]
-        else:
-            pre = [clf_control(q_ok, self._lifted(T), tcp=self.tcp) for T in goals]
-            Va = np.array([v for v, _ in pre])
-            k = int(np.argmin(Va))
-            u = pre[k][1]
-            if Va[k] < self.approach_V:
-                self._descending = k
-        return self._state.advance(
-            np.asarray(u, float),
-            float(Vs[k]),
-            dt,
-            n_cells=len(goals),
-            clusters=len(goals),
-            chosen=k,
-            cluster_V=Vs,
-        )

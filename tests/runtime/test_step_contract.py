@@ -167,10 +167,10 @@ def test_an_internal_error_stops_instead_of_raising(monkeypatch):
 
 
 def test_a_non_finite_command_stops(monkeypatch):
-    from lyrn_runtime import policy as policy_mod
+    from lyrn_runtime import control_state
 
     pol, _ = fake_policy()
-    monkeypatch.setattr(policy_mod, "command", lambda *a, **k: (np.full(6, np.nan), np.zeros(6)))
+    monkeypatch.setattr(control_state, "command", lambda *a, **k: (np.full(6, np.nan), np.zeros(6)))
     c = pol.step(FRAME, Q, 0.02)
     assert c.status == Status.STOPPED and "non-finite" in c.reason
 

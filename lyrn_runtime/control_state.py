@@ -1,0 +1,76 @@
+"""The per-reach control state shared by the network ``Policy`` and the ``OraclePolicy``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lyrn_runtime.command import Command, Status
+from lyrn_runtime.control import ControlConfig, command, enforce_limits
+from lyrn_runtime.recovery import MotionWindow
+
+
+class ControlState:
+    """Per-reach state of a policy: momentum, the last command, the convergence counters, the followed
+    target (hysteresis) and the blocked-motion recovery's windows; ``advance`` runs the control law,
+    ``finish`` enforces the step contract, ``stop`` and ``reset`` clear it."""
+
+    def __init__(self, control: ControlConfig):
+        self.control = control
+        self.reset()
+
+    def reset(self) -> None:
+        self.u_bar = np.zeros(6)  # (6,) rad/s momentum state
+        self.qd_prev = np.zeros(6)  # (6,) rad/s last command
+        self.n_below = 0  # consecutive frames with V < v_converged
+        self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
+        self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
+        self.motion = MotionWindow(self.control)  # blocked-motion and progress tests (recovery.py)
+        self.lift_left = 0  # frames of lifting left
+        self.hover_left = 0  # frames of no-descent tracking left after the lift
+
+    def stop(self, reason: str, **kw) -> Command:
+        self.reset()
+        return Command(qd=np.zeros(6), clf=None, status=Status.STOPPED, reason=reason, **kw)
+
+    def _converged(self, u_hat: np.ndarray, clf: float, reason: str, **kw) -> Command:
+        """Zero command and cleared momentum: the reach is over."""
+        self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
+        return Command(qd=np.zeros(6), clf=clf, status=Status.CONVERGED, u_hat=u_hat, reason=reason, **kw)
+
+    def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None, **kw) -> Command:
+        cfg = self.control
+        if u_hat is None:
+            self.n_below = self.n_settled = 0
+            qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
+            self.qd_prev = qd
+            return Command(
+                qd=qd, clf=None, status=Status.NO_TARGET, reason="no cell above the IoC threshold", **kw
+            )
+        self.n_below = self.n_below + 1 if cfg.v_converged > 0.0 and clf < cfg.v_converged else 0
+        if self.n_below >= cfg.k_converged:
+            return self._converged(u_hat, clf, f"V < {cfg.v_converged:g} for {self.n_below} frames", **kw)
+        qd, self.u_bar = command(u_hat, self.u_bar, self.qd_prev, cfg, dt)
+        settled = cfg.v_settle > 0.0 and clf < cfg.v_settle and float(np.max(np.abs(qd))) < cfg.qd_settle
+        self.n_settled = self.n_settled + 1 if settled else 0
+        if self.n_settled >= cfg.k_settle:
+            reason = (f"settled: V < {cfg.v_settle:g} and max|qd| < {cfg.qd_settle:g} rad/s "
+                      f"for {self.n_settled} frames")
+            return self._converged(u_hat, clf, reason, **kw)
+        self.qd_prev = qd
+        return Command(qd=qd, clf=clf, status=Status.TRACKING, u_hat=u_hat, **kw)
+
+    def finish(self, cmd: Command, qd_sent: np.ndarray, dt: float, dt_replaced: bool) -> Command:
+        """Enforce the step contract on ``cmd`` (``control.enforce_limits`` against ``qd_sent``, the
+        command returned last step): a moving command within the speed and acceleration limits, or a stop.
+        ``dt`` s is the period the clamps used; ``dt_replaced`` whether the caller's dt was unusable."""
+        cmd.dt = float(dt)
+        if dt_replaced and not cmd.reason:
+            cmd.reason = f"dt replaced by the nominal {self.control.dt:g} s (not a number in range)"
+        if cmd.status in (Status.STOPPED, Status.CONVERGED):
+            return cmd
+        qd = enforce_limits(cmd.qd, qd_sent, self.control, dt)
+        if qd is None:
+            return self.stop(f"non-finite command {np.asarray(cmd.qd).tolist()}", timings=cmd.timings, dt=dt)
+        self.qd_prev = qd
+        cmd.qd = qd
+        return cmd

@@ -1,0 +1,96 @@
+"""Target selection on one output grid (paper, section V): cells with IoC > threshold, affinity
+propagation over their ``(V, u)`` 7-vectors, per-cluster means, the cluster with the smallest V, and the
+target hysteresis (``keep_target``) that keeps following the cluster followed last frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lyrn_runtime.cluster import affinity_propagation_result
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Result of threshold + clustering + min-V selection on one output grid."""
+
+    cells: np.ndarray  # (n, 2) (row, col) of cells with IoC > threshold
+    labels: np.ndarray  # (n,) cluster of each kept cell
+    cluster_V: np.ndarray  # (M,) mean V
+    cluster_u: np.ndarray  # (M, 6) mean u, rad/s
+    chosen: int | None  # argmin cluster_V, None when n = 0
+    centroids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2) mean (row, col), cells
+
+
+#: Affinity-propagation damping used by the policy. scikit-learn's default 0.5 oscillates on the tight
+#: groups of >= 40 near-identical cells a mug produces (200 iterations, 16 clusters for 3 groups,
+#: measured); 0.6 converges in ~25 iterations to the 3 groups. ``max_iter`` bounds the latency.
+AP_DAMPING = 0.6
+AP_MAX_ITER = 100
+
+
+def select_target(
+    ioc: np.ndarray,
+    V: np.ndarray,
+    u: np.ndarray,
+    threshold: float,
+    damping: float = AP_DAMPING,
+    max_iter: int = AP_MAX_ITER,
+    position_weight: float = 0.0,
+    preference_scale: float = 1.0,
+) -> Selection:
+    """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
+    average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
+    If affinity propagation finds no exemplar (non-convergence), every cell is its own cluster.
+    ``position_weight`` > 0 appends ``position_weight * (row, col)`` (grid cells) to the clustered vectors
+    (9-vectors), so that two adjacent mugs with similar (V, u) are less likely to share a cluster; 0 is
+    the paper's 7-vector. The means are of (V, u) either way. ``preference_scale`` multiplies affinity
+    propagation's median preference (1: the paper's; below 1: more, smaller clusters)."""
+    rows, cols = np.nonzero(ioc > threshold)
+    n = rows.size
+    if n == 0:
+        return Selection(
+            np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6)), None,
+            np.zeros((0, 2)),
+        )
+    X = np.empty((n, 9 if position_weight > 0.0 else 7))
+    X[:, 0] = V[rows, cols]
+    X[:, 1:7] = u[rows, cols]
+    if position_weight > 0.0:
+        X[:, 7] = position_weight * rows
+        X[:, 8] = position_weight * cols
+    labels = affinity_propagation_result(X, damping=damping, max_iter=max_iter,
+                                         preference_scale=preference_scale).labels
+    if labels.size and labels[0] < 0:
+        labels = np.arange(n)
+    M = int(labels.max()) + 1
+    onehot = (labels[None, :] == np.arange(M)[:, None]).astype(np.float64)  # (M, n)
+    counts = onehot.sum(axis=1, keepdims=True)
+    means = (onehot @ X[:, :7]) / counts  # (M, 7)
+    cells = np.stack([rows, cols], 1).astype(np.int64)
+    centroids = (onehot @ cells) / counts  # (M, 2) grid cells
+    chosen = int(np.argmin(means[:, 0]))
+    return Selection(cells, labels, means[:, 0], means[:, 1:], chosen, centroids)
+
+
+def keep_target(
+    cluster_V: np.ndarray,
+    centroids: np.ndarray,
+    prev: np.ndarray | None,
+    radius: float,
+    ratio: float,
+    margin: float,
+) -> int:
+    """Target hysteresis: the cluster to follow, given the centroid ``prev`` (2,) (grid cells) of the one
+    followed last frame. The cluster whose centroid is nearest ``prev``, if within ``radius`` cells and
+    its V is at most ``ratio * |V_min| + margin`` above the minimum; otherwise the min-V cluster.
+    ``cluster_V`` (M,), ``centroids`` (M, 2), M >= 1."""
+    best = int(np.argmin(cluster_V))
+    if prev is None:
+        return best
+    d = np.hypot(centroids[:, 0] - prev[0], centroids[:, 1] - prev[1])
+    k = int(np.argmin(d))
+    if d[k] <= radius and cluster_V[k] <= cluster_V[best] + ratio * abs(cluster_V[best]) + margin:
+        return k
+    return best
