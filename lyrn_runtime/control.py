@@ -15,6 +15,8 @@ import numpy as np
 
 from lyrn_runtime.kinematics import QD_MAX, QDD_MAX, fk_and_body_jacobian
 
+MOMENTUM_ETA = 0.6  #: the paper's momentum (section V); written into every exported model
+
 
 def _vec6(name: str, v) -> np.ndarray:
     a = np.broadcast_to(np.asarray(v, dtype=float), (6,)).copy()
@@ -27,7 +29,9 @@ def _vec6(name: str, v) -> np.ndarray:
 class ControlConfig:
     """Control-law parameters, validated on construction (bounds and units in the messages)."""
 
-    eta: float = 0.6  # momentum in [0, 1); 0 = no momentum (paper: 0.6)
+    # momentum in [0, 1); 0 = no momentum. None: the model's lyrn.momentum_eta for a network Policy (an
+    # explicit value overrides the model), MOMENTUM_ETA otherwise.
+    eta: float | None = None
     gain: float = 2.0  # dimensionless multiplier of u_bar, in (0, 10] (2: the oracle reaches in ~3.5 s)
     qd_max: np.ndarray = field(default_factory=lambda: QD_MAX.copy())  # (6,) rad/s, <= UR5 QD_MAX
     qdd_max: np.ndarray = field(default_factory=lambda: QDD_MAX.copy())  # (6,) rad/s^2
@@ -101,7 +105,7 @@ class ControlConfig:
     progress_drop: float = 0.1  # dimensionless fraction of V_hat
 
     def __post_init__(self):
-        if not 0.0 <= self.eta < 1.0:
+        if self.eta is not None and not 0.0 <= self.eta < 1.0:
             raise ValueError(f"eta must be in [0, 1) (dimensionless momentum), got {self.eta}")
         if not 0.0 < self.gain <= 10.0:
             raise ValueError(f"gain must be in (0, 10] (dimensionless), got {self.gain}")
@@ -310,7 +314,7 @@ def command(
     if u_hat is None:
         u_bar = decay(u_bar_prev, cfg.decay, cfg.zero_below / cfg.gain)
     else:
-        u_bar = momentum(u_bar_prev, u_hat, cfg.eta)
+        u_bar = momentum(u_bar_prev, u_hat, MOMENTUM_ETA if cfg.eta is None else cfg.eta)
     qd = clamp_velocity(apply_gain(u_bar, cfg.gain), cfg.qd_max)
     qd = clamp_acceleration(qd, qd_prev, cfg.qdd_max, dt)
     if u_hat is None and float(np.max(np.abs(qd))) < cfg.zero_below:

@@ -98,7 +98,9 @@ class Policy:
         self.u_source, self.grad_step = u_source, float(grad_step)
         self.meta = meta
         self.session = session
-        self.control = control if control is not None else ControlConfig(eta=meta.momentum_eta)
+        control = control if control is not None else ControlConfig()
+        # precedence: an explicit ControlConfig.eta, else the model's lyrn.momentum_eta
+        self.control = replace(control, eta=meta.momentum_eta) if control.eta is None else control
         self.ioc_threshold = meta.ioc_threshold if ioc_threshold is None else float(ioc_threshold)
         if not 0.0 <= self.ioc_threshold < 1.0:
             raise ValueError(f"ioc_threshold must be in [0, 1), got {self.ioc_threshold}")

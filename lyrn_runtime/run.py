@@ -19,6 +19,7 @@ import click
 import numpy as np
 
 from lyrn_runtime.control import ControlConfig
+from lyrn_runtime.errors import LyrnError
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
 from lyrn_runtime.policy import recovery_phase
 
@@ -229,38 +230,41 @@ def summary_line(d: dict) -> str:
     )
 
 
+class CropMismatchError(LyrnError):
+    """The calibration file's crop is not the crop the model was trained on."""
+
+
+def check_crop(meta, calib) -> None:
+    """Raise ``CropMismatchError`` unless the calibration's crop, relative to its image size, is the model's
+    (``lyrn.crop`` of ``lyrn.full_size``) within one pixel: the network only knows the view it was trained
+    on, so a different crop is a different camera setup, not a setting to override."""
+    sx, sy = meta.full_size[0] / calib.image_size[0], meta.full_size[1] / calib.image_size[1]
+    mapped = (calib.crop[0] * sx, calib.crop[1] * sy, calib.crop[2] * sx, calib.crop[3] * sy)
+    if max(abs(a - b) for a, b in zip(mapped, meta.crop, strict=True)) > 1.0 or abs(sx - sy) > 0.02 * sx:
+        raise CropMismatchError(
+            f"the calibration's crop {list(calib.crop)} of a {calib.image_size[0]}x{calib.image_size[1]} "
+            f"frame is not the model's crop {list(meta.crop)} of {meta.full_size[0]}x{meta.full_size[1]}: "
+            "recalibrate with the model's crop or train a model for this view"
+        )
+
+
 def run_robot(
     robot: str, camera: str, calibration: str, model: str, threads: int = 2, max_time: float = 30.0
 ) -> dict:
     from lyrn_runtime.calibration_file import load as load_calibration
     from lyrn_runtime.camera import OpenCVCamera
     from lyrn_runtime.policy import Policy
-    from lyrn_runtime.preprocess import CropResize
+    from lyrn_runtime.robot import connect, parse_url
 
-    if not robot.startswith("ur-rtde://") or len(robot) <= len("ur-rtde://"):
-        raise click.BadParameter(f"expected ur-rtde://HOST, got {robot!r}", param_hint="--robot")
+    url = parse_url(robot)  # RobotURLError (one line in the CLI) before anything connects
     calib = load_calibration(calibration)
     policy = Policy.load(model, threads=threads, control=None)
-    policy.crop_resize = CropResize(calib.crop, calib.image_size, policy.meta.input_size)
-    try:
-        from lyrn_runtime.robot import connect, parse_url
-    except ImportError as e:
-        raise click.ClickException(
-            f"real-robot support is unavailable ({e}); pip install 'lyrn[rtde]'"
-        ) from e
-    try:
-        conn = connect(robot)
-    except Exception as e:
-        raise click.ClickException(f"cannot connect to {robot}: {e}") from e
-    ctrl, recv, grip = (
-        (tuple(conn) + (None, None, None))[:3]
-        if isinstance(conn, tuple)
-        else (conn.control, conn.receive, getattr(conn, "gripper", None))
-    )
+    check_crop(policy.meta, calib)
+    ctrl, recv = connect(robot)  # RobotConnectionError names the host
     cam = OpenCVCamera(camera)
     try:
-        cfg = LoopConfig(period=1.0 / float(parse_url(robot).frequency), max_time=max_time)
-        with LoopRunner(ctrl, recv, cam, policy, gripper=grip, config=cfg) as runner:
+        cfg = LoopConfig(period=1.0 / float(url.frequency), max_time=max_time)
+        with LoopRunner(ctrl, recv, cam, policy, gripper=None, config=cfg) as runner:
             res = runner.run()
     finally:
         cam.close()

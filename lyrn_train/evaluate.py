@@ -19,10 +19,10 @@ import click
 import numpy as np
 import torch
 
+from lyrn_runtime.model_meta import IOC_THRESHOLD  # the runtime's, written into every model
 from lyrn_train.dataset import LyrnDataset
 from lyrn_train.loss import DELTA_MIN, LossConfig, TrainStep, differential_residuals
 
-IOC_THRESHOLD = 0.6  # the runtime's threshold (ONNX metadata lyrn.ioc_threshold)
 MRE_EPS = 1e-3
 #: target-V bin edges of ``V_by_bin`` (the shaped cLf: 1e-4 ~ the convergence test, 1e-2 ~ 5-8 cm out)
 V_BIN_EDGES = (0.0, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1, float("inf"))

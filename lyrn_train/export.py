@@ -28,7 +28,7 @@ import click
 import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_bytes
-from lyrn_runtime.model_meta import ModelMeta, stamp_digest
+from lyrn_runtime.model_meta import IOC_THRESHOLD, ModelMeta, stamp_digest
 from lyrn_runtime.policy import Policy
 
 PARITY_TOL = 1e-4
@@ -46,10 +46,9 @@ def make_meta(
 ) -> ModelMeta:
     """The metadata of a model of ``preset`` trained with ``config`` (a checkpoint's ``config``)."""
     from calibration.io import load as load_calibration
-    from lyrn_runtime.control import ControlConfig
+    from lyrn_runtime.control import MOMENTUM_ETA
     from lyrn_runtime.kinematics import T_FLANGE_TCP
     from lyrn_runtime.lyapunov import DEFAULT_CLF
-    from lyrn_runtime.model_meta import IOC_THRESHOLD
 
     config = config or {}
     ds = config.get("dataset", {}) or {}
@@ -70,7 +69,7 @@ def make_meta(
         channel_order="RGB",
         normalisation="imagenet mean/std inside graph; input /255",
         ioc_threshold=IOC_THRESHOLD,
-        momentum_eta=ControlConfig.eta,
+        momentum_eta=MOMENTUM_ETA,
         config_digest=config_digest(config),
         lambda_diff=float(lam),
         T_flange_tcp=np.asarray(T_FLANGE_TCP, float),
@@ -228,7 +227,7 @@ def table1_metrics(pred: dict, samples: dict) -> dict:
     return {
         "mae_V": float(np.mean(np.abs(pred["V"][obj] - V_cell[obj]))) if obj.any() else float("nan"),
         "mae_u": float(np.mean(np.abs(pred["u"][obj] - u_cell[obj]))) if obj.any() else float("nan"),
-        "ioc_acc@0.6": float(np.mean((pred["ioc"] > 0.6) == (samples["ioc"] > 0.6))),
+        "ioc_acc@0.6": float(np.mean((pred["ioc"] > IOC_THRESHOLD) == (samples["ioc"] > IOC_THRESHOLD))),
     }
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lyrn_runtime.model_meta import IOC_THRESHOLD
+
 PALETTE = [(66, 135, 245), (245, 96, 66), (80, 200, 120), (230, 200, 40), (180, 80, 220)]  # BGR
 
 
@@ -49,10 +51,11 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
         cv2.line(big, (0, x), (S_in * scale, x), (200, 200, 200), 1)
     for r in range(G):
         for c in range(G):
-            if s["ioc"][r, c] > 0.6:
+            if s["ioc"][r, c] > IOC_THRESHOLD:
                 cv2.circle(big, (int((c + 0.5) * cs), int((r + 0.5) * cs)), 3, (255, 255, 255), -1)
     panel = np.full((big.shape[0], 260, 3), 30, np.uint8)
-    lines = [f"q = {np.round(s['q'], 2).tolist()}", f"followed: {int(s['followed'])}", "dots: IoC > 0.6", ""]
+    lines = [f"q = {np.round(s['q'], 2).tolist()}", f"followed: {int(s['followed'])}",
+             f"dots: IoC > {IOC_THRESHOLD:g}", ""]
     for k in range(int(s["n_instances"])):
         V, u = float(s["V"][k]), np.abs(s["u"][k]).max()
         lines.append(f"mug {k}: V={V:.4f}  |u|max={u:.3f}")

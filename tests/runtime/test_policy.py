@@ -321,3 +321,28 @@ def test_blocked_motion_recovery_lifts_hovers_then_resumes():
         ControlConfig(hover_frames=-1)
     with pytest.raises(ValueError, match="stall_follow"):
         ControlConfig(stall_follow=1.5)
+
+
+def test_momentum_precedence_explicit_config_over_model_metadata():
+    """ControlConfig.eta None (the default) takes the model's lyrn.momentum_eta; an explicit eta wins."""
+    from lyrn_runtime.control import MOMENTUM_ETA
+
+    meta = make_meta(momentum_eta=0.3)
+    assert Policy(meta).control.eta == 0.3
+    assert Policy(meta, control=ControlConfig(gain=1.5)).control.eta == 0.3
+    assert Policy(meta, control=ControlConfig(eta=0.8)).control.eta == 0.8
+    assert ControlConfig().eta is None and MOMENTUM_ETA == 0.6
+    with pytest.raises(ValueError, match="eta"):
+        ControlConfig(eta=1.0)
+
+
+def test_a_calibration_crop_that_is_not_the_models_is_an_error():
+    from types import SimpleNamespace
+
+    from lyrn_runtime.run import CropMismatchError, check_crop
+
+    meta = make_meta()  # crop (256, 0, 768, 768) of 1280x768
+    check_crop(meta, SimpleNamespace(crop=(256, 0, 768, 768), image_size=(1280, 768)))
+    check_crop(meta, SimpleNamespace(crop=(128, 0, 384, 384), image_size=(640, 384)))  # same view, half scale
+    with pytest.raises(CropMismatchError, match="not the model's crop"):
+        check_crop(meta, SimpleNamespace(crop=(200, 0, 768, 768), image_size=(1280, 768)))
