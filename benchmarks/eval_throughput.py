@@ -3,17 +3,19 @@
 .venv/bin/python benchmarks/eval_throughput.py --model exports/lyrn-edge.onnx --trajectories 8
 
 Runs the first N trajectories of a protocol (default table3) through ``lyrn_train.closed_loop.Evaluator``
-in one process, each once with full frames (``Evaluator.crop_only = False``: the frame at
-``network_render_scale``, cropped and resized by the policy) and once with crop-only frames
-(``lyrn_runtime/sim/camera.py``), alternating which goes first so that a change of machine load falls on
-both. Prints wall seconds per trajectory of each, their ratio, the time per rendered frame and the
-per-trajectory outcomes (the two may differ: closed-loop outcomes are sensitive to small image changes).
+in one process, each in three modes: ``drawn`` (full frames with the parked bodies drawn, the renderer
+without ``SimScene._hide_parked``), ``full`` (``Evaluator.crop_only = False``: the frame at
+``network_render_scale``, cropped and resized by the policy) and ``crop`` (crop-only frames,
+``lyrn_runtime/sim/camera.py``), rotating the order so that a change of machine load falls on all three.
+Prints wall seconds per trajectory and per policy frame of each, the ratios to ``crop``, the time per
+rendered frame and the outcomes (they may differ: a closed loop amplifies small image changes).
 """
 
 from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager
 
 import click
 import numpy as np
@@ -27,6 +29,23 @@ def _render_ms(camera, cr, crop_only: bool, n: int = 30) -> float:
     return (time.perf_counter() - t0) / n * 1e3
 
 
+MODES = ("drawn", "full", "crop")
+
+
+@contextmanager
+def _parked_drawn(on: bool):
+    """With ``on``, reset leaves the parked bodies opaque (the renderer before they were hidden)."""
+    from lyrn_runtime.sim.scene import SimScene
+
+    hide = SimScene._hide_parked
+    if on:
+        SimScene._hide_parked = lambda self: None
+    try:
+        yield
+    finally:
+        SimScene._hide_parked = hide
+
+
 @click.command()
 @click.option("--model", type=click.Path(exists=True, dir_okay=False), default="exports/lyrn-edge.onnx",
               show_default=True, help="ONNX model (from 'lyrn export').")
@@ -35,40 +54,44 @@ def _render_ms(camera, cr, crop_only: bool, n: int = 30) -> float:
               help="The protocol's first N trajectories.")
 @click.option("--threads", type=int, default=1, show_default=True, help="onnxruntime threads.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
-              help="Write the timings and outcomes (s) here.")
+              help="Write the timings (s) and outcomes here.")
 def main(model, protocol, n, threads, json_path):
     from lyrn_train.closed_loop import PROTOCOLS, Evaluator, trajectories
 
     ev = Evaluator(model, False, PROTOCOLS[protocol], threads=threads)
-    wall = {False: [], True: []}
-    ok = {False: [], True: []}
-    frames = {False: 0, True: 0}
+    wall = {m: [] for m in MODES}
+    ok = {m: [] for m in MODES}
+    frames = {m: [] for m in MODES}
     for i, tr in enumerate(trajectories(PROTOCOLS[protocol])[:n]):
-        for crop_only in (i % 2 == 0, i % 2 == 1):  # alternate the order
-            ev.crop_only = crop_only
-            t0 = time.monotonic()
-            r = ev.run(tr)
-            wall[crop_only].append(time.monotonic() - t0)
-            ok[crop_only].append(bool(r.success))
-            frames[crop_only] += r.frames
-        print(f"#{tr.index} mugs {tr.n_mugs}: full {wall[False][-1]:.2f} s ({ok[False][-1]}), "
-              f"crop {wall[True][-1]:.2f} s ({ok[True][-1]})", flush=True)
+        for mode in MODES[i % 3 :] + MODES[: i % 3]:  # rotate the order
+            ev.crop_only = mode == "crop"
+            with _parked_drawn(mode == "drawn"):
+                t0 = time.monotonic()
+                r = ev.run(tr)
+                wall[mode].append(time.monotonic() - t0)
+            ok[mode].append(bool(r.success))
+            frames[mode].append(r.frames)
+        print(f"#{tr.index} mugs {tr.n_mugs}: " + ", ".join(
+            f"{m} {wall[m][-1]:.2f} s {frames[m][-1]} frames ({ok[m][-1]})" for m in MODES), flush=True)
     cam, cr = ev.scene.camera, ev.crop_resize
     ms = {c: float(np.median([_render_ms(cam, cr, c) for _ in range(3)])) for c in (False, True)}
-    s_full, s_crop = (float(np.mean(wall[c])) for c in (False, True))
-    print(f"{n} trajectories ({protocol}), 1 process: full frame {s_full:.2f} s/trajectory, crop-only "
-          f"{s_crop:.2f} s/trajectory, ratio {s_full / s_crop:.2f}x; frame render {ms[False]:.1f} ms "
-          f"against {ms[True]:.1f} ms; successes {sum(ok[False])} against {sum(ok[True])}, "
-          f"{sum(a != b for a, b in zip(ok[False], ok[True], strict=True))} discordant")
+    per_traj = {m: float(np.mean(wall[m])) for m in MODES}
+    per_frame = {m: 1e3 * sum(wall[m]) / sum(frames[m]) for m in MODES}
+    print(f"{n} trajectories ({protocol}), 1 process, s/trajectory: " + ", ".join(
+        f"{m} {per_traj[m]:.2f}" for m in MODES) + "; ms/frame: " + ", ".join(
+        f"{m} {per_frame[m]:.1f}" for m in MODES))
+    print("ratios to crop, per trajectory: " + ", ".join(
+        f"{m} {per_traj[m] / per_traj['crop']:.2f}x" for m in MODES[:2]) + "; per frame: " + ", ".join(
+        f"{m} {per_frame[m] / per_frame['crop']:.2f}x" for m in MODES[:2]))
+    print(f"frame render: full {ms[False]:.1f} ms, crop {ms[True]:.1f} ms; successes " + ", ".join(
+        f"{m} {sum(ok[m])}" for m in MODES) + f"; full/crop discordant: "
+        f"{sum(a != b for a, b in zip(ok['full'], ok['crop'], strict=True))}")
     if json_path:
         from lyrn_runtime.atomic import atomic_write_text
 
-        out = {"protocol": protocol, "model": model, "trajectories": n,
-               "s_per_trajectory": {"full": s_full, "crop": s_crop}, "ratio": s_full / s_crop,
-               "render_ms": {"full": ms[False], "crop": ms[True]},
-               "frames": {"full": frames[False], "crop": frames[True]},
-               "wall_s": {"full": wall[False], "crop": wall[True]},
-               "success": {"full": ok[False], "crop": ok[True]}}
+        out = {"protocol": protocol, "model": model, "trajectories": n, "s_per_trajectory": per_traj,
+               "ms_per_frame": per_frame, "render_ms": {"full": ms[False], "crop": ms[True]},
+               "frames": frames, "wall_s": wall, "success": ok}
         atomic_write_text(json_path, json.dumps(out, indent=1) + "\n")
 
 

@@ -21,8 +21,9 @@ rendered image and its resize a same-size copy. Against the full frame rendered 
 other (1.9-3.4): TinyRenderer does not antialias, and both are resamplings of the same view. A 2x
 supersampled crop matches a full-resolution render better (1.2 against 3.1) but costs twice the 128 px
 render; it is not used. TinyRenderer's cost grows with the pixel count (16,384 px against 30,016 at the
-full frame's 224x134), so the crop-only frame renders in about half the time (tests/sim/test_crop_render.py
-holds the image and network-output tolerances, benchmarks/eval_throughput.py the closed-loop timing).
+full frame's 224x134): a crop-only frame renders in 6.8-8.3 ms against 11.3-12.8 ms, and a closed-loop
+frame, physics and inference included, costs 1.2-1.25x less (benchmarks/eval_throughput.py);
+tests/sim/test_crop_render.py holds the image and network-output tolerances.
 """
 
 from __future__ import annotations
