@@ -100,6 +100,15 @@ class ControlConfig:
     # least progress_commanded rad while V_hat did not fall by progress_drop of its value and stayed above
     # v_settle: a finger on the rim, whose small commands (~0.045 rad/s) the blocked test above ignores.
     # progress_frames = 0 turns it off.
+    # No motion without evidence: the followed cluster counts as a target only when it holds at least
+    # evidence_cells cells with IoC >= evidence_ioc, and motion starts only after confirm_frames consecutive
+    # frames with such a target (from rest or after losing it). Measured on the shipped model: the followed
+    # cluster on simulator frames with mugs holds a median 9 cells above 0.9 (5th percentile 2); on frames
+    # of the same scenes without mugs 0 (95th percentile 2) and on uniform-noise frames 0 (95th 1), while
+    # 29 noise cells pass IoC > 0.6. evidence_cells = 0 and confirm_frames = 1: the paper's rule.
+    evidence_cells: int = 0  # cells
+    evidence_ioc: float = 0.9
+    confirm_frames: int = 1  # frames
     progress_frames: int = 0  # frames (0: off)
     progress_commanded: float = 0.015  # rad
     progress_drop: float = 0.1  # dimensionless fraction of V_hat
@@ -161,6 +170,12 @@ class ControlConfig:
                 f"hover_release >= 0, got {self.stall_commanded}, {self.stall_follow}, {self.lift_speed}, "
                 f"{self.hover_release}"
             )
+        for name, lo in (("evidence_cells", 0), ("confirm_frames", 1)):
+            v = getattr(self, name)
+            if int(v) != v or not lo <= v <= 1000:
+                raise ValueError(f"{name} must be an integer in [{lo}, 1000], got {v!r}")
+        if not 0.0 < self.evidence_ioc < 1.0:
+            raise ValueError(f"evidence_ioc must be in (0, 1), got {self.evidence_ioc}")
         if int(self.progress_frames) != self.progress_frames or not 0 <= self.progress_frames <= 1000:
             raise ValueError(f"progress_frames must be an integer in [0, 1000], got {self.progress_frames!r}")
         if not (0.0 < self.progress_commanded < 10.0 and 0.0 < self.progress_drop < 1.0):

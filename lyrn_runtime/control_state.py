@@ -25,6 +25,8 @@ class ControlState:
         self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
         self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
         self.motion = MotionWindow(self.control)  # blocked-motion and progress tests (recovery.py)
+        self.evident = 0  # consecutive frames with an evident target (ControlConfig.confirm_frames)
+        self.confirmed = False  # motion started on a confirmed target (until it is lost)
         self.lift_left = 0  # frames of lifting left
         self.hover_left = 0  # frames of no-descent tracking left after the lift
 
@@ -37,15 +39,24 @@ class ControlState:
         self.u_bar, self.qd_prev = np.zeros(6), np.zeros(6)
         return Command(qd=np.zeros(6), clf=clf, status=Status.CONVERGED, u_hat=u_hat, reason=reason, **kw)
 
-    def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None, **kw) -> Command:
+    def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None,
+                why_none: str = "no cell above the IoC threshold", **kw) -> Command:
+        """One control-law step towards ``u_hat`` (or a decay without a target, ``why_none`` saying why).
+        A target is followed only once it has been evident for ``confirm_frames`` frames in a row."""
         cfg = self.control
+        self.evident = self.evident + 1 if u_hat is not None else 0
+        if u_hat is not None and not self.confirmed:
+            if self.evident < cfg.confirm_frames:
+                u_hat = None
+                why_none = f"target not confirmed yet ({self.evident}/{cfg.confirm_frames} frames)"
+            else:
+                self.confirmed = True
         if u_hat is None:
+            self.confirmed = self.confirmed and self.evident > 0
             self.n_below = self.n_settled = 0
             qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
             self.qd_prev = qd
-            return Command(
-                qd=qd, clf=None, status=Status.NO_TARGET, reason="no cell above the IoC threshold", **kw
-            )
+            return Command(qd=qd, clf=None, status=Status.NO_TARGET, reason=why_none, **kw)
         self.n_below = self.n_below + 1 if cfg.v_converged > 0.0 and clf < cfg.v_converged else 0
         if self.n_below >= cfg.k_converged:
             return self._converged(u_hat, clf, f"V < {cfg.v_converged:g} for {self.n_below} frames", **kw)

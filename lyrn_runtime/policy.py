@@ -268,6 +268,11 @@ class Policy:
         dV = (V_perturbed[:, r, c].mean(axis=1) - V[r, c].mean()) / self.grad_step  # (6,)
         return control_from_value_gradient(q, dV, self.T_flange_tcp)
 
+    def _confident_cells(self, sel: Selection, ioc: np.ndarray) -> int:
+        """Cells of the chosen cluster with IoC >= ``control.evidence_ioc`` (the evidence rule)."""
+        cells = sel.cells[sel.labels == sel.chosen]
+        return int(np.count_nonzero(ioc[cells[:, 0], cells[:, 1]] >= self.control.evidence_ioc))
+
     def postprocess(self, ioc: np.ndarray, V: np.ndarray, u: np.ndarray, dt: float | None = None,
                     V_perturbed: np.ndarray | None = None, q: np.ndarray | None = None) -> Command:
         """Network outputs of one frame (ioc (S,S), V (S,S), u (S,S,6)) -> ``Command``, updating the momentum.
@@ -304,8 +309,14 @@ class Policy:
             cells=sel.cells,
             labels=sel.labels,
         )
-        if sel.chosen is None:
-            cmd = self._state.advance(None, None, dt, **extra)
+        weak = (sel.chosen is not None and c.evidence_cells > 0
+                and self._confident_cells(sel, ioc) < c.evidence_cells)
+        if sel.chosen is None or weak:
+            why = "no cell above the IoC threshold"
+            if weak:
+                why = (f"no confident target: fewer than {c.evidence_cells} cells with IoC >= "
+                       f"{c.evidence_ioc:g} in the followed cluster")
+            cmd = self._state.advance(None, None, dt, why_none=why, **extra)
         else:
             u_hat = sel.cluster_u[sel.chosen].copy()
             if V_perturbed is not None and q is not None:
