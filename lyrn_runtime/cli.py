@@ -32,6 +32,7 @@ _COMMANDS = {
 _EVALUATE = {
     "offline": ("lyrn_train.evaluate:offline_cmd", "Table I metrics of a checkpoint on a dataset."),
     "closed-loop": ("lyrn_train.closed_loop:closed_loop_cmd", "Table III protocol in the simulator."),
+    "compare": ("lyrn_train.compare:compare_cmd", "Paired comparison of two closed-loop results (McNemar)."),
     "frames": ("lyrn_train.frame_check:frames_cmd", "Share of no_target steps on frames without a mug."),
     "faults": (
         "lyrn_train.faults:faults_cmd",

@@ -60,6 +60,7 @@ from lyrn_train.sampling import (
     sample_start_q,
     scene_seed,
 )
+from lyrn_train.stats import wilson_interval
 
 MRE_EPS = 1e-3  # paper IV-C
 
@@ -585,6 +586,7 @@ def aggregate(results: list[dict]) -> dict:
             "trajectories": len(rs),
             "successes": sum(r["success"] for r in rs),
             "GSS_percent": 100.0 * sum(r["success"] for r in rs) / len(rs),
+            "GSS_ci95": wilson_interval(sum(r["success"] for r in rs), len(rs)),
             "V_mae": fw("V_mae"),
             "u_mae": fw("u_mae"),
             "V_mre": fw("V_mre"),
@@ -614,19 +616,24 @@ def _f(v, fmt="{:.3f}"):
     return "-" if v is None else fmt.format(v)
 
 
+def _ci(b: dict) -> str:
+    lo, hi = b.get("GSS_ci95") or wilson_interval(b["successes"], b["trajectories"])
+    return f"{lo:.1f}-{hi:.1f}"
+
+
 def markdown_table(summary: dict, title: str) -> str:
     rows = [
         f"### {title}",
         "",
-        "| # objs | MAE V | MAE u | MRE V | MRE u | GSS (%) | trajectories | t converge (s, median) "
-        "| target switches (mean) | protective stops | no_target frames (mean) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| # objs | MAE V | MAE u | MRE V | MRE u | GSS (%) | 95 % CI | trajectories "
+        "| t converge (s, median) | target switches (mean) | protective stops | no_target frames (mean) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     blocks = list(summary["per_mug_count"].items()) + [("All", summary["overall"])]
     for name, b in blocks:
         rows.append(
             f"| {name} | {_f(b['V_mae'], '{:.4f}')} | {_f(b['u_mae'])} | {_f(b['V_mre'], '{:.2f}')} | "
-            f"{_f(b['u_mre'], '{:.2f}')} | {b['GSS_percent']:.1f} | {b['trajectories']} | "
+            f"{_f(b['u_mre'], '{:.2f}')} | {b['GSS_percent']:.1f} | {_ci(b)} | {b['trajectories']} | "
             f"{_f(b['time_to_converge_median_s'], '{:.2f}')} | {_f(b['target_switches_mean'], '{:.2f}')} | "
             f"{b['protective_stops']} | {_f(b['no_target_frames_mean'], '{:.1f}')} |"
         )

@@ -36,3 +36,21 @@ def test_mcnemar_counts_and_p_value_match_the_binomial_test():
     assert same.p_value == 1.0 and "+0.0 points" in same.line()
     with pytest.raises(ValueError, match="same trajectories"):
         mcnemar([True], [True, False])
+
+
+def test_compare_pairs_two_result_files_by_index(tmp_path):
+    import json
+
+    from lyrn_train.compare import compare
+
+    def write(name, wins):
+        p = tmp_path / name
+        p.write_text(json.dumps({"trajectories": [{"index": i, "success": w} for i, w in enumerate(wins)]}))
+        return str(p)
+
+    a = write("a.json", [True, True, False, False, True])
+    b = write("b.json", [True, False, True, True])  # index 4 missing: not paired
+    r = compare(a, b)
+    assert r["paired_trajectories"] == 4 and r["a_only"] == [1] and r["b_only"] == [2, 3]
+    assert r["difference_points"] == pytest.approx(25.0)
+    assert r["mcnemar_p"] == pytest.approx(binomtest(1, 3, 0.5).pvalue)
