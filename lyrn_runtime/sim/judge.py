@@ -47,11 +47,11 @@ class JudgeConfig:
     """Thresholds of the grasp judge (metres, degrees, seconds).
 
     ``max_tilt_deg`` = 20: a mug (inner radius 0.040 m) filled to 1.5 cm below its rim spills past
-    atan(0.015 / 0.040) = 20.6 deg, while a mug held in the paper's inner grasp stays within a few
-    degrees of upright, so 20 deg separates a grasp from a mug swinging on the fingers. ``min_lift`` = 5 cm
-    of the 10 cm lift, the paper's success criterion. ``contact_distance``: a finger touches the mug when
-    a contact point is closer than this (a pressing finger sits at about -1e-5 m; the solver's speculative
-    points lie 0.1-1 mm apart)."""
+    atan(0.015 / 0.040) = 20.6 deg; held in the paper's inner grasp the mug tilts at most 0.5 deg in the
+    oracle's grasps and 11.8 deg in edge-dagger4's (the first 40 Table III trajectories), so 20 deg passes
+    every one of those with a margin. ``min_lift`` = 5 cm of the 10 cm lift, the paper's success criterion.
+    ``contact_distance``: a finger touches the mug when a contact point is closer than this (a pressing
+    finger sits at about -1e-5 m; the solver's speculative points lie 0.1-1 mm apart)."""
 
     min_lift: float = 0.05  # m, mug bottom above the table
     max_tilt_deg: float = 20.0  # deg, mug axis from the vertical
