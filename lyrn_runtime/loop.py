@@ -10,8 +10,8 @@ interfaces or ``lyrn_runtime.sim.rtde``'s can be passed.
 The arm is stopped (``speedStop``) on any exception, on a stale or missing frame, on a ``stopped``
 policy command, on timeout and on exit (the runner is a context manager). On ``converged`` it stops,
 opens the gripper inside the cavity (``gripper.open()``; the paper's inner grasp), then lifts the tcp
-``lift_height`` straight up: Cartesian ``speedJ`` along the tcp's -z axis (the goal z points down into
-the mug) through the body Jacobian, re-evaluated every period, so the watchdog keeps being kicked and
+``grasp_lift_height`` straight up: Cartesian ``speedJ`` along the tcp's -z axis (the goal z points down
+into the mug) through the body Jacobian, re-evaluated every period, so the watchdog keeps being kicked and
 no IK is needed. Success is the caller's to judge (``judge``).
 
 Clocks: wall time is ``time.monotonic()``; robot time is ``rtde_r.getTimestamp()`` (simulated time in
@@ -45,8 +45,8 @@ class LoopConfig:
     stop_deceleration: float = 10.0  # rad/s^2, speedStop's argument
     grasp: bool = True  # on converged: open the gripper inside the cavity and lift
     gripper_settle: float = 0.5  # s of robot time (periods) after gripper.open() before lifting
-    lift_height: float = 0.10  # m, along the tcp -z axis (up)
-    lift_speed: float = 0.05  # m/s, Cartesian speed of the lift
+    grasp_lift_height: float = 0.10  # m, along the tcp -z axis (up)
+    grasp_lift_speed: float = 0.05  # m/s, Cartesian speed of the post-grasp lift (not the recovery's)
     hold_time: float = 0.5  # s of robot time to hold after the lift before judging
     frozen_frames: int = 10  # identical new frames while the tool moves: the camera is frozen (stop)
     frozen_motion: float = 0.02  # m of tcp motion that must change the image
@@ -60,8 +60,8 @@ class LoopConfig:
             ("speedj_acceleration", self.speedj_acceleration, 0.01, 40.0, "rad/s^2"),
             ("stop_deceleration", self.stop_deceleration, 0.01, 40.0, "rad/s^2"),
             ("gripper_settle", self.gripper_settle, 0.0, 10.0, "s"),
-            ("lift_height", self.lift_height, 0.0, 0.5, "m"),
-            ("lift_speed", self.lift_speed, 1e-3, 0.5, "m/s"),
+            ("grasp_lift_height", self.grasp_lift_height, 0.0, 0.5, "m"),
+            ("grasp_lift_speed", self.grasp_lift_speed, 1e-3, 0.5, "m/s"),
             ("hold_time", self.hold_time, 0.0, 10.0, "s"),
         ]
         for name, v, lo, hi, unit in checks:
@@ -307,11 +307,11 @@ class LoopRunner:
             c.waitPeriod(t_cycle)
 
     def _lift_qd(self) -> np.ndarray:
-        """Joint velocities moving the tcp along its own -z at ``lift_speed`` (body twist (omega, v)),
+        """Joint velocities moving the tcp along its own -z at ``grasp_lift_speed`` (body twist (omega, v)),
         ramped from the previous lift command at ``QDD_MAX`` per control period."""
         q = np.asarray(self.r.getActualQ(), float)
         J = body_jacobian(q, self.tcp)
-        twist = np.array([0.0, 0.0, 0.0, 0.0, 0.0, -self.config.lift_speed])
+        twist = np.array([0.0, 0.0, 0.0, 0.0, 0.0, -self.config.grasp_lift_speed])
         qd = np.linalg.lstsq(J, twist, rcond=None)[0]
         m = float(np.max(np.abs(qd) / QD_MAX))
         qd = qd / m if m > 1.0 else qd
@@ -325,7 +325,7 @@ class LoopRunner:
             raise Refused("gripper.open() refused; the grasp did not happen")
         self._hold(cfg.gripper_settle, what="gripper settle")
         self._lift_prev = np.zeros(6)
-        self._hold(cfg.lift_height / cfg.lift_speed, self._lift_qd, what="lift")
+        self._hold(cfg.grasp_lift_height / cfg.grasp_lift_speed, self._lift_qd, what="lift")
         self.stop()
         self._stopped = False
         self._hold(cfg.hold_time, what="hold after the lift")

@@ -271,8 +271,8 @@ class FaultInjection:
             tcp = self.state["tcp"]
             rise = float(forward_kinematics(np.asarray(res.q_end), tcp)[2, 3]
                          - forward_kinematics(np.asarray(res.q_final), tcp)[2, 3])
-        lift_height = ep.config.lift_height
-        false_grasp = bool(res.grasped and (rise is None or rise < MIN_RISE * lift_height))
+        grasp_lift_height = ep.config.grasp_lift_height
+        false_grasp = bool(res.grasped and (rise is None or rise < MIN_RISE * grasp_lift_height))
         return {
             "fault": asdict(self.fault),
             "fired": bool(self.state.get("fired")),  # the fault happened before the trajectory ended

@@ -199,7 +199,7 @@ def test_the_lift_ramps_within_the_acceleration_limit():
 
     r = Recording()
     r.q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
-    res, _ = _run_with(r, ["converged"], lift_height=0.02)
+    res, _ = _run_with(r, ["converged"], grasp_lift_height=0.02)
     assert res.grasped
     sent = np.array(r.sent)
     steps = np.abs(np.diff(sent, axis=0))
