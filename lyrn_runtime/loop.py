@@ -38,7 +38,7 @@ class LoopConfig:
     """Loop parameters, validated on construction (bounds and units in the messages)."""
 
     period: float = 0.002  # s, control period (500 Hz; a CB3 runs 125 Hz = 0.008)
-    max_time: float = 30.0  # s of robot time before giving up (timeout)
+    max_time: float = 20.0  # s of robot time before giving up (timeout); `lyrn run` uses it too
     watchdog_hz: float = 10.0  # Hz, setWatchdog(min_frequency): the robot stops if not kicked this often
     frame_max_age: float = 0.1  # s, a frame older than this (or none) stops the arm
     speedj_acceleration: float = 8.0  # rad/s^2, speedJ's acceleration argument

@@ -146,7 +146,7 @@ def run_sim(
     gui: bool = False,
     calibration: str | None = None,
     threads: int = 2,
-    max_time: float = 20.0,
+    max_time: float = LoopConfig.max_time,
     render_scale: float | None = None,
     control: ControlConfig | None = None,
     scene=None,
@@ -249,7 +249,8 @@ def check_crop(meta, calib) -> None:
 
 
 def run_robot(
-    robot: str, camera: str, calibration: str, model: str, threads: int = 2, max_time: float = 30.0
+    robot: str, camera: str, calibration: str, model: str, threads: int = 2,
+    max_time: float = LoopConfig.max_time,
 ) -> dict:
     from lyrn_runtime.calibration_file import load as load_calibration
     from lyrn_runtime.camera import OpenCVCamera
@@ -298,7 +299,7 @@ def run_robot(
 )
 @click.option(
     "--max-time",
-    default=20.0,
+    default=LoopConfig.max_time,
     show_default=True,
     type=click.FloatRange(0.1, 3600),
     help="Give up after this many seconds of robot time.",
