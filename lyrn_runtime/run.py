@@ -3,8 +3,10 @@
 Simulator: a scene of 1-4 mugs from ``--seed``, a random start near home, the ONNX policy (``--model``)
 or the ground-truth cLf of the mug with the smallest V (``--oracle``), the ``LoopRunner`` at 500 Hz with
 the camera at 50 Hz, then a judge: success = the reach converged, the gripper opened in the cavity and
-the mug was lifted (its bottom >= 5 cm above the table after the hold). ``--video`` overlays the kept
-cells coloured by cluster (paper Fig. 1e), the followed cluster (thick outline) and the V trace.
+the mug was lifted (its bottom >= 5 cm above the table after the hold). ``--video`` writes the annotated
+video of ``lyrn_runtime.overlay.VideoOverlay``: the camera view with the kept cells coloured by cluster
+(paper Fig. 1e) and the followed one marked, a third-person view, a legend, and traces of the followed
+cluster's V and of max |qd| on the run's time axis.
 JSON keys: ``LoopResult.to_dict()`` plus ``judge`` (``pos_error_m``, ``axis_error_deg``, ``mug``,
 ``mug_height_m``, ``success``), ``mode``, ``seed``, ``mugs``, ``model``.
 """
@@ -12,8 +14,6 @@ JSON keys: ``LoopResult.to_dict()`` plus ``judge`` (``pos_error_m``, ``axis_erro
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import click
 import numpy as np
@@ -21,93 +21,10 @@ import numpy as np
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.errors import LyrnError
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
-from lyrn_runtime.policy import recovery_phase
+from lyrn_runtime.overlay import PALETTE, VideoOverlay  # noqa: F401  (re-exported: the run's video overlay)
 
-PALETTE = [
-    (60, 180, 75),
-    (230, 25, 75),
-    (255, 225, 25),
-    (0, 130, 200),
-    (245, 130, 48),
-    (145, 30, 180),
-    (70, 240, 240),
-    (240, 50, 230),
-    (210, 245, 60),
-    (250, 190, 212),
-]  # BGR-ish distinct colours
 #: The oracle's V is exact, so it may wait for a tighter convergence than the network's default.
 ORACLE_CONTROL = dict(v_converged=2e-5, k_converged=3, v_settle=0.0)  # the exact cLf never stalls
-
-
-class VideoOverlay:
-    """Collects annotated frames: kept cells by cluster, the followed cluster, a V trace; writes an mp4."""
-
-    def __init__(self, crop, full_size, grid: int, fps: float = 50.0, trace_h: int = 80):
-        self.crop, self.full_size, self.grid, self.fps, self.trace_h = crop, full_size, grid, fps, trace_h
-        self.frames: list[np.ndarray] = []
-        self.V: list[float] = []
-
-    def __call__(self, frame, cmd, q, t) -> None:
-        import cv2
-
-        img = frame.copy()
-        H, W = img.shape[:2]
-        sx, sy = W / self.full_size[0], H / self.full_size[1]
-        x0, y0, w, h = self.crop
-        cw, ch = w * sx / self.grid, h * sy / self.grid
-        cv2.rectangle(
-            img, (int(x0 * sx), int(y0 * sy)), (int((x0 + w) * sx), int((y0 + h) * sy)), (200, 200, 200), 1
-        )
-        for (r, c), lab in zip(cmd.cells, cmd.labels, strict=False):
-            p0 = (int(x0 * sx + c * cw), int(y0 * sy + r * ch))
-            p1 = (int(x0 * sx + (c + 1) * cw), int(y0 * sy + (r + 1) * ch))
-            col = PALETTE[int(lab) % len(PALETTE)]
-            thick = 2 if cmd.chosen is not None and lab == cmd.chosen else 1
-            cv2.rectangle(img, p0, p1, col, thick)
-            if thick == 2:
-                cv2.line(img, p0, p1, col, 1)
-        self.V.append(np.nan if cmd.clf is None else float(cmd.clf))
-        trace = np.zeros((self.trace_h, W, 3), np.uint8)
-        v = np.log10(np.clip(np.asarray(self.V, float), 1e-6, 10.0))
-        n = len(v)
-        xs = np.linspace(0, W - 1, max(n, 2))[:n] if n > 1 else np.zeros(1)
-        ys = (self.trace_h - 1) * (1.0 - (v + 6.0) / 7.0)
-        pts = [(int(x), int(y)) for x, y in zip(xs, ys, strict=False) if np.isfinite(y)]
-        for a, b in zip(pts[:-1], pts[1:], strict=False):
-            cv2.line(trace, a, b, (0, 255, 255), 1)
-        v = cmd.clf if cmd.clf is not None else float("nan")
-        label = f"t {t:5.2f}s {cmd.status} V {v:.2e} cells {cmd.n_cells}"
-        phase = recovery_phase(cmd)
-        if phase is not None:
-            label += f" | {phase}"
-        cv2.putText(trace, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
-        cv2.putText(
-            trace,
-            "log10 V (1e-6..10)",
-            (4, self.trace_h - 4),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.35,
-            (150, 150, 150),
-            1,
-        )
-        self.frames.append(np.vstack([img, trace]))
-
-    def write(self, path: str | os.PathLike) -> None:
-        """Write the mp4 atomically (temporary file in the same folder, then rename; mode 0644)."""
-        import cv2
-
-        from lyrn_runtime.atomic import atomic_path
-
-        if not self.frames:
-            return
-        H, W = self.frames[0].shape[:2]
-        with atomic_path(path, suffix=Path(path).suffix or ".mp4") as tmp:
-            vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (W, H))
-            if not vw.isOpened():
-                raise click.ClickException(f"OpenCV cannot write video {path}")
-            for f in self.frames:
-                vw.write(f)
-            vw.release()
 
 
 def sim_reach_probe(scene, tcp: np.ndarray):
@@ -182,7 +99,14 @@ def run_sim(
         if not crop_only:
             scene.camera.scale = render_scale or max(scene.camera.scale, 0.3)
         scale = input_size / crop[2] if crop_only else scene.camera.scale  # the frames' scale
-        overlay = VideoOverlay(crop, calib.image_size, grid) if video else None
+        overlay = None
+        if video:
+            from lyrn_runtime.sim.overview import overview_image
+
+            def view(size):
+                return overview_image(scene, size)
+
+            overlay = VideoOverlay(crop, calib.image_size, grid, overview=view)
         cfg = LoopConfig(period=ctrl.robot.period, max_time=max_time)
         tcp = policy.T_flange_tcp
         with LoopRunner(

@@ -13,16 +13,9 @@ def sim():
     pass
 
 
-def overview_image(scene, size: tuple[int, int]) -> np.ndarray:
-    """A third-person view (BGR) of the whole lab: arm, table, mugs, clutter, and the camera's place."""
-    p, c = scene.p, scene.client
-    W, H = size
-    view = p.computeViewMatrix([0.9, -1.3, 0.9], [0.0, -0.35, 0.15], [0, 0, 1], physicsClientId=c)
-    proj = p.computeProjectionMatrixFOV(50, W / H, 0.05, 6.0, physicsClientId=c)
-    _, _, rgba, _, _ = p.getCameraImage(
-        W, H, view, proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=c
-    )
-    return np.ascontiguousarray(np.asarray(rgba, np.uint8).reshape(H, W, 4)[:, :, 2::-1])
+def _seconds(t: float | None) -> str:
+    """``"4.63 s"`` (two decimals), ``"n/a"`` for None."""
+    return "n/a" if t is None else f"{t:.2f} s"
 
 
 @sim.command(help="Render the camera view (crop region drawn) and an overview side by side.")
@@ -55,6 +48,7 @@ def snapshot(mugs, clutter, seed, scale, calib_path, output):
     import cv2
 
     from lyrn_runtime.calibration_file import load
+    from lyrn_runtime.sim.overview import overview_image
     from lyrn_runtime.sim.scene import SimScene
 
     scene = SimScene(calib=load(calib_path) if calib_path else None)
@@ -136,7 +130,7 @@ def grasp_check(trials, seed, frequency, json_path):
     }
     click.echo(
         f"successes {n_ok}/{trials} ({100 * n_ok / trials:.0f}%), reached {summary['reached']}, "
-        f"median time to converge {summary['time_to_converge_s']['median']} s, "
+        f"median time to converge {_seconds(summary['time_to_converge_s']['median'])}, "
         f"protective stops {summary['protective_stops']}"
     )
     if json_path:
