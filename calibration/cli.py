@@ -171,6 +171,11 @@ def calibrate(
     flange (then lying on the table). Exactly one of --sim, --robot/--camera, --from-dir."""
     if ctx.invoked_subcommand is not None:
         return
+    if output and json_path and Path(output).resolve() == Path(json_path).resolve():
+        raise click.UsageError(
+            f"--json and -o/--output both name {output}: the summary would overwrite the calibration; "
+            "give two files (e.g. --json out/calib-summary.json -o out/calib.json)"
+        )
     modes = sum([bool(sim), robot is not None or camera is not None, from_dir is not None])
     if modes != 1:
         raise click.UsageError("choose exactly one of --sim, --robot URL --camera DEVICE, --from-dir DIR")

@@ -400,6 +400,12 @@ def datagen_cmd(ctx, scenes, samples_per_scene, preset, workers, seed, scenes_pe
         return
     if not out:
         raise click.UsageError("--out DIR is required")
+    n_val = DatagenConfig.val_every
+    if scenes < n_val:
+        raise click.UsageError(
+            f"--scenes {scenes} gives no validation scene (scene i is validation when i % {n_val} == "
+            f"{n_val - 1}; 'lyrn train' needs one): give --scenes >= {n_val}"
+        )
     cfg = DatagenConfig(
         preset=preset,
         scenes=scenes,

@@ -303,6 +303,7 @@ def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 
 @click.argument("ckpt", type=click.Path(exists=True, dir_okay=False))
 @click.option(
     "-o",
+    "--output",
     "--out",
     "out",
     required=True,

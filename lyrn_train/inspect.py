@@ -54,12 +54,13 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
             if s["ioc"][r, c] > IOC_THRESHOLD:
                 cv2.circle(big, (int((c + 0.5) * cs), int((r + 0.5) * cs)), 3, (255, 255, 255), -1)
     panel = np.full((big.shape[0], 260, 3), 30, np.uint8)
-    lines = [f"q = {np.round(s['q'], 2).tolist()}", f"followed: {int(s['followed'])}",
-             f"dots: IoC > {IOC_THRESHOLD:g}", ""]
+    grey = (230, 230, 230)
+    q = np.round(np.asarray(s["q"], float), 2).tolist()
+    lines = [(f"q[0:3] = {q[:3]} rad", grey), (f"q[3:6] = {q[3:]} rad", grey),
+             (f"followed: {int(s['followed'])}", grey), (f"dots: IoC > {IOC_THRESHOLD:g}", grey), ("", grey)]
     for k in range(int(s["n_instances"])):
         V, u = float(s["V"][k]), np.abs(s["u"][k]).max()
-        lines.append(f"mug {k}: V={V:.4f}  |u|max={u:.3f}")
-    for i, t in enumerate(lines):
-        col = PALETTE[(i - 4) % len(PALETTE)] if i >= 4 else (230, 230, 230)
-        cv2.putText(panel, t[:40], (8, 22 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, col, 1, cv2.LINE_AA)
+        lines.append((f"mug {k}: V={V:.4f}  |u|max={u:.3f} rad/s", PALETTE[k % len(PALETTE)]))
+    for i, (t, col) in enumerate(lines):
+        cv2.putText(panel, t, (8, 22 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, col, 1, cv2.LINE_AA)
     return np.concatenate([big, panel], 1)

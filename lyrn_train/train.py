@@ -440,6 +440,11 @@ def _default(name: str):
     help="Continue OUT/last.pt exactly (its config; the options given here override).",
 )
 @click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Start over in an OUT that already holds a run (its log.jsonl, last.pt and best.pt are removed).",
+)
+@click.option(
     "--seed",
     type=int,
     default=None,
@@ -502,8 +507,16 @@ def _default(name: str):
     default=None,
     help="Evaluate each epoch on the first N validation samples only.",
 )
-def train_cmd(out, resume, no_augment, **opts):
+def train_cmd(out, resume, overwrite, no_augment, **opts):
     """Train a LyRN network (paper IV-C) on a dataset; writes OUT/log.jsonl, OUT/last.pt, OUT/best.pt."""
+    if resume and overwrite:
+        raise click.UsageError("--resume continues the run in OUT, --overwrite starts over: give one")
+    held = run_files(out)
+    if held and not (resume or overwrite):
+        raise click.UsageError(
+            f"--out {out} already holds a run ({', '.join(p.name for p in held)}): give --resume to "
+            "continue it, --overwrite to start over, or a new --out folder"
+        )
     given = {k: v for k, v in opts.items() if v is not None and v != ()}
     if no_augment:
         given["augment"] = False
@@ -526,4 +539,23 @@ def train_cmd(out, resume, no_augment, **opts):
             raise click.UsageError("--data is required (unless --resume)")
         cfg = TrainConfig(**given, out=out)
     Path(out).mkdir(parents=True, exist_ok=True)
-    train(cfg, resume=resume)
+    if overwrite:
+        for p in held:
+            p.unlink(missing_ok=True)  # every rank of a distributed run gets here
+    rows = train(cfg, resume=resume)
+    click.echo(checkpoint_report(Path(out), rows))
+
+
+RUN_FILES = ("log.jsonl", "last.pt", "best.pt")
+
+
+def run_files(out: str | os.PathLike) -> list[Path]:
+    """The files of a training run already in ``out`` (``RUN_FILES`` that exist)."""
+    return [Path(out) / n for n in RUN_FILES if (Path(out) / n).exists()]
+
+
+def checkpoint_report(out: Path, rows: list[dict]) -> str:
+    """Where the checkpoints and the log are, with the epoch and validation score of ``best.pt``."""
+    best = [r for r in rows if r.get("best")]
+    about = f" (epoch {best[-1]['epoch']}, val score {best[-1]['val']['score']:.4f})" if best else ""
+    return f"checkpoints: {out / 'best.pt'}{about}, {out / 'last.pt'}; log: {out / 'log.jsonl'}"
