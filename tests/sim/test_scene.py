@@ -125,3 +125,32 @@ def test_mug_has_a_cavity(scene):
             )
     finally:
         p.removeBody(sphere, physicsClientId=scene.client)
+
+
+#: sha1 of the default scene's frames (``SceneConfig()`` and ``SceneConfig(randomize=False)``), rendered
+#: before the per-factor options existed: every option's default keeps the scene stream bit-identical
+GOLDEN_FRAMES = {
+    ("default", 11, None, None, "full"): "65bc40b72da8a2e4a71d87de2352dba063cfd8ec",
+    ("default", 11, None, None, "crop"): "96fbd8d0e031b2b76ab37b596520a0799bbfa842",
+    ("default", 2026, None, None, "full"): "e4bde20783d3144809cc976af445d3b3bc479c75",
+    ("default", 2026, None, None, "crop"): "db2869e756cbc50d4102c68d8c68642a720cd46b",
+    ("default", 5, 3, 5, "crop"): "d42b0cc5710946dc1fb2200b30248a7f34c0c9d7",
+    ("fixed", 5, 3, 5, "crop"): "56d379b9fa8055c06602ac8de8abde06fdfab319",
+}
+
+
+def test_default_scene_frames_are_bit_identical_to_the_golden_hashes():
+    import hashlib
+
+    from lyrn_runtime.preprocess import CropResize
+    from lyrn_runtime.sim.scene import SceneConfig, SimScene
+
+    for kind, cfg in (("default", SceneConfig()), ("fixed", SceneConfig(randomize=False))):
+        with SimScene(config=cfg) as s:
+            cr = CropResize(s.camera.calib.crop, s.camera.calib.image_size, 128)
+            for (k, seed, n_mugs, n_clutter, view), want in GOLDEN_FRAMES.items():
+                if k != kind:
+                    continue
+                s.reset(seed, n_mugs=n_mugs, n_clutter=n_clutter)
+                img = s.render(0.25) if view == "full" else s.camera.crop_frame(cr)
+                assert hashlib.sha1(img.tobytes()).hexdigest() == want, (kind, seed, view)
