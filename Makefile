@@ -22,7 +22,7 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check lyrn_runtime lyrn_train calibration tests benchmarks
 
-demo: $(STAMP)
+demo: $(STAMP)  # writes out/demo.mp4, out/demo.png and out/demo.json and prints where they are
 	$(BIN)/python -m lyrn_runtime.demo
 
 eval: $(STAMP)

@@ -319,7 +319,7 @@ class VideoOverlay:
     def _v_trace(self, i: int, w: int) -> np.ndarray:
         import cv2
 
-        title = f"V^ of the followed cluster (symlog axis, linear within +-{V_LINEAR:g})"
+        title = f"V^ of the followed cluster (symlog, linear for |V^| < {V_LINEAR:.0e})"
         img, box = self._trace_frame(w, title)
         allv = np.array([s.V for s in self.steps], float)
         fin = allv[np.isfinite(allv)]
@@ -329,7 +329,7 @@ class VideoOverlay:
         def y(v):
             return box[3] - (box[3] - box[1]) * (symlog(v) - lo) / (hi - lo)
 
-        for tick in (-1e-3, -1e-4, 0.0, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0):
+        for tick in (-1e-2, -1e-3, 0.0, 1e-3, 1e-2, 1e-1, 1.0, 10.0):
             if lo <= symlog(tick) <= hi:
                 yy = int(y(tick))
                 col = (120, 120, 120) if tick == 0 else (55, 55, 55)
@@ -343,7 +343,7 @@ class VideoOverlay:
                 col = (60, 60, 235) if v[k] < 0 or v[k - 1] < 0 else (40, 230, 240)
                 cv2.line(img, (int(xs[k - 1]), int(ys[k - 1])), (int(xs[k]), int(ys[k])), col, 2, cv2.LINE_AA)
         cv2.line(img, (int(xs[-1]), box[1]), (int(xs[-1]), box[3]), (200, 200, 200), 1)
-        cv2.putText(img, "red: V^ < 0", (w - 110, 15), FONT, 0.4, (60, 60, 235), 1, cv2.LINE_AA)
+        cv2.putText(img, "red: V^ < 0", (w - 95, 15), FONT, 0.4, (60, 60, 235), 1, cv2.LINE_AA)
         return img
 
     def _qd_trace(self, i: int, w: int) -> np.ndarray:

@@ -19,7 +19,7 @@ class OverviewView:
     eye: tuple = (0.8, -1.15, 0.85)
     target: tuple = (0.0, -0.32, 0.22)
     up: tuple = (0.0, 0.0, 1.0)
-    fov_deg: float = 42.0
+    fov_deg: float = 46.0
     near_m: float = 0.05
     far_m: float = 6.0
 
