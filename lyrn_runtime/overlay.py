@@ -135,7 +135,7 @@ class VideoOverlay:
         trace_h: int = 170,
         overview: Callable[[tuple[int, int]], np.ndarray] | None = None,
         overview_every: int = 2,
-        keep: int = 2,
+        keep: int = 1,
         width: int = 960,
     ):
         if width < 960 or width % 2:

@@ -106,7 +106,7 @@ def run_sim(
             def view(size):
                 return overview_image(scene, size)
 
-            overlay = VideoOverlay(crop, calib.image_size, grid, overview=view)
+            overlay = VideoOverlay(crop, calib.image_size, grid, overview=view, keep=2)  # 25 fps
         cfg = LoopConfig(period=ctrl.robot.period, max_time=max_time)
         tcp = policy.T_flange_tcp
         with LoopRunner(

@@ -34,8 +34,10 @@ def fake_stream(n: int = 40):
 
 
 def filled(overview: bool = True) -> VideoOverlay:
-    ov = VideoOverlay(CROP, FULL, GRID, overview=(lambda size: np.full((size[1], size[0], 3), 200, np.uint8))
-                      if overview else None)
+    def view(size):
+        return np.full((size[1], size[0], 3), 200, np.uint8)
+
+    ov = VideoOverlay(CROP, FULL, GRID, keep=2, overview=view if overview else None)
     for args in fake_stream():
         ov(*args)
     return ov
