@@ -179,8 +179,11 @@ def offline_cmd(ckpt, data, split, json_path, batch_size, delta, max_samples, th
     m.update(
         {"checkpoint": str(ckpt), "epoch": ck.get("epoch"), "data": str(data), "split": split, "delta": delta}
     )
-    for k in ("V_mae", "V_mre", "u_mae", "u_mre", "diff_error", "ioc_precision", "ioc_recall"):
-        click.echo(f"{k:>14s}: {m[k]:.5f}")
+    units = {"V_mae": "(V units)", "V_mre": "(ratio |dV| / (|V| + 1e-3))", "u_mae": "rad/s",
+             "u_mre": "(ratio |du| / (|u| + 1e-3))", "diff_error": "(V units)", "ioc_precision": "(fraction)",
+             "ioc_recall": "(fraction)"}
+    for k, unit in units.items():
+        click.echo(f"{k:>14s}: {m[k]:.5f} {unit}")
     click.echo("V on kept cells, by target V:  range | cells | mean V | mean V_hat | V_hat/V | MAE")
     for r in m["V_by_bin"]:
         if r["cells"]:
