@@ -1,4 +1,4 @@
-"""The simulated lab: UR5 + gripper on a table, 1-4 identical mugs, clutter, the calibrated camera.
+"""The simulated lab: UR5 + gripper on a table, 0-4 identical mugs, clutter, the calibrated camera.
 
 Ready API (docs/DESIGN.md, stable):
 
@@ -10,6 +10,9 @@ Ready API (docs/DESIGN.md, stable):
     scene.render(scale) -> (H,W,3) uint8 BGR         # full calibrated frame (1280x768 * scale)
     scene.camera.crop_frame(cr) -> (H,W,3) uint8 BGR # only the crop rendered, at cr.input_size (camera.py)
     scene.camera (SimCamera: .calib, .read() -> (frame_bgr, t)), scene.move_mug(i, T_base_mug)
+    h = scene.add_object(kind, T_base_obj, size=None, rgba=..., handle=False)  # not a mug (OBJECT_KINDS)
+    scene.remove_object(h); scene.objects -> {handle: AddedObject}   # added objects go on the next reset
+    scene.mug_colors() -> list[rgba]                 # the active mugs' colours (for look-alikes)
     scene.client, scene.robot_id, scene.flange_link, scene.p (the pybullet module)
     scene.step(n=1) advances physics by n steps of config.time_step (scene.time in s)
 
@@ -17,6 +20,18 @@ The robot stands on the table (table top z = ``calib.table_height``, 0 in the de
 created once and pooled: a reset moves the active mugs and distractors into the workspace, parks the
 others far away (outside the camera frustum, on a hidden plate) and re-randomises colours, textures,
 lighting and the camera pose jitter. Everything random comes from ``np.random.default_rng(seed)``.
+
+Each randomisation factor is a ``SceneConfig`` option of its own: a switch (``randomize_colors``,
+``randomize_texture``, ``randomize_light``, ``randomize_camera``; ``randomize`` turns them all off) and its
+sampling range (``mug_hue`` ... ``light_specular``, ``camera_jitter_*``; a range of zero width fixes the
+factor). The draws are made in the same order whatever the options, so a seed maps to the same scene
+whichever factors are switched off, and the defaults give the same frames as a scene with no options
+(tests/sim/test_scene.py holds their hashes). Options that are not randomisation draw from streams of
+their own (``default_rng([seed, tag])``), so they leave the default stream alone: a fixed rendering-camera
+error (``camera_offset_pos`` / ``camera_offset_rot``: the camera the frames come from, not the
+calibration the runtime reads), mugs at the workspace's edge (``mug_edge_band``) or close together
+(``mug_max_gap``). ``lyrn_train.shifts`` builds its distribution shifts from these options and from
+``add_object``.
 """
 
 from __future__ import annotations
@@ -45,12 +60,14 @@ from lyrn_runtime.sim.gripper import (
     box_obj,
     gripper_urdf_links,
 )
-from lyrn_runtime.sim.mug import MugModel
+from lyrn_runtime.sim.mug import MAX_COMPOUND, MUG_FRICTION, MugModel
 from lyrn_runtime.sim.ur5 import ARM_JOINTS, robot_urdf
 from lyrn_runtime.sim.util import pose_to_pq, pq_to_pose
 
 MAX_MUGS = 4
 PARK_X = 30.0  # m, where unused bodies wait (far outside the view)
+_CAMERA_OFFSET_TAG = 31  # the rendering-camera error's stream: default_rng([scene seed, tag])
+_PLACEMENT_TAG = 37  # the stream of mug placements under mug_edge_band / mug_max_gap
 
 #: Distractors from pybullet_data (none of them mugs): (urdf, globalScaling, copies in the pool).
 CLUTTER = (
@@ -79,9 +96,26 @@ class SceneConfig:
     clutter_x: tuple = (-0.36, 0.36)  # distractor centres
     clutter_y: tuple = (-0.78, -0.26)
     gap: float = 0.008  # m, minimum free space between footprints
-    randomize: bool = True  # colours, textures, lighting, camera jitter
+    mug_edge_band: float = 0.0  # m; > 0: every mug centre within this of the workspace's boundary
+    mug_max_gap: float = 0.0  # m; > 0: each mug after the first at most this (body to body) from another
+    randomize: bool = True  # master switch of the four factors below (False: all off, the fixed look)
+    randomize_colors: bool = True  # mug, table, floor, wall, arm and distractor colours (off: fixed ones)
+    randomize_texture: bool = True  # the table texture (off: plain)
+    randomize_light: bool = True  # light direction, colour and coefficients (off: ``camera.Lighting()``)
+    randomize_camera: bool = True  # the rendering camera's pose jitter (off: the calibration pose)
+    mug_hue: tuple = (0.0, 1.0)  # HSV ranges of the mug colour (one colour for all mugs of a scene)
+    mug_saturation: tuple = (0.0, 0.9)
+    mug_value: tuple = (0.35, 1.0)
+    light_dir_xy: tuple = (-1.0, 1.0)  # x and y of the light direction (base frame, not normalised)
+    light_dir_z: tuple = (0.6, 1.5)  # its z (up): small values give grazing light
+    light_color: tuple = (0.85, 1.0)  # each of r, g, b
+    light_ambient: tuple = (0.35, 0.7)  # TinyRenderer coefficients
+    light_diffuse: tuple = (0.3, 0.7)
+    light_specular: tuple = (0.0, 0.3)
     camera_jitter_pos: float = 0.005  # m, std of the camera position jitter per axis
     camera_jitter_rot: float = 0.004  # rad, std of the camera rotation jitter per axis
+    camera_offset_pos: float = 0.0  # m, rendering camera moved by exactly this (random direction per scene)
+    camera_offset_rot: float = 0.0  # rad, and turned by exactly this about its centre (random axis)
     shadows: bool = False  # TinyRenderer shadows double the render time
     time_step: float = 1.0 / 500.0  # s, physics step
     solver_iterations: int = 50
@@ -89,8 +123,8 @@ class SceneConfig:
 
     def __post_init__(self):
         lo, hi = self.n_mugs
-        if not (1 <= lo <= hi <= MAX_MUGS):
-            raise ValueError(f"n_mugs range must lie in [1, {MAX_MUGS}], got {self.n_mugs}")
+        if not (0 <= lo <= hi <= MAX_MUGS):
+            raise ValueError(f"n_mugs range must lie in [0, {MAX_MUGS}], got {self.n_mugs}")
         lo, hi = self.n_clutter
         if not (0 <= lo <= hi <= 6):
             raise ValueError(f"n_clutter range must lie in [0, 6], got {self.n_clutter}")
@@ -107,6 +141,25 @@ class SceneConfig:
             )
         if self.solver_iterations < 1:
             raise ValueError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
+        ranges = [("mug_hue", 0, 1), ("mug_saturation", 0, 1), ("mug_value", 0, 1), ("light_dir_xy", -5, 5),
+                  ("light_dir_z", 0.01, 5), ("light_color", 0, 1), ("light_ambient", 0, 1),
+                  ("light_diffuse", 0, 2), ("light_specular", 0, 2)]
+        for name, lo, hi in ranges:
+            a, b = getattr(self, name)
+            if not (lo <= a <= b <= hi):
+                raise ValueError(f"{name} must be (low, high) with {lo} <= low <= high <= {hi}, got {(a, b)}")
+        if not (0.0 <= self.camera_offset_pos <= 0.1 and 0.0 <= self.camera_offset_rot <= 0.2):
+            raise ValueError(
+                "camera offset must be in [0, 0.1] m and [0, 0.2] rad, got "
+                f"{self.camera_offset_pos}, {self.camera_offset_rot}"
+            )
+        half = min(self.workspace_x[1] - self.workspace_x[0], self.workspace_y[1] - self.workspace_y[0]) / 2
+        if not (0.0 <= self.mug_edge_band < half):
+            raise ValueError(f"mug_edge_band must be in [0, {half:.3f}) m (half the workspace), "
+                             f"got {self.mug_edge_band}")
+        if self.mug_max_gap != 0.0 and not (self.gap < self.mug_max_gap <= 0.2):
+            raise ValueError(f"mug_max_gap must be 0 (off) or in ({self.gap}, 0.2] m (above gap), "
+                             f"got {self.mug_max_gap}")
 
 
 @dataclass
@@ -115,6 +168,84 @@ class _Clutter:
     radius: float  # m, footprint radius (from the AABB)
     z0: float  # m, base height that puts the object's bottom on the table at identity orientation
     rgba: tuple
+
+
+#: kinds of ``SimScene.add_object``: objects of mug size that are not mugs (``object_parts``)
+OBJECT_KINDS = ("cylinder", "tube", "can", "bowl", "box")
+_OBJECT_MASS = 0.25  # kg
+
+
+@dataclass
+class AddedObject:
+    """An object added with ``SimScene.add_object``: its body, kind, ``(radius, height)`` m and colour."""
+
+    body: int
+    kind: str
+    size: tuple
+    rgba: tuple
+    handle: bool
+    radius: float  # m, footprint radius about its axis (from the AABB, handle included)
+    z_com: float  # m, centre of mass above the bottom face (the body's base frame)
+
+
+def default_object_size(kind: str) -> tuple[float, float]:
+    """``(radius, height)`` m of a kind at mug size: the mug's outer radius and height, a narrower taller
+    can, a wider lower bowl (a box's radius is its half width)."""
+    if kind not in OBJECT_KINDS:
+        raise ValueError(f"object kind must be one of {OBJECT_KINDS}, got {kind!r}")
+    ro, h = MUG.outer_radius, MUG.height
+    return {"cylinder": (ro, h), "tube": (ro, h), "can": (0.75 * ro, 1.2 * h), "bowl": (1.4 * ro, 0.55 * h),
+            "box": (0.9 * ro, h)}[kind]
+
+
+def object_parts(kind: str, radius: float, height: float, handle: bool = False) -> list[tuple]:
+    """Boxes and cylinders ``(kind, dims, position (3,), quaternion (4,))`` of an added object in its frame
+    (centre of the bottom face, z up), the convention of ``mug.mug_parts``: ``cylinder`` and ``box`` are
+    solid, ``can`` a cylinder with a rim, ``tube`` an open hollow cylinder (a glass), ``bowl`` a hollow
+    cone opening upwards; ``handle`` adds a mug-like handle of three boxes along +x."""
+    if kind not in OBJECT_KINDS:
+        raise ValueError(f"object kind must be one of {OBJECT_KINDS}, got {kind!r}")
+    if not (0.005 <= radius <= 0.15 and 0.005 <= height <= 0.3):
+        raise ValueError(f"object size must be radius in [0.005, 0.15] m, height in [0.005, 0.3] m, "
+                         f"got {(radius, height)}")
+    q0 = (0.0, 0.0, 0.0, 1.0)
+    if kind == "cylinder":
+        parts = [("cyl", (radius, height), (0.0, 0.0, height / 2), q0)]
+    elif kind == "box":
+        parts = [("box", (radius, radius, height / 2), (0.0, 0.0, height / 2), q0)]
+    elif kind == "can":
+        rim = min(0.006, height / 10)
+        parts = [("cyl", (0.93 * radius, height - rim), (0.0, 0.0, (height - rim) / 2), q0),
+                 ("cyl", (radius, rim), (0.0, 0.0, height - rim / 2), q0)]
+    else:  # hollow: a floor and 12 wall boxes, vertical (tube) or leaning out by 25 deg (bowl)
+        wall, floor, n = MUG.wall, MUG.bottom, 12
+        tilt = np.radians(25.0) if kind == "bowl" else 0.0
+        r0 = radius - (height - floor) * np.tan(tilt) if kind == "bowl" else radius
+        r0 = max(r0, 0.3 * radius)
+        parts = [("cyl", (r0, floor), (0.0, 0.0, floor / 2), q0)]
+        length = (height - floor) / np.cos(tilt)
+        seg = 2.0 * radius * np.tan(np.pi / n)
+        for i in range(n):
+            a = 2 * np.pi * (i + 0.5) / n
+            rc = r0 - wall / 2 + (length / 2) * np.sin(tilt)
+            pos = (rc * np.cos(a), rc * np.sin(a), floor + (length / 2) * np.cos(tilt))
+            qa = np.array([0.0, 0.0, np.sin(a / 2), np.cos(a / 2)])
+            qt = np.array([0.0, np.sin(tilt / 2), 0.0, np.cos(tilt / 2)])
+            parts.append(("box", (wall / 2, seg / 2, length / 2), pos, tuple(_quat_mul(qa, qt))))
+    if handle:
+        w, (z0, z1), reach = MUG.handle_width, MUG.handle_z, MUG.handle_reach
+        z0, z1 = z0 * height / MUG.height, z1 * height / MUG.height
+        parts += [("box", (reach / 2 + 0.002, w / 2, w / 2), (radius + reach / 2 - 0.002, 0, z1 - w / 2), q0),
+                  ("box", (reach / 2 + 0.002, w / 2, w / 2), (radius + reach / 2 - 0.002, 0, z0 + w / 2), q0),
+                  ("box", (w / 2, w / 2, (z1 - z0) / 2), (radius + reach - w / 2, 0, (z0 + z1) / 2), q0)]
+    return parts
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions ``(x, y, z, w)``."""
+    (ax, ay, az, aw), (bx, by, bz, bw) = a, b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
 
 
 def _cache_dir() -> Path:
@@ -263,6 +394,9 @@ class SimScene:
                 pb.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=c)
         self.active_mugs: list[int] = []
         self.active_clutter: list[_Clutter] = []
+        self.objects: dict[int, AddedObject] = {}  # add_object's, by handle
+        self._object_shapes: dict[tuple, tuple[int, int]] = {}
+        self._mug_rgba: tuple = (0.85, 0.85, 0.85, 1.0)
 
     def _park_pose(self, k: int) -> np.ndarray:
         T = np.eye(4)
@@ -271,21 +405,28 @@ class SimScene:
 
     # --- sampling ------------------------------------------------------------------------------
     def reset(self, seed: int, n_mugs: int | None = None, n_clutter: int | None = None) -> None:
-        """Rebuild the scene deterministically from ``seed``; the arm goes to ``Q_HOME``, gripper closed."""
+        """Rebuild the scene deterministically from ``seed``; the arm goes to ``Q_HOME``, gripper closed.
+        Objects added with ``add_object`` are removed. ``n_mugs`` may be 0 (a scene without a mug)."""
         cfg = self.config
+        for h in list(self.objects):
+            self.remove_object(h)
         rng = np.random.default_rng(seed)
         n_mugs = int(rng.integers(cfg.n_mugs[0], cfg.n_mugs[1] + 1)) if n_mugs is None else int(n_mugs)
         n_clutter = (
             int(rng.integers(cfg.n_clutter[0], cfg.n_clutter[1] + 1)) if n_clutter is None else int(n_clutter)
         )
-        if not (1 <= n_mugs <= MAX_MUGS):
-            raise ValueError(f"n_mugs must be in [1, {MAX_MUGS}], got {n_mugs}")
+        if not (0 <= n_mugs <= MAX_MUGS):
+            raise ValueError(f"n_mugs must be in [0, {MAX_MUGS}], got {n_mugs}")
         if not (0 <= n_clutter <= 6):
             raise ValueError(f"n_clutter must be in [0, 6], got {n_clutter}")
         self.seed, self.time = seed, 0.0
         self.camera.reset()  # its cached frame belongs to the previous scene and clock
         footprints: list[tuple[np.ndarray, float]] = []  # (centre (2,), radius)
-        mug_T = [self._sample_mug(rng, footprints) for _ in range(n_mugs)]
+        shaped = cfg.mug_edge_band > 0 or cfg.mug_max_gap > 0
+        mug_rng = np.random.default_rng([seed, _PLACEMENT_TAG]) if shaped else rng
+        mug_T: list[np.ndarray] = []
+        for _ in range(n_mugs):
+            mug_T.append(self._sample_mug(mug_rng, footprints, [T[:2, 3] for T in mug_T]))
         chosen = rng.choice(len(self.clutter_pool), size=n_clutter, replace=False) if n_clutter else []
         clutter_T = []
         for k in chosen:
@@ -312,12 +453,24 @@ class SimScene:
         self.set_q(Q_HOME)
         self.gripper.reset_closed()
 
-    def _sample_mug(self, rng: np.random.Generator, footprints: list) -> np.ndarray:
+    def _sample_mug(self, rng: np.random.Generator, footprints: list, placed: list) -> np.ndarray:
+        """A mug pose clear of ``footprints`` (extended with its own); ``placed``: the centres (2,) of the
+        mugs before it, which ``mug_max_gap`` keeps it close to."""
         cfg, ro = self.config, MUG.outer_radius
         rh = MUG.handle_width  # handle footprint: a disc at the handle's middle
+        (x0, x1), (y0, y1) = cfg.workspace_x, cfg.workspace_y
         for _ in range(2000):
-            xy = np.array([rng.uniform(*cfg.workspace_x), rng.uniform(*cfg.workspace_y)])
+            if cfg.mug_max_gap > 0 and placed:  # beside one of the mugs before it, body to body in the gap
+                a, d = rng.uniform(-np.pi, np.pi), 2 * ro + rng.uniform(cfg.gap, cfg.mug_max_gap)
+                xy = placed[int(rng.integers(len(placed)))] + d * np.array([np.cos(a), np.sin(a)])
+            else:
+                xy = np.array([rng.uniform(*cfg.workspace_x), rng.uniform(*cfg.workspace_y)])
             yaw = rng.uniform(-np.pi, np.pi)
+            if not (x0 <= xy[0] <= x1 and y0 <= xy[1] <= y1):
+                continue
+            edge = min(xy[0] - x0, x1 - xy[0], xy[1] - y0, y1 - xy[1])
+            if cfg.mug_edge_band > 0 and edge > cfg.mug_edge_band:
+                continue
             hxy = xy + (ro + MUG.handle_reach / 2) * np.array([np.cos(yaw), np.sin(yaw)])
             discs = [(xy, ro), (hxy, rh)]
             if all(np.linalg.norm(a - b) >= ra + rb + cfg.gap for a, ra in discs for b, rb in footprints):
@@ -343,10 +496,12 @@ class SimScene:
         self.p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
 
     def _randomize(self, rng: np.random.Generator) -> None:
-        """Colours, table texture, lighting and camera pose jitter (drawn even when off, for stable seeds)."""
+        """Colours, table texture, lighting and camera pose jitter, each by its switch and range (drawn
+        even when off, in the same order, for stable seeds), then the rendering camera's fixed error."""
         cfg = self.config
         draws = {
-            "mug": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.0, 0.9), rng.uniform(0.35, 1.0)),
+            "mug": _hsv_rgba(rng.uniform(*cfg.mug_hue), rng.uniform(*cfg.mug_saturation),
+                             rng.uniform(*cfg.mug_value)),
             "table": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.0, 0.4), rng.uniform(0.55, 1.0)),
             "tex": int(rng.integers(-1, len(self.textures))),
             "floor": _hsv_rgba(rng.uniform(0, 1), rng.uniform(0, 0.5), rng.uniform(0.2, 0.8)),
@@ -355,33 +510,45 @@ class SimScene:
             "clutter": [
                 _hsv_rgba(rng.uniform(0, 1), rng.uniform(0.3, 1), rng.uniform(0.3, 1)) for _ in range(6)
             ],
-            "light_dir": (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.6, 1.5)),
-            "light_col": tuple(rng.uniform(0.85, 1.0, 3)),
-            "ambient": rng.uniform(0.35, 0.7),
-            "diffuse": rng.uniform(0.3, 0.7),
-            "specular": rng.uniform(0.0, 0.3),
+            "light_dir": (rng.uniform(*cfg.light_dir_xy), rng.uniform(*cfg.light_dir_xy),
+                          rng.uniform(*cfg.light_dir_z)),
+            "light_col": tuple(rng.uniform(*cfg.light_color, 3)),
+            "ambient": rng.uniform(*cfg.light_ambient),
+            "diffuse": rng.uniform(*cfg.light_diffuse),
+            "specular": rng.uniform(*cfg.light_specular),
             "cam_dp": rng.normal(0, cfg.camera_jitter_pos, 3),
             "cam_dr": rng.normal(0, cfg.camera_jitter_rot, 3),
         }
-        if not cfg.randomize:
-            self.camera.T_base_cam, self.camera.lighting = None, Lighting(shadow=cfg.shadows)
-            self._apply_colors(None)
-            return
-        self._apply_colors(draws)
-        self.camera.lighting = Lighting(
-            draws["light_dir"],
-            draws["light_col"],
-            draws["ambient"],
-            draws["diffuse"],
-            draws["specular"],
-            cfg.shadows,
-        )
-        T = np.array(self.calib.T_base_cam)
+        on = cfg.randomize
+        self._apply_colors(draws if on and cfg.randomize_colors else None,
+                           draws["tex"] if on and cfg.randomize_texture else -1)
+        if on and cfg.randomize_light:
+            self.camera.lighting = Lighting(draws["light_dir"], draws["light_col"], draws["ambient"],
+                                            draws["diffuse"], draws["specular"], cfg.shadows)
+        else:
+            self.camera.lighting = Lighting(shadow=cfg.shadows)
+        self.camera.T_base_cam = self._render_pose(draws if on and cfg.randomize_camera else None)
+
+    def _render_pose(self, draws: dict | None) -> np.ndarray | None:
+        """The pose the frames are rendered from: the calibration pose with the jitter of ``draws`` (None:
+        none) and then the fixed error ``camera_offset_rot`` about a random axis through the camera centre
+        and ``camera_offset_pos`` along a random direction (the scene's own stream); None when it is the
+        calibration pose itself."""
+        cfg = self.config
+        if draws is None and cfg.camera_offset_pos == 0.0 and cfg.camera_offset_rot == 0.0:
+            return None
         from scipy.spatial.transform import Rotation
 
-        T[:3, :3] = Rotation.from_rotvec(draws["cam_dr"]).as_matrix() @ T[:3, :3]
-        T[:3, 3] += draws["cam_dp"]
-        self.camera.T_base_cam = T
+        T = np.array(self.calib.T_base_cam)
+        if draws is not None:
+            T[:3, :3] = Rotation.from_rotvec(draws["cam_dr"]).as_matrix() @ T[:3, :3]
+            T[:3, 3] += draws["cam_dp"]
+        if cfg.camera_offset_pos or cfg.camera_offset_rot:
+            r = np.random.default_rng([int(self.seed), _CAMERA_OFFSET_TAG])
+            axis, direction = (v / np.linalg.norm(v) for v in r.normal(size=(2, 3)))
+            T[:3, :3] = Rotation.from_rotvec(cfg.camera_offset_rot * axis).as_matrix() @ T[:3, :3]
+            T[:3, 3] += cfg.camera_offset_pos * direction
+        return T
 
     def _hide_parked(self) -> None:
         """Make the parked bodies transparent: TinyRenderer skips bodies of alpha 0, and although the parked
@@ -395,12 +562,13 @@ class SimScene:
             if cl.body not in active:
                 pb_.changeVisualShape(cl.body, -1, rgbaColor=(1.0, 1.0, 1.0, 0.0), physicsClientId=c)
 
-    def _apply_colors(self, d: dict | None) -> None:
+    def _apply_colors(self, d: dict | None, tex: int) -> None:
+        """The colours of ``d`` (None: the fixed ones) and the table texture ``tex`` (-1: plain)."""
         pb_, c = self.p, self.client
         mug = d["mug"] if d else (0.85, 0.85, 0.85, 1.0)
+        self._mug_rgba = tuple(float(v) for v in mug)
         for body in self.mug_pool:
             self.mug_model.set_color(body, mug)
-        tex = d["tex"] if d else -1
         pb_.changeVisualShape(
             self.table_id,
             -1,
@@ -434,13 +602,88 @@ class SimScene:
         """``T_base_goal`` (4,4) of every active mug (``objects.mug_goal``)."""
         return [mug_goal(T) for T in self.mug_poses()]
 
+    def mug_colors(self) -> list[tuple]:
+        """RGBA of every active mug (all mugs of a scene share one colour)."""
+        return [self._mug_rgba for _ in self.active_mugs]
+
     def clutter_footprints(self) -> list[tuple[np.ndarray, float]]:
-        """``(xy (2,) m, radius m)`` of every active distractor where it stands now (base frame)."""
+        """``(xy (2,) m, radius m)`` of every active distractor and added object where it stands now (base
+        frame)."""
         out = []
-        for cl in self.active_clutter:
-            pos, _ = self.p.getBasePositionAndOrientation(cl.body, physicsClientId=self.client)
-            out.append((np.array(pos[:2], float), float(cl.radius)))
+        radii = [(cl.body, cl.radius) for cl in self.active_clutter]
+        radii += [(h, o.radius) for h, o in self.objects.items()]
+        for body, radius in radii:
+            pos, _ = self.p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            out.append((np.array(pos[:2], float), float(radius)))
         return out
+
+    def distractor_bodies(self) -> list[int]:
+        """PyBullet bodies of the active distractors and the added objects (everything on the table that is
+        not a mug)."""
+        return [cl.body for cl in self.active_clutter] + list(self.objects)
+
+    # --- added objects ---------------------------------------------------------------------------
+    def add_object(self, kind: str, T_base_obj: np.ndarray, size: tuple | None = None,
+                   rgba: tuple = (0.85, 0.85, 0.85, 1.0), handle: bool = False) -> int:
+        """Add an object of ``kind`` (``OBJECT_KINDS``, shapes in ``object_parts``) standing at
+        ``T_base_obj`` (centre of its bottom face, z up), ``size = (radius, height)`` m (default
+        ``default_object_size``), colour ``rgba``; returns its handle. It is a dynamic body (0.25 kg) that
+        the arm, the mugs and the rest collide with, reported by ``collisions()`` as ``object<handle>``
+        and listed by ``clutter_footprints`` and ``distractor_bodies``; it is never a mug (not in
+        ``mug_poses`` / ``mug_goals``). It stays until ``remove_object`` or the next ``reset``."""
+        size = default_object_size(kind) if size is None else (float(size[0]), float(size[1]))
+        if len(rgba) != 4 or not all(0.0 <= float(v) <= 1.0 for v in rgba):
+            raise ValueError(f"rgba must be 4 values in [0, 1], got {rgba}")
+        T = np.asarray(T_base_obj, float)
+        if T.shape != (4, 4):
+            raise ValueError(f"T_base_obj must be (4, 4), got {T.shape}")
+        z_com = size[1] / 2
+        col, vis = self._object_shape(kind, size, bool(handle), z_com)
+        pos, quat = pose_to_pq(T @ _tz(z_com))
+        pb_, c = self.p, self.client
+        body = pb_.createMultiBody(_OBJECT_MASS, col, vis, basePosition=pos, baseOrientation=quat,
+                                   physicsClientId=c)
+        pb_.changeDynamics(body, -1, lateralFriction=MUG_FRICTION, physicsClientId=c)
+        pb_.changeVisualShape(body, -1, rgbaColor=[float(v) for v in rgba], physicsClientId=c)
+        lo, hi = pb_.getAABB(body, -1, physicsClientId=c)
+        radius = float(np.max(np.abs(np.array([lo[:2], hi[:2]]) - np.array(pos[:2]))) * np.sqrt(2))
+        self.objects[body] = AddedObject(body, kind, size, tuple(float(v) for v in rgba), bool(handle),
+                                         radius, z_com)
+        return body
+
+    def remove_object(self, handle: int) -> None:
+        """Remove an object added with ``add_object``."""
+        if handle not in self.objects:
+            raise KeyError(f"no added object with handle {handle}")
+        del self.objects[handle]
+        self.p.removeBody(handle, physicsClientId=self.client)
+
+    def object_pose(self, handle: int) -> np.ndarray:
+        """``T_base_obj`` (4,4) of an added object where it stands now (centre of its bottom face)."""
+        pos, quat = self.p.getBasePositionAndOrientation(handle, physicsClientId=self.client)
+        return pq_to_pose(pos, quat) @ _tz(-self.objects[handle].z_com)
+
+    def _object_shape(self, kind: str, size: tuple, handle: bool, z_com: float) -> tuple[int, int]:
+        """(collision, visual) compound of ``object_parts``, created once per kind, size and handle."""
+        key = (kind, size, handle)
+        if key not in self._object_shapes:
+            parts = object_parts(kind, size[0], size[1], handle)
+            assert len(parts) <= MAX_COMPOUND
+            pb_, c = self.p, self.client
+            kw = dict(
+                shapeTypes=[pb_.GEOM_CYLINDER if k == "cyl" else pb_.GEOM_BOX for k, *_ in parts],
+                radii=[d[0] if k == "cyl" else 0.0 for k, d, *_ in parts],
+                lengths=[d[1] if k == "cyl" else 0.0 for k, d, *_ in parts],
+                halfExtents=[list(d) if k == "box" else [0.0, 0.0, 0.0] for k, d, *_ in parts],
+                physicsClientId=c,
+            )
+            pos = [[x, y, z - z_com] for _, _, (x, y, z), _ in parts]
+            quat = [list(q) for *_, q in parts]
+            col = pb_.createCollisionShapeArray(collisionFramePositions=pos, collisionFrameOrientations=quat,
+                                                **kw)
+            vis = pb_.createVisualShapeArray(visualFramePositions=pos, visualFrameOrientations=quat, **kw)
+            self._object_shapes[key] = (col, vis)
+        return self._object_shapes[key]
 
     def move_mug(self, i: int, T_base_mug: np.ndarray) -> None:
         """Teleport active mug ``i`` to ``T_base_mug`` (velocity zeroed)."""
@@ -475,6 +718,7 @@ class SimScene:
         if include_objects:
             others += [(f"mug{i}", b) for i, b in enumerate(self.active_mugs)]
             others += [(f"clutter{i}", cl.body) for i, cl in enumerate(self.active_clutter)]
+            others += [(f"object{h}", h) for h in self.objects]
         for name, body in others:
             pts = pb_.getClosestPoints(r, body, m, physicsClientId=c)
             if any(p[3] != -1 or name != "table" for p in pts):  # the base stands on the table
@@ -485,7 +729,8 @@ class SimScene:
         return hits
 
     def in_collision(self) -> bool:
-        """True when the arm or gripper touches the table, a mug, a distractor or itself."""
+        """True when the arm or gripper touches the table, a mug, a distractor, an added object or
+        itself."""
         return bool(self.collisions())
 
     def render(self, scale: float = 1.0) -> np.ndarray:
@@ -530,4 +775,5 @@ def _hsv_rgba(h: float, s: float, v: float) -> tuple:
     return (*colorsys.hsv_to_rgb(h, s, v), 1.0)
 
 
-__all__ = ["SceneConfig", "SimScene", "SimCamera"]
+__all__ = ["OBJECT_KINDS", "AddedObject", "SceneConfig", "SimCamera", "SimScene", "default_object_size",
+           "object_parts"]
