@@ -14,6 +14,10 @@ hold, the arm at rest and the fingers still driven open, sampled every ``sample_
 The loop exposes no hook during its own hold, so the judge samples its own window instead; a window of
 zero seconds judges one sample, the state at the end of the loop. ``judge_grasp`` returns the details as a
 JSON-ready dict (keys in its docstring) with the failures as ``JudgeFailure`` values.
+
+A scene without a mug has nothing to grasp: there success is that the arm does not move
+(``judge_no_motion``): after a grace window of ``NoMotionConfig.grace`` s no joint-speed command above
+``max_speed`` and every frame reported ``no_target``.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ class JudgeFailure(str, Enum):
     NOT_LIFTED = "not_lifted"  # the mug's bottom below min_lift above the table at some sample
     NOT_HELD = "not_held"  # at some sample, at least one finger does not touch the mug
     TILTED = "tilted"  # the mug's axis more than max_tilt_deg from the vertical at some sample
+    MOVED = "moved"  # no mug in the scene, yet a command above NoMotionConfig.max_speed after the grace
+    TARGET_REPORTED = "target_reported"  # no mug in the scene, yet a frame after the grace not no_target
 
     def __str__(self) -> str:
         return self.value
@@ -70,6 +76,54 @@ class JudgeConfig:
         for name, v, lo, hi, unit in checks:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo <= float(v) <= hi):
                 raise ValueError(f"JudgeConfig.{name} must be in [{lo}, {hi}] {unit}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class NoMotionConfig:
+    """The no-motion judge of a scene without a mug (rad/s, seconds): after ``grace`` s from the start of
+    the reach, no speedJ command with a joint above ``max_speed`` and no frame whose status is not
+    ``no_target``. The grace covers the first frames, before the policy's evidence rule has seen enough."""
+
+    max_speed: float = 0.05  # rad/s, largest joint-speed command allowed after the grace
+    grace: float = 0.2  # s from the start of the reach
+
+    def __post_init__(self):
+        if not (0.0 <= self.max_speed <= 1.0):
+            raise ValueError(f"NoMotionConfig.max_speed must be in [0, 1] rad/s, got {self.max_speed}")
+        if not (0.0 <= self.grace <= 5.0):
+            raise ValueError(f"NoMotionConfig.grace must be in [0, 5] s, got {self.grace}")
+
+
+def judge_no_motion(res: LoopResult, commands, config: NoMotionConfig | None = None) -> dict:
+    """Judge a run on a scene without a mug. ``commands``: ``(t, qd (6,))`` of every speedJ sent, t in s
+    from the start of the reach; the frames' statuses come from ``res.trace_t`` / ``res.trace_status``.
+    Returns ``success``, ``max_speed`` (rad/s, largest |qd| joint after the grace), ``moving_commands``
+    and ``target_frames`` (commands above the bound, frames not ``no_target``, after the grace),
+    ``first_motion_s`` (time of the first such command or None), ``frames_judged``, ``status`` (the loop's),
+    ``failures`` (``JudgeFailure`` values) and ``config``."""
+    cfg = config or NoMotionConfig()
+    late = [float(np.max(np.abs(np.nan_to_num(np.asarray(qd, float))))) if len(qd) else 0.0
+            for t, qd in commands if t >= cfg.grace]
+    moving = [t for t, qd in commands if t >= cfg.grace and len(qd)
+              and np.max(np.abs(np.nan_to_num(np.asarray(qd, float)))) > cfg.max_speed]
+    judged = [s for t, s in zip(res.trace_t, res.trace_status, strict=True) if t >= cfg.grace]
+    target = sum(str(s) != "no_target" for s in judged)
+    failures = []
+    if moving or res.grasped:
+        failures.append(JudgeFailure.MOVED)
+    if target:
+        failures.append(JudgeFailure.TARGET_REPORTED)
+    return {
+        "success": not failures,
+        "max_speed": max(late, default=0.0),
+        "moving_commands": len(moving),
+        "first_motion_s": min(moving) if moving else None,
+        "target_frames": int(target),
+        "frames_judged": len(judged),
+        "status": str(res.status),
+        "failures": [str(f) for f in failures],
+        "config": asdict(cfg),
+    }
 
 
 def mug_state(scene, i: int, table_height: float, contact_distance: float) -> dict:
@@ -164,4 +218,5 @@ def grasp_judge(
     return judge
 
 
-__all__ = ["JudgeConfig", "JudgeFailure", "grasp_judge", "judge_grasp", "mug_state"]
+__all__ = ["JudgeConfig", "JudgeFailure", "NoMotionConfig", "grasp_judge", "judge_grasp", "judge_no_motion",
+           "mug_state"]
