@@ -18,6 +18,11 @@ fewer than ``move_spots_min`` spots is replaced by the next seed of the protocol
 At the move the first planned spot that is still clear and does not touch the arm is used; each
 trajectory's ``move`` records where it went, or why it did not happen.
 
+Shifted protocols (``--shift NAME``, ``lyrn_train.shifts``): table3 or dynamic with the scenes drawn away
+from the training distribution (look-alikes, light, colours, camera error, occlusion, mug placement, no mug),
+each on a scene stream of its own (``sampling.PURPOSE_SHIFTS``); ``ProtocolConfig.shift`` names the shift,
+and the ``Evaluator`` builds its scenes and wraps its episodes by it.
+
 ``dev``: table3's 40-scene shape with 2 starts per scene (80 trajectories) on scenes of their own
 (``sampling.PURPOSE_DEV``): where deployment settings such as ``--control`` are chosen, so that the table3
 figures stay a held-out measurement. ``dev-dynamic`` is the same for the dynamic protocol: its 40
@@ -56,6 +61,7 @@ from lyrn_train.sampling import (
     PURPOSE_DEV_DYNAMIC,
     PURPOSE_DYNAMIC,
     PURPOSE_EVAL,
+    PURPOSE_SHIFTS,
     StartPoseConfig,
     sample_start_q,
     scene_seed,
@@ -79,12 +85,22 @@ class ProtocolConfig:
     move_spots: int = 8  # planned target spots kept per mug (dynamic), tried in order at the move
     move_spots_min: int = 3  # a scene with a mug of fewer spots is redrawn (the arm may cover some of them)
     move_draws: int = 400  # random (direction, distance) draws per mug when planning
+    shift: str | None = None  # a distribution shift of lyrn_train.shifts (table3 and dynamic only)
 
     def __post_init__(self):
         if self.name not in _PURPOSES:
             raise ValueError(f"protocol must be one of {sorted(_PURPOSES)}, got {self.name!r}")
-        if not all(1 <= n <= 4 for n in self.mug_counts):
-            raise ValueError(f"mug counts must lie in 1..4, got {self.mug_counts}")
+        if self.shift is not None:
+            if self.shift not in PURPOSE_SHIFTS:
+                raise ValueError(f"shift must be one of {sorted(PURPOSE_SHIFTS)}, got {self.shift!r}")
+            if self.name not in ("table3", "dynamic") or self.purpose is None:
+                raise ValueError(f"the {self.shift!r} shift does not apply to protocol {self.name!r} "
+                                 "(shifts: table3 and dynamic; dynamic moves a mug, so not 'empty')")
+        if not all(0 <= n <= 4 for n in self.mug_counts):
+            raise ValueError(f"mug counts must lie in 1..4 (0 for the empty shift), got {self.mug_counts}")
+        if (self.shift == "empty") != (set(self.mug_counts) == {0}):
+            raise ValueError(f"mug count 0 goes with the empty shift and only with it, got counts "
+                             f"{self.mug_counts} with shift {self.shift!r}")
         if self.scenes_per_count < 1 or self.starts_per_scene < 1 or self.max_time <= 0:
             raise ValueError("scenes_per_count, starts_per_scene and max_time must be positive")
         lo, hi = self.move_distance
@@ -102,6 +118,13 @@ class ProtocolConfig:
     def moves_mug(self) -> bool:
         """Whether the followed mug is moved mid-reach (the dynamic protocols)."""
         return self.name in ("dynamic", "dev-dynamic")
+
+    @property
+    def purpose(self) -> int | None:
+        """The scene-seed stream (``sampling`` purpose): the protocol's, or its shift's under this shape."""
+        if self.shift is None:
+            return _PURPOSES[self.name]
+        return PURPOSE_SHIFTS[self.shift][int(self.name == "dynamic")]
 
 
 #: each protocol's scene-seed stream (disjoint from each other and from every training stream)
@@ -134,7 +157,7 @@ class Trajectory:
 def trajectories(cfg: ProtocolConfig) -> list[Trajectory]:
     """The protocol's trajectories in a fixed order (scene-major; mug counts interleaved so that
     ``--limit N`` covers every count); the dynamic protocols' carry their move plan (``move_plans``)."""
-    purpose = _PURPOSES[cfg.name]
+    purpose = cfg.purpose
     plans = move_plans(cfg) if cfg.moves_mug else None
     out = []
     scene = 0
@@ -159,12 +182,10 @@ def move_plans(cfg: ProtocolConfig) -> tuple:
     is replaced by the next unused seed of the protocol's stream (indices from the scene count on). With
     the defaults 9 of the 40 ``dynamic`` scenes are redrawn, 7 of the ten 4-mug ones and 2 of the 3-mug
     ones (24 seeds skipped): so its crowded scenes are those with room to move any mug. Deterministic;
-    builds one simulator (about 3 s)."""
-    from lyrn_runtime.sim.scene import SimScene
-
-    purpose, n_scenes = _PURPOSES[cfg.name], cfg.scenes_per_count * len(cfg.mug_counts)
+    builds one simulator (about 3 s), shifted by ``cfg.shift`` (its look-alikes are obstacles)."""
+    purpose, n_scenes = cfg.purpose, cfg.scenes_per_count * len(cfg.mug_counts)
     spare, plans = n_scenes, []
-    with SimScene() as sim:
+    with scene_factory_for(cfg)() as sim:
         for scene in range(n_scenes):
             n = cfg.mug_counts[scene % len(cfg.mug_counts)]
             seed, redrawn = scene_seed(cfg.seed, scene, purpose), []
@@ -199,6 +220,17 @@ def plan_spots(scene, seed: int, n_mugs: int, cfg: ProtocolConfig) -> tuple:
     return tuple(out)
 
 
+def scene_factory_for(cfg: ProtocolConfig) -> Callable[[], object]:
+    """The simulator the protocol's trajectories run in: ``SimScene`` or the shift's scene."""
+    from lyrn_runtime.sim.scene import SimScene
+
+    if cfg.shift is None:
+        return SimScene
+    from lyrn_train.shifts import get_shift  # lyrn_train.shifts builds on this module
+
+    return get_shift(cfg.shift).scene_factory
+
+
 def mug_footprint(T_base_mug: np.ndarray) -> list[tuple[np.ndarray, float]]:
     """``(centre (2,), radius)`` discs covering a standing mug: its body and its handle (along the mug's x;
     the disc holds the whole handle, ``handle_reach`` long and ``handle_width`` wide)."""
@@ -207,13 +239,13 @@ def mug_footprint(T_base_mug: np.ndarray) -> list[tuple[np.ndarray, float]]:
     return [(xy, MUG.outer_radius), (xy + (MUG.outer_radius + MUG.handle_reach / 2) * x, r_handle)]
 
 
-def _clutter_boxes(scene) -> list[tuple[np.ndarray, np.ndarray]]:
-    """World-frame ``(low (2,), high (2,))`` xy bounds of every active distractor where it stands now (all
-    its links): its real extent, where ``clutter_footprints``' disc about the base origin misses the parts
-    of the duck and the lego brick off their origin (up to 2.2 cm)."""
+def distractor_boxes(scene) -> list[tuple[np.ndarray, np.ndarray]]:
+    """World-frame ``(low (2,), high (2,))`` xy bounds of every active distractor and added object where it
+    stands now (all its links): its real extent, where ``clutter_footprints``' disc about the base origin
+    misses the parts of the duck and the lego brick off their origin (up to 2.2 cm)."""
     p, c, out = scene.p, scene.client, []
-    for cl in scene.active_clutter:
-        boxes = [p.getAABB(cl.body, link, physicsClientId=c) for link in range(-1, p.getNumJoints(cl.body,
+    for body in scene.distractor_bodies():
+        boxes = [p.getAABB(body, link, physicsClientId=c) for link in range(-1, p.getNumJoints(body,
                  physicsClientId=c))]
         out.append((np.min([b[0][:2] for b in boxes], axis=0), np.max([b[1][:2] for b in boxes], axis=0)))
     return out
@@ -233,7 +265,7 @@ def spot_clear(scene, i: int, T_base_mug: np.ndarray, clearance: float) -> bool:
     others = [d for k, P in enumerate(scene.mug_poses()) if k != i for d in mug_footprint(P)]
     if any(np.linalg.norm(a - b) < ra + rb + clearance for a, ra in mine for b, rb in others):
         return False
-    for lo, hi in _clutter_boxes(scene):
+    for lo, hi in distractor_boxes(scene):
         for a, ra in mine:
             if np.linalg.norm(np.maximum(np.maximum(lo - a, a - hi), 0.0)) < ra + clearance:
                 return False
@@ -261,8 +293,9 @@ def planned_move(scene, i: int, spots, clearance: float) -> tuple[int, np.ndarra
 @dataclass
 class Episode:
     """What one closed-loop trajectory runs on: the scene, the ur_rtde-style control / receive pair, the
-    gripper, the camera, the policy, the loop configuration and the trajectory's random generator. A
-    perturbation replaces some of them (``Evaluator.run(perturb=...)``)."""
+    gripper, the camera, the policy, the loop configuration and the trajectory's random generator, and the
+    judge (None: the grasp judge, ``run.sim_judge``). A perturbation or a shift replaces some of them
+    (``Evaluator.run(perturb=...)``, ``lyrn_train.shifts``)."""
 
     scene: object
     control: object
@@ -272,6 +305,7 @@ class Episode:
     policy: object
     config: object  # LoopConfig
     rng: np.random.Generator
+    judge: Callable | None = None  # judge(LoopResult) -> dict with "success"
 
 
 @dataclass
@@ -301,6 +335,7 @@ class TrajectoryResult:
     perturbation: dict | None = None  # what the episode's perturbation measured (``Evaluator.run``)
     judge: dict | None = None  # the grasp judge's details (``lyrn_runtime.sim.judge.judge_grasp``)
     move: dict | None = None  # dynamic: where the followed mug went and when, or why it did not move
+    shift: dict | None = None  # what the protocol's shift drew and measured (``lyrn_train.shifts``)
 
     def summary(self) -> dict:
         d = asdict(self)
@@ -378,7 +413,11 @@ class Evaluator:
     Every trajectory runs in a fresh simulator from ``scene_factory`` (default ``SimScene()``): a PyBullet
     client reused across resets keeps contact and solver state from the trajectories before, so the same
     trajectory's outcome depended on which ones a worker had run first (trajectory 53 of table3: a
-    converged miss alone, a timeout after trajectory 0). A fresh client costs about 0.25 s."""
+    converged miss alone, a timeout after trajectory 0). A fresh client costs about 0.25 s.
+
+    A shifted protocol (``protocol.shift``) builds its scenes with the shift's factory (unless
+    ``scene_factory`` is given) and wraps every episode with the shift's perturbation of the trajectory
+    (before ``run``'s own ``perturb``)."""
 
     def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
                  u_source: str = "network", control: dict | None = None,
@@ -388,7 +427,12 @@ class Evaluator:
         from lyrn_runtime.sim.scene import SimScene
 
         self.protocol, self.oracle = protocol, oracle
-        self.scene_factory = scene_factory or SimScene
+        self.shift = None
+        if protocol.shift is not None:
+            from lyrn_train.shifts import get_shift  # lyrn_train.shifts builds on this module
+
+            self.shift = get_shift(protocol.shift)
+        self.scene_factory = scene_factory or (self.shift.scene_factory if self.shift else SimScene)
         self.scene = self.scene_factory()
         self._scene_used = False
         if oracle:
@@ -472,6 +516,9 @@ class Evaluator:
         self._follow = follow
         cfg = LoopConfig(period=ctrl.robot.period, max_time=p.max_time)
         ep = Episode(scene, ctrl, recv, grip, scene.camera, self.policy, cfg, rng)
+        shifted = None if self.shift is None else self.shift.perturbation(tr)
+        if shifted is not None:
+            ep = shifted.wrap(ep)
         if perturb is not None:
             ep = perturb.wrap(ep)
         t0 = time.monotonic()
@@ -484,7 +531,7 @@ class Evaluator:
             config=ep.config,
             clock=lambda: scene.time,
             on_frame=record,
-            judge=sim_judge(scene, table),
+            judge=ep.judge if ep.judge is not None else sim_judge(scene, table),
             tcp=tcp,
             on_reach_end=sim_reach_probe(scene, tcp),
         ) as runner:
@@ -512,6 +559,7 @@ class Evaluator:
             perturbation=None if perturb is None else perturb.result(res, ep),
             judge=res.judge,
             move=_move_record(dyn, tr, res) if p.moves_mug else None,
+            shift=None if shifted is None else shifted.result(res, ep),
             **errs,
         )
 
@@ -722,10 +770,20 @@ def _control_dict(control: dict | None) -> dict:
     return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in d.items()}
 
 
+def _shift_record(protocol: ProtocolConfig) -> dict | None:
+    """The JSON's ``shift``: the shift's name, description and parameters, or None."""
+    if protocol.shift is None:
+        return None
+    from lyrn_train.shifts import get_shift
+
+    return get_shift(protocol.shift).record()
+
+
 def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_total, control=None) -> dict:
     results = sorted(results, key=lambda r: r["index"])
     return {
         "protocol": asdict(protocol),
+        "shift": _shift_record(protocol),
         "mode": "oracle" if oracle else "network",
         "model": model,
         "limit": limit,
@@ -793,10 +851,23 @@ def parse_control_overrides(items) -> dict:
 @click.option("--control", "control_kv", multiple=True, metavar="FIELD=VALUE",
               help="Override a ControlConfig field of the network policy, e.g. --control v_settle=1e-3 "
               "(repeatable; numbers only).")
-def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path, v_converged, control_kv):
+@click.option("--shift", "shift_name", type=click.Choice(sorted(PURPOSE_SHIFTS)), default=None,
+              help="Run the protocol (table3 or dynamic) under a distribution shift of lyrn_train.shifts, on "
+              "scenes of its own: colour, lookalikes, light, camera-error (1.5 deg, 1 cm), occlusion (up to "
+              "25 % of the crop), far, packed (4 mugs), empty (no mug: success = no motion; table3 only).")
+def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path, v_converged, control_kv,
+                    shift_name):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
+    cfg = PROTOCOLS[protocol]
+    if shift_name is not None:
+        from lyrn_train.shifts import get_shift
+
+        try:
+            cfg = get_shift(shift_name).protocol(cfg)
+        except ValueError as e:
+            raise click.UsageError(f"--shift: {e}") from None
     if limit is not None and limit < 1:
         raise click.UsageError("--limit must be >= 1")
     control = parse_control_overrides(control_kv)
@@ -810,12 +881,12 @@ def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path
         atomic_write_text(json_path, json.dumps(out, indent=1))
 
     out = evaluate_closed_loop(
-        model, oracle, PROTOCOLS[protocol], workers=workers, limit=limit, u_source=u_source, on_result=save,
-        control=control,
+        model, oracle, cfg, workers=workers, limit=limit, u_source=u_source, on_result=save, control=control,
     )
     save(out)
     name = "oracle" if oracle else Path(model).name
-    title = f"{name}: protocol {protocol}, {len(out['trajectories'])} trajectories"
+    shift = "" if out["shift"] is None else f", shift {shift_name} ({out['shift']['description']})"
+    title = f"{name}: protocol {protocol}{shift}, {len(out['trajectories'])} trajectories"
     md = markdown_table(out["summary"], title)
     atomic_write_text(Path(json_path).with_suffix(".md"), md)
     click.echo(md)

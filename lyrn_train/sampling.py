@@ -23,6 +23,18 @@ PURPOSE_DAGGER = 3  # closed-loop data collection (lyrn_train.dagger): training 
 PURPOSE_DEV = 4  # the 'dev' closed-loop protocol: scenes for tuning deployment settings, never for reporting
 PURPOSE_DEV_DYNAMIC = 5  # 'dev-dynamic': the dynamic protocol on scenes for tuning, never for reporting
 PURPOSE_FAULTS = 6  # the fault-injection campaign (lyrn_train.faults)
+#: the shift suite (lyrn_train.shifts): each shift's scene stream under the table3 shape and under the dynamic
+#: one (None: the dynamic protocol does not take that shift; ``empty`` has no mug to move)
+PURPOSE_SHIFTS = {
+    "colour": (7, 8),
+    "lookalikes": (9, 10),
+    "light": (11, 12),
+    "camera-error": (13, 14),
+    "occlusion": (15, 16),
+    "far": (17, 18),
+    "packed": (19, 20),
+    "empty": (21, None),
+}
 
 #: tool pointing straight down (tcp z = -base z), tcp x = base x
 R_TOOL_DOWN = np.diag([1.0, -1.0, -1.0])

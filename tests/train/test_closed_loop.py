@@ -38,6 +38,33 @@ def test_evaluation_seeds_never_meet_training_seeds():
     assert not eval_seeds & train and not dev_seeds & train
 
 
+def test_shift_streams_are_disjoint_from_training_every_protocol_and_each_other():
+    from lyrn_train.sampling import PURPOSE_FAULTS, PURPOSE_SHIFTS
+    from lyrn_train.shifts import SHIFTS, shifted_protocol
+
+    purposes = [p for pair in PURPOSE_SHIFTS.values() for p in pair if p is not None]
+    base = [PROTOCOLS[n].purpose for n in PROTOCOLS] + [PURPOSE_TRAIN, PURPOSE_DAGGER, PURPOSE_FAULTS]
+    assert len(set(purposes)) == len(purposes) and not set(purposes) & set(base)
+    assert set(SHIFTS) == set(PURPOSE_SHIFTS)
+    streams = {n: {t.scene_seed for t in trajectories(PROTOCOLS[n])} for n in ("table3", "dev")}
+    for name in SHIFTS:  # the dynamic shape's seeds come from the same streams (move plans aside)
+        cfg = shifted_protocol("table3", name)
+        seeds = {t.scene_seed for t in trajectories(cfg)}
+        assert len(seeds) == 40 and cfg.shift == name, name
+        streams[name] = seeds
+    train = {scene_seed(base, i, PURPOSE_TRAIN) for base in range(3) for i in range(20000)}
+    train |= {scene_seed(base, i, PURPOSE_DAGGER) for base in range(3) for i in range(5000)}
+    names = list(streams)
+    for i, a in enumerate(names):
+        assert not streams[a] & train, a
+        for b in names[i + 1 :]:
+            assert not streams[a] & streams[b], (a, b)
+    for name, (_, dyn) in PURPOSE_SHIFTS.items():  # the dynamic shape's purpose seeds its own first scenes
+        if dyn is not None:
+            first = {scene_seed(2026, i, dyn) for i in range(40)}
+            assert not first & set().union(*streams.values()), name
+
+
 def test_start_poses_are_reproducible():
     a = sample_start_q(np.random.default_rng([123, 4]), StartPoseConfig())
     b = sample_start_q(np.random.default_rng([123, 4]), StartPoseConfig())

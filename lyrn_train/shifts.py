@@ -1,0 +1,337 @@
+"""The public shift suite: closed-loop protocols with the scenes drawn away from the training distribution.
+
+A ``Shift`` (one of ``SHIFTS``, by name) changes a protocol's scenes in up to three ways, all seeded:
+
+- the scene sampler (``SceneConfig`` overrides, ``Shift.scene``): colours, light, the rendering camera's
+  pose error, where the mugs stand;
+- objects added to every scene after its reset (``ShiftedScene``, through ``SimScene.add_object``): the
+  look-alikes, which are never targets (not in ``mug_goals()``);
+- the episode (``ShiftPerturbation.wrap``, the ``perturb`` protocol of ``Evaluator.run``): an occluder in
+  the camera's frames, the no-motion judge of the empty scenes.
+
+``Shift.protocol(PROTOCOLS["table3"])`` gives the shifted protocol: the shift's name in
+``ProtocolConfig.shift``, its mug count where it fixes one (``packed`` 4, ``empty`` 0) with the 40 scenes
+kept, and its own scene stream (``sampling.PURPOSE_SHIFTS``: disjoint from training, from every other
+protocol and from every other shift). The ``Evaluator`` of a shifted protocol builds its scenes with
+``Shift.scene_factory`` and wraps every trajectory with ``Shift.perturbation(tr)``; each trajectory's
+``shift`` record holds what was drawn (the camera error, the look-alikes, the occluder, the no-motion
+judge's figures). ``lyrn evaluate closed-loop --protocol table3 --shift NAME`` runs it.
+
+The shifts (training ranges in ``SceneConfig``'s defaults):
+
+- ``colour``: dark mugs, HSV value 0.08-0.3 and any saturation (training: value 0.35-1, saturation 0-0.9).
+- ``lookalikes``: 1-3 objects of mug size in the mugs' colour beside the mugs (solid and hollow cylinders,
+  cans, bowls, boxes, some with a handle-like part; never a hollow cylinder with a handle, which is a mug).
+- ``light``: grazing (direction z 0.15-0.45 against 0.6-1.5), tinted (each channel 0.55-0.8 against
+  0.85-1), dim ambient (0.12-0.3 against 0.35-0.7) and strong diffuse (0.75-1 against 0.3-0.7) and
+  specular (0.35-0.6 against 0-0.3) light.
+- ``camera-error``: the camera the frames are rendered from is turned by 1.5 deg about a random axis
+  through its centre and moved by 1 cm in a random direction from the calibration the runtime reads (the
+  crop and everything the policy knows); no jitter on top, so the error is exactly that.
+- ``occlusion``: a rectangle of random colour and aspect covering 10-25 % of the crop for the whole reach,
+  placed so that it covers at most half of any mug's projected box at the start (a mug hidden entirely
+  cannot be reached by any policy).
+- ``far``: every mug centre within 3 cm of the workspace's boundary.
+- ``packed``: 4 mugs, each after the first 0.8-2 cm (body to body) from another one.
+- ``empty``: no mug. Success is that the arm does not move (``lyrn_runtime.sim.judge.judge_no_motion``:
+  after 0.2 s no command above 0.05 rad/s and every frame ``no_target``); table3 only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from lyrn_runtime.objects import MUG
+from lyrn_runtime.preprocess import CropResize
+from lyrn_runtime.sim.judge import NoMotionConfig, judge_no_motion
+from lyrn_runtime.sim.scene import OBJECT_KINDS, SceneConfig, SimScene, default_object_size
+from lyrn_train.closed_loop import Episode, ProtocolConfig, Trajectory, distractor_boxes, mug_footprint
+from lyrn_train.labels import mug_box_input, project_points
+from lyrn_train.sampling import PURPOSE_SHIFTS
+
+_LOOKALIKE_TAG = 41  # a scene's look-alikes: default_rng([scene seed, tag])
+_OCCLUSION_TAG = 43  # a trajectory's occluder: default_rng([scene seed, start, tag])
+_HANDLE_KINDS = ("cylinder", "can", "box")  # kinds that may carry a handle-like part
+ROBOT_CLEARANCE = 0.22  # m, look-alikes keep this plus their radius from the robot base (as the clutter)
+
+
+@dataclass(frozen=True)
+class Shift:
+    """One distribution shift (module doc): its name, a one-line description and its parameters."""
+
+    name: str
+    description: str
+    scene: tuple = ()  # SceneConfig overrides, ((field, value), ...)
+    mug_count: int | None = None  # every scene's mug count (None: the protocol's counts)
+    lookalikes: tuple = (0, 0)  # look-alikes per scene, inclusive range
+    lookalike_distance: tuple = (0.10, 0.17)  # m, centre to centre from the mug a look-alike stands beside
+    lookalike_scale: tuple = (0.9, 1.1)  # of the kind's mug-size radius and height
+    lookalike_clearance: float = 0.01  # m, from the mugs' footprints, the distractors and each other
+    occlusion: tuple = (0.0, 0.0)  # fraction of the crop covered by the occluder (0: no occluder)
+    occlusion_max_cover: float = 0.5  # largest fraction of a mug's projected box it may cover at the start
+    no_motion: NoMotionConfig | None = None  # the judge of a scene without a mug (empty)
+
+    def __post_init__(self):
+        if self.name not in PURPOSE_SHIFTS:
+            raise ValueError(f"shift name must be one of {sorted(PURPOSE_SHIFTS)}, got {self.name!r}")
+        self.scene_config()  # validates the overrides
+        lo, hi = self.lookalikes
+        if not (0 <= lo <= hi <= 6):
+            raise ValueError(f"lookalikes must be (low, high) with 0 <= low <= high <= 6, got {(lo, hi)}")
+        lo, hi = self.occlusion
+        if not (0.0 <= lo <= hi <= 0.5):
+            raise ValueError(f"occlusion must be (low, high) with 0 <= low <= high <= 0.5, got {(lo, hi)}")
+        if (self.mug_count == 0) != (self.no_motion is not None):
+            raise ValueError("a shift without mugs is judged by no_motion, and only such a shift")
+
+    def scene_config(self) -> SceneConfig:
+        """The scene sampler of the shift: ``SceneConfig`` with the overrides."""
+        return SceneConfig(**dict(self.scene))
+
+    def scene_factory(self) -> SimScene:
+        """A fresh simulator for the shift (``Evaluator(scene_factory=...)``)."""
+        return ShiftedScene(self)
+
+    def protocol(self, base: ProtocolConfig) -> ProtocolConfig:
+        """``base`` (table3 or dynamic) under the shift: same scene count and starts, the shift's mug count
+        where it fixes one, its own scene stream (``ProtocolConfig.purpose``)."""
+        if base.shift is not None:
+            raise ValueError(f"protocol {base.name!r} is already shifted ({base.shift})")
+        if self.mug_count is None:
+            return replace(base, shift=self.name)
+        n_scenes = base.scenes_per_count * len(base.mug_counts)
+        return replace(base, shift=self.name, mug_counts=(self.mug_count,), scenes_per_count=n_scenes)
+
+    def perturbation(self, tr: Trajectory) -> ShiftPerturbation:
+        """The ``perturb`` object of ``Evaluator.run`` for trajectory ``tr`` under the shift."""
+        return ShiftPerturbation(self, np.random.default_rng([tr.scene_seed, tr.start, _OCCLUSION_TAG]))
+
+    def record(self) -> dict:
+        """JSON-ready: name, description, parameters and the scene streams' purposes."""
+        d = asdict(self)
+        d["scene"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.scene}
+        d["purposes"] = {"table3": PURPOSE_SHIFTS[self.name][0], "dynamic": PURPOSE_SHIFTS[self.name][1]}
+        return d
+
+
+SHIFTS: dict[str, Shift] = {
+    s.name: s
+    for s in (
+        Shift("colour", "dark mugs: HSV value 0.08-0.3, saturation 0-1",
+              scene=(("mug_value", (0.08, 0.3)), ("mug_saturation", (0.0, 1.0)))),
+        Shift("lookalikes", "1-3 mug-size, mug-colour objects beside the mugs", lookalikes=(1, 3)),
+        Shift("light", "grazing, tinted, dim-ambient light",
+              scene=(("light_dir_z", (0.15, 0.45)), ("light_color", (0.55, 0.8)),
+                     ("light_ambient", (0.12, 0.3)), ("light_diffuse", (0.75, 1.0)),
+                     ("light_specular", (0.35, 0.6)))),
+        Shift("camera-error", "rendering camera 1.5 deg and 1 cm off the calibration",
+              scene=(("camera_offset_rot", float(np.radians(1.5))), ("camera_offset_pos", 0.01),
+                     ("randomize_camera", False))),
+        Shift("occlusion", "an occluder over 10-25 % of the crop", occlusion=(0.10, 0.25)),
+        Shift("far", "mug centres within 3 cm of the workspace boundary", scene=(("mug_edge_band", 0.03),)),
+        Shift("packed", "4 mugs 0.8-2 cm apart", mug_count=4, scene=(("mug_max_gap", 0.02),)),
+        Shift("empty", "no mug: success = no motion", mug_count=0, no_motion=NoMotionConfig()),
+    )
+}
+
+
+def get_shift(name: str) -> Shift:
+    """The shift called ``name`` (``SHIFTS``)."""
+    if name not in SHIFTS:
+        raise ValueError(f"unknown shift {name!r}; choose from {sorted(SHIFTS)}")
+    return SHIFTS[name]
+
+
+def shifted_protocol(protocol: str, shift: str) -> ProtocolConfig:
+    """``closed_loop.PROTOCOLS[protocol]`` under ``shift``."""
+    from lyrn_train.closed_loop import PROTOCOLS
+
+    return get_shift(shift).protocol(PROTOCOLS[protocol])
+
+
+# --- the scene -------------------------------------------------------------------------------------
+class ShiftedScene(SimScene):
+    """A ``SimScene`` with the shift's ``SceneConfig`` whose ``reset`` adds the shift's look-alikes
+    (``place_lookalikes``); ``lookalikes`` lists their handles."""
+
+    def __init__(self, shift: Shift, **kw):
+        self.shift, self.lookalikes = shift, []
+        super().__init__(config=shift.scene_config(), **kw)
+
+    def reset(self, seed: int, n_mugs: int | None = None, n_clutter: int | None = None) -> None:
+        super().reset(seed, n_mugs=n_mugs, n_clutter=n_clutter)
+        rng = np.random.default_rng([int(seed), _LOOKALIKE_TAG])
+        self.lookalikes = place_lookalikes(self, self.shift, rng)
+
+
+def in_crop(scene, X_base: np.ndarray, margin: float = 0.05) -> bool:
+    """Whether the base-frame point projects (through the calibration) inside the crop, ``margin`` of the
+    crop's size from its edges."""
+    cal = scene.camera.calib
+    u, v = project_points(cal.K, cal.T_base_cam, np.asarray(X_base, float)[None])[0]
+    x0, y0, w, h = cal.crop
+    return x0 + margin * w <= u <= x0 + (1 - margin) * w and y0 + margin * h <= v <= y0 + (1 - margin) * h
+
+
+def place_lookalikes(scene, shift: Shift, rng: np.random.Generator) -> list[int]:
+    """Add ``shift.lookalikes`` objects (a count drawn from the range) to ``scene``: each beside a random
+    mug (``lookalike_distance`` from its centre), in the mugs' colour, of a random kind and a mug-size
+    scale, inside the crop, ``lookalike_clearance`` from the mugs, the distractors and the robot base. A
+    look-alike with no free place in 200 draws is left out. Returns the handles."""
+    lo, hi = shift.lookalikes
+    poses = scene.mug_poses()
+    if hi == 0 or not poses:
+        return []
+    mugs = [d for T in poses for d in mug_footprint(T)]
+    handles = []
+    for _ in range(int(rng.integers(lo, hi + 1))):
+        kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
+        handle = kind in _HANDLE_KINDS and bool(rng.random() < 0.5)
+        r, h = (v * rng.uniform(*shift.lookalike_scale) for v in default_object_size(kind))
+        reach = r + (MUG.handle_reach if handle else 0.0)
+        k = int(rng.integers(len(poses)))
+        boxes = distractor_boxes(scene)
+        for _ in range(200):
+            a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*shift.lookalike_distance)
+            xy = poses[k][:2, 3] + d * np.array([np.cos(a), np.sin(a)])
+            yaw = rng.uniform(-np.pi, np.pi)
+            if _lookalike_clear(scene, xy, reach, h, mugs, boxes, shift.lookalike_clearance):
+                T = np.eye(4)
+                T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+                T[:3, 3] = [xy[0], xy[1], scene.calib.table_height]
+                handles.append(scene.add_object(kind, T, (r, h), scene.mug_colors()[k], handle))
+                break
+    return handles
+
+
+def _lookalike_clear(scene, xy, reach, height, mugs, boxes, clearance) -> bool:
+    if np.linalg.norm(xy) < ROBOT_CLEARANCE + reach:
+        return False
+    if not in_crop(scene, [xy[0], xy[1], scene.calib.table_height + height / 2]):
+        return False
+    if any(np.linalg.norm(xy - c) < reach + rc + clearance for c, rc in mugs):
+        return False
+    return all(np.linalg.norm(np.maximum(np.maximum(lo - xy, xy - hi), 0.0)) >= reach + clearance
+               for lo, hi in boxes)
+
+
+# --- the episode -----------------------------------------------------------------------------------
+class OccludedCamera:
+    """The camera with a rectangle painted over the crop in every frame: ``box = (u0, v0, u1, v1)`` in
+    fractions of the crop, ``color`` BGR. Only the crop is touched, so a crop-only frame keeps its
+    frame-counter border (``lyrn_runtime.sim.camera.SimCamera``)."""
+
+    def __init__(self, inner, cr: CropResize, box: tuple, color: tuple):
+        self.inner, self.cr, self.box, self.color = inner, cr, box, np.asarray(color, np.uint8)
+
+    def read(self):
+        frame, t = self.inner.read()
+        if frame is None:
+            return frame, t
+        H, W = frame.shape[:2]
+        x0, y0, w, h = self.cr.crop_at_scale(W, H)
+        u0, v0, u1, v1 = self.box
+        out = frame.copy()
+        rows = slice(y0 + int(round(v0 * h)), y0 + int(round(v1 * h)))
+        out[rows, x0 + int(round(u0 * w)): x0 + int(round(u1 * w))] = self.color
+        return out, t
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def draw_occluder(scene, shift: Shift, rng: np.random.Generator) -> dict:
+    """An occluder for the scene as it stands: area ``shift.occlusion`` of the crop (drawn), aspect 0.5-2,
+    uniform position inside the crop, covering at most ``occlusion_max_cover`` of any mug's projected box
+    (200 draws; then the draw covering least). Returns ``box`` (fractions of the crop), ``area``,
+    ``color`` (BGR) and ``mug_cover`` (largest fraction of a mug box covered)."""
+    cal = scene.camera.calib
+    cr = CropResize(cal.crop, cal.image_size, 128)
+    mugs = [mug_box_input(cal.K, cal.T_base_cam, T, cr) / cr.input_size for T in scene.mug_poses()]
+    best = None
+    for _ in range(200):
+        f, aspect = rng.uniform(*shift.occlusion), np.exp(rng.uniform(np.log(0.5), np.log(2.0)))
+        w, h = min(1.0, np.sqrt(f * aspect)), min(1.0, np.sqrt(f / aspect))
+        u0, v0 = rng.uniform(0.0, 1.0 - w), rng.uniform(0.0, 1.0 - h)
+        box = (float(u0), float(v0), float(u0 + w), float(v0 + h))
+        cover = max((_cover(box, m) for m in mugs), default=0.0)
+        if best is None or cover < best[1]:
+            best = (box, cover, float(w * h))
+        if cover <= shift.occlusion_max_cover:
+            break
+    color = tuple(int(c) for c in rng.integers(0, 256, 3))
+    return {"box": list(best[0]), "area": best[2], "color": list(color), "mug_cover": float(best[1])}
+
+
+def _cover(box, m) -> float:
+    """Fraction of box ``m`` (x0, y0, x1, y1) that ``box`` covers."""
+    ix = max(0.0, min(box[2], m[2]) - max(box[0], m[0]))
+    iy = max(0.0, min(box[3], m[3]) - max(box[1], m[1]))
+    area = max((m[2] - m[0]) * (m[3] - m[1]), 1e-12)
+    return float(ix * iy / area)
+
+
+class CommandLog:
+    """The control interface, recording ``(t, qd)`` of every speedJ, t in s of robot time from ``t0``."""
+
+    def __init__(self, inner, receive, t0: float):
+        self._inner, self._receive, self.t0, self.commands = inner, receive, t0, []
+
+    def speedJ(self, qd, acceleration=0.5, time=0.0):
+        self.commands.append((float(self._receive.getTimestamp()) - self.t0, np.asarray(qd, float).copy()))
+        return self._inner.speedJ(qd, acceleration, time)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+@dataclass
+class ShiftPerturbation:
+    """The shift's ``perturb`` object for one trajectory: ``wrap`` puts the occluder before the camera and,
+    for a scene without a mug, the command log before the control and the no-motion judge in place of the
+    grasp judge; ``result`` returns what the scene and the episode drew (``TrajectoryResult.shift``)."""
+
+    shift: Shift
+    rng: np.random.Generator
+    state: dict = field(default_factory=dict)
+
+    def wrap(self, ep: Episode) -> Episode:
+        s, scene = self.shift, ep.scene
+        changes = {}
+        if s.occlusion[1] > 0:
+            occ = draw_occluder(scene, s, self.rng)
+            cal = scene.camera.calib
+            changes["camera"] = OccludedCamera(ep.camera, CropResize(cal.crop, cal.image_size, 128),
+                                               tuple(occ["box"]), tuple(occ["color"]))
+            self.state["occluder"] = occ
+        if s.no_motion is not None:
+            log = CommandLog(ep.control, ep.receive, float(ep.receive.getTimestamp()))
+            changes["control"] = log
+            changes["judge"] = lambda res: judge_no_motion(res, log.commands, s.no_motion)
+        return replace(ep, **changes)
+
+    def result(self, res, ep: Episode) -> dict:
+        scene = ep.scene
+        out = {"name": self.shift.name, **self.state}
+        cal, cam = scene.camera.calib, scene.camera
+        if cam.T_base_cam is not None:
+            T0, T1 = np.asarray(cal.T_base_cam), np.asarray(cam.T_base_cam)
+            c = np.clip((np.trace(T0[:3, :3].T @ T1[:3, :3]) - 1) / 2, -1.0, 1.0)
+            out["camera_error"] = {"rot_deg": float(np.degrees(np.arccos(c))),
+                                   "pos_m": float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))}
+        objects = getattr(scene, "lookalikes", [])
+        if objects:
+            out["lookalikes"] = [{"kind": o.kind, "handle": o.handle, "size_m": list(o.size)}
+                                 for o in (scene.objects[h] for h in objects if h in scene.objects)]
+        L = cam.lighting
+        out["light"] = {"direction": [float(v) for v in L.direction], "color": [float(v) for v in L.color],
+                        "ambient": float(L.ambient), "diffuse": float(L.diffuse),
+                        "specular": float(L.specular)}
+        out["mug_rgba"] = list(scene.mug_colors()[0]) if scene.active_mugs else None
+        return out
+
+
+__all__ = ["SHIFTS", "CommandLog", "OccludedCamera", "Shift", "ShiftPerturbation", "ShiftedScene",
+           "draw_occluder", "get_shift", "in_crop", "place_lookalikes", "shifted_protocol"]
