@@ -154,3 +154,28 @@ def test_default_scene_frames_are_bit_identical_to_the_golden_hashes():
                 s.reset(seed, n_mugs=n_mugs, n_clutter=n_clutter)
                 img = s.render(0.25) if view == "full" else s.camera.crop_frame(cr)
                 assert hashlib.sha1(img.tobytes()).hexdigest() == want, (kind, seed, view)
+
+
+def test_each_randomisation_factor_switches_off_on_its_own():
+    from lyrn_runtime.sim.camera import Lighting
+    from lyrn_runtime.sim.scene import SceneConfig, SimScene
+
+    with SimScene() as ref:
+        ref.reset(21, n_mugs=2)
+        poses, lighting, rgba = ref.mug_poses(), ref.camera.lighting, ref.mug_colors()
+    for off in ("randomize_colors", "randomize_texture", "randomize_light", "randomize_camera"):
+        with SimScene(config=SceneConfig(**{off: False})) as s:
+            s.reset(21, n_mugs=2)
+            assert all(np.allclose(a, b) for a, b in zip(s.mug_poses(), poses, strict=True)), off
+            assert (s.camera.lighting == Lighting()) == (off == "randomize_light")
+            assert (s.camera.lighting == lighting) == (off != "randomize_light")
+            assert (s.camera.T_base_cam is None) == (off == "randomize_camera")
+            assert (s.mug_colors() == rgba) == (off != "randomize_colors")
+    fixed = SceneConfig(mug_hue=(0.5, 0.5), mug_saturation=(1.0, 1.0), mug_value=(1.0, 1.0))
+    with SimScene(config=fixed) as s:
+        s.reset(21, n_mugs=2)  # a zero-width range fixes the factor: cyan mugs
+        np.testing.assert_allclose(s.mug_colors()[0], (0.0, 1.0, 1.0, 1.0))
+    for bad in ({"mug_value": (0.5, 0.2)}, {"light_ambient": (0.0, 1.5)}, {"camera_offset_rot": 0.5},
+                {"mug_edge_band": 0.2}, {"mug_max_gap": 0.005}):
+        with pytest.raises(ValueError):
+            SceneConfig(**bad)
