@@ -734,9 +734,8 @@ def evaluate_closed_loop(
     t0 = time.monotonic()
     results = []
     sink = None if progress else open("/dev/null", "w")
-    with click.progressbar(
-        length=len(trs), label=f"closed loop ({protocol.name})", file=sink, show_pos=True
-    ) as bar:
+    label = protocol.name if protocol.shift is None else f"{protocol.name}, shift {protocol.shift}"
+    with click.progressbar(length=len(trs), label=f"closed loop ({label})", file=sink, show_pos=True) as bar:
         if workers <= 1:
             _init(*args)
             it = (_run_one(asdict(t)) for t in trs)
