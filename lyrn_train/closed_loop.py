@@ -841,8 +841,9 @@ def parse_control_overrides(items) -> dict:
     "--json",
     "json_path",
     type=click.Path(dir_okay=False),
-    required=True,
-    help="Summary + per-trajectory results; a Markdown table is written next to it (.md).",
+    default=None,
+    help="Summary + per-trajectory results; a Markdown table is written next to it (.md) "
+    "[default: out/<protocol>[-<shift>].json].",
 )
 @click.option("--v-converged", type=float, default=None,
               help="Override the network policy's threshold on predicted V for convergence "
@@ -859,6 +860,7 @@ def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
+    json_path = json_path or str(Path("out") / f"{protocol}{'-' + shift_name if shift_name else ''}.json")
     cfg = PROTOCOLS[protocol]
     if shift_name is not None:
         from lyrn_train.shifts import get_shift
@@ -890,4 +892,5 @@ def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path
     atomic_write_text(Path(json_path).with_suffix(".md"), md)
     click.echo(md)
     o = out["summary"]["overall"]
-    click.echo(f"GSS {o['GSS_percent']:.1f}% over {o['trajectories']} trajectories in {out['wall_s']:.0f} s")
+    click.echo(f"GSS {o['GSS_percent']:.1f}% over {o['trajectories']} trajectories in {out['wall_s']:.0f} s; "
+               f"wrote {json_path} and {Path(json_path).with_suffix('.md')}")

@@ -174,3 +174,13 @@ def test_inspect_panel_lines_fit():
     w = cv2.getTextSize("q[0:3] = [-1.23, -2.35, -1.57] rad", cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)[0][0]
     assert 8 + w < panel.shape[1]
     assert panel[:, -4:].max() <= 30  # nothing drawn up to the right edge
+
+
+@pytest.mark.slow
+def test_closed_loop_json_defaults_to_out_protocol(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = ["evaluate", "closed-loop", "--oracle", "--protocol", "table3", "--limit", "1"]
+    r = CliRunner().invoke(cli.main, args)
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "out" / "table3.json").is_file() and (tmp_path / "out" / "table3.md").is_file()
+    assert "wrote out/table3.json" in r.output
