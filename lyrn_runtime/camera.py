@@ -41,6 +41,7 @@ class StaleFrameDetector:
             raise ValueError(f"max_age must be > 0 s, got {max_age}")
         self.max_age = float(max_age)
         self.last_t: float | None = None
+        self.t_start: float | None = None
 
     def update(self, frame: np.ndarray | None, t: float) -> bool:
         """Whether ``frame`` is a new frame: not None, with a finite timestamp later than the last one
@@ -55,7 +56,14 @@ class StaleFrameDetector:
         self.last_t = t
         return True
 
+    def start(self, now: float) -> None:
+        """Begin waiting for the first frame at ``now``: without one, ``stale`` turns True only after
+        ``max_age`` s (a camera's first frame arrives one latency after the loop starts)."""
+        self.t_start = float(now)
+
     def stale(self, now: float) -> bool:
+        if self.last_t is None and self.t_start is not None:
+            return not (0.0 <= now - self.t_start <= self.max_age)
         return is_stale(self.last_t, now, self.max_age)
 
 

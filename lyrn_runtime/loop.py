@@ -218,6 +218,7 @@ class LoopRunner:
             raise Refused(f"setWatchdog({cfg.watchdog_hz}) refused by the controller")
         detector = StaleFrameDetector(cfg.frame_max_age)
         frozen = FrozenFrameDetector(cfg.frozen_frames, cfg.frozen_motion)
+        detector.start(self.clock())
         counts: Counter = Counter()
         qd = np.zeros(6)
         t_robot0 = float(r.getTimestamp())
@@ -258,7 +259,7 @@ class LoopRunner:
                 res.reason = (
                     f"stale frame: none newer than {cfg.frame_max_age} s"
                     if detector.last_t is not None
-                    else "no camera frame"
+                    else f"no camera frame within {cfg.frame_max_age} s of the start"
                 )
                 break
             if c.speedJ(qd.tolist(), cfg.speedj_acceleration, cfg.period) is False:

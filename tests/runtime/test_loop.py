@@ -258,3 +258,28 @@ def test_frozen_detector_needs_motion_and_repeats():
     img2 = img.copy()
     img2[0, 0] = 1
     assert not f.update(img2, np.array([1.0, 0, 0])) and f.repeats == 0
+
+
+def test_the_first_frame_may_arrive_within_frame_max_age():
+    class Late(FakeCamera):
+        """Frames delivered ``lag`` s after capture (a camera with latency)."""
+
+        def __init__(self, robot, lag):
+            super().__init__(robot)
+            self.lag = lag
+
+        def read(self):
+            if self.robot.t < self.lag:
+                return None, 0.0
+            frame, t = super().read()
+            return frame, t - self.lag
+
+    r = FakeRobot()
+    res, _ = _run_with(r, ["tracking"] * 5 + ["converged"], camera=Late(r, 0.06))
+    assert res.status == "converged"
+    r = FakeRobot()
+    res, _ = _run_with(r, ["tracking"] * 5 + ["converged"], camera=Late(r, 0.3))
+    assert res.status == "stopped" and "no camera frame within" in res.reason
+    d = StaleFrameDetector(0.1)
+    d.start(1.0)
+    assert not d.stale(1.05) and d.stale(1.2)
