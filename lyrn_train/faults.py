@@ -157,9 +157,9 @@ def markdown(summary: dict, title: str) -> str:
     return "\n".join(rows) + "\n"
 
 
-def run_campaign(model: str, cfg: CampaignConfig, workers: int = 1, progress: bool = True,
+def run_campaign(model: str, cfg: CampaignConfig, workers: int = 1, progress: bool = True, only=(),
                  on_result=None) -> dict:
-    plan = campaign_trajectories(cfg)
+    plan = [(tr, f) for tr, f in campaign_trajectories(cfg) if not only or f.kind in only]
     args = [(asdict(tr), asdict(f), cfg.seed * 1_000_003 + tr.index) for tr, f in plan]
     t0 = time.monotonic()
     results: list[dict] = []
@@ -198,16 +198,18 @@ def _output(results, model, cfg, workers, t0, n_total) -> dict:
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True, help="Worker processes.")
 @click.option("--max-time", type=click.FloatRange(0.5, 120.0), default=CampaignConfig.max_time,
               show_default=True, help="Seconds of robot time for each reach.")
+@click.option("--only", multiple=True, type=click.Choice(FAULTS),
+              help="Run only the plan's trajectories of these fault types (repeatable); same seeds.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), required=True,
               help="Summary + per-trajectory results (a Markdown table is written next to it, .md).")
-def faults_cmd(model, n, workers, max_time, json_path):
+def faults_cmd(model, n, workers, max_time, only, json_path):
     """Closed-loop trajectories, each with one injected fault; counts the unsafe outcomes (must be zero)."""
     cfg = CampaignConfig(trajectories=n, max_time=max_time)
 
     def save(out):
         atomic_write_text(json_path, json.dumps(out, indent=1, default=str))
 
-    out = run_campaign(model, cfg, workers=workers, on_result=save)
+    out = run_campaign(model, cfg, workers=workers, on_result=save, only=only)
     save(out)
     title = (f"{Path(model).name}: fault campaign, {len(out['trajectories'])} trajectories in "
              f"{out['wall_s']:.0f} s ({workers} workers)")
