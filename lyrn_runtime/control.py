@@ -105,7 +105,8 @@ class ControlConfig:
     # frames with such a target (from rest or after losing it). Measured on the shipped model: the followed
     # cluster on simulator frames with mugs holds a median 9 cells above 0.9 (5th percentile 2); on frames
     # of the same scenes without mugs 0 (95th percentile 2) and on uniform-noise frames 0 (95th 1), while
-    # 29 noise cells pass IoC > 0.6. evidence_cells = 0 and confirm_frames = 1: the paper's rule.
+    # 29 noise cells pass IoC > 0.6. With 3 cells and 5 frames (`lyrn evaluate frames`): noise 0 -> 100 %
+    # no_target, mug-less frames 55.0 -> 91.6 %. evidence_cells = 0 and confirm_frames = 1: the paper's rule.
     evidence_cells: int = 0  # cells
     evidence_ioc: float = 0.9
     confirm_frames: int = 1  # frames
