@@ -36,10 +36,11 @@ import numpy as np
 
 from lyrn_runtime.lyapunov import jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
-from lyrn_train.closed_loop import free_spot, majority_owner
 from lyrn_train.datagen import ShardedConfig, generate, instance_labels
+from lyrn_train.evaluator import majority_owner
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
+from lyrn_train.protocols import free_spot
 from lyrn_train.sampling import PURPOSE_DAGGER, StartPoseConfig, sample_start_q, scene_seed
 
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from lyrn_runtime.kinematics import QD_MAX, QDD_MAX, forward_kinematics
-from lyrn_train.closed_loop import Episode
+from lyrn_train.evaluator import Episode
 
 #: the fault types, in the order the campaign's trajectories cycle through them
 FAULTS = (

@@ -29,8 +29,9 @@ import click
 import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
-from lyrn_train.closed_loop import Evaluator, ProtocolConfig, Trajectory
+from lyrn_train.evaluator import Evaluator
 from lyrn_train.fault_injection import FAULTS, Fault, FaultInjection, Monitor  # noqa: F401  (re-exported)
+from lyrn_train.protocols import ProtocolConfig, Trajectory
 from lyrn_train.sampling import PURPOSE_FAULTS, scene_seed
 from lyrn_train.stats import wilson_interval
 

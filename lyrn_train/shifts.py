@@ -47,8 +47,9 @@ from lyrn_runtime.objects import MUG
 from lyrn_runtime.preprocess import CropResize
 from lyrn_runtime.sim.judge import NoMotionConfig, judge_no_motion
 from lyrn_runtime.sim.scene import OBJECT_KINDS, SceneConfig, SimScene, default_object_size
-from lyrn_train.closed_loop import Episode, ProtocolConfig, Trajectory, distractor_boxes, mug_footprint
+from lyrn_train.evaluator import Episode
 from lyrn_train.labels import mug_box_input, project_points
+from lyrn_train.protocols import ProtocolConfig, Trajectory, distractor_boxes, mug_footprint
 from lyrn_train.sampling import PURPOSE_SHIFTS
 
 _LOOKALIKE_TAG = 41  # a scene's look-alikes: default_rng([scene seed, tag])
