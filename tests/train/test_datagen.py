@@ -157,8 +157,9 @@ def test_resume_after_kill_matches_uninterrupted(dataset, tmp_path):
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.monotonic()
-    while not (tmp_path / "shard-00000.npz").exists() and time.monotonic() - t0 < 60:
-        time.sleep(0.02)
+    while not (tmp_path / "shard-00000.npz").exists() and proc.poll() is None and time.monotonic() - t0 < 600:
+        time.sleep(0.02)  # a loaded machine can take minutes to start the process
+    assert (tmp_path / "shard-00000.npz").exists(), "datagen wrote no shard"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     m = json.loads((tmp_path / "manifest.json").read_text())
