@@ -17,7 +17,7 @@ from lyrn_runtime.lyapunov import DEFAULT_CLF, Q_DIFF  # noqa: E402
 from lyrn_runtime.se3 import exp_se3, vee  # noqa: E402
 from lyrn_train.datagen import DatagenConfig, generate  # noqa: E402
 
-CFG = DatagenConfig(preset="tiny", scenes=6, samples_per_scene=2, scenes_per_shard=2, seed=7)
+CFG = DatagenConfig(preset="tiny", scenes=10, samples_per_scene=2, scenes_per_shard=2, seed=7)  # 1 val scene
 
 
 def _load_all(d):
@@ -35,8 +35,8 @@ def dataset(tmp_path_factory):
 
 def test_manifest_and_shapes(dataset):
     m, a = _load_all(dataset)
-    assert m["complete"] and m["counts"]["samples"] == 12 and m["grid"] == 8 and m["input_size"] == 64
-    N, S, K = 12, 8, CFG.k_max
+    assert m["complete"] and m["counts"]["samples"] == 20 and m["grid"] == 8 and m["input_size"] == 64
+    N, S, K = 20, 8, CFG.k_max
     assert a["image"].shape == (N, 64, 64, 3) and a["image"].dtype == np.uint8
     assert a["V"].shape == (N, K) and a["u"].shape == (N, K, 6) and a["T_base_goal"].shape == (N, K, 4, 4)
     assert a["ioc"].shape == (N, S, S) and a["owner"].dtype == np.int8 and a["JtQJ"].shape == (N, 6, 6)
@@ -145,7 +145,7 @@ def test_resume_after_kill_matches_uninterrupted(dataset, tmp_path):
         "--preset",
         "tiny",
         "--scenes",
-        "6",
+        str(CFG.scenes),
         "--samples-per-scene",
         "2",
         "--scenes-per-shard",
