@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+
 import numpy as np
 
 from lyrn_runtime.command import Command, Status
-from lyrn_runtime.control import ControlConfig, command, enforce_limits
+from lyrn_runtime.control import ControlConfig, command, enforce_limits, step_period
 from lyrn_runtime.recovery import MotionWindow
 
 
@@ -69,6 +72,25 @@ class ControlState:
             return self._converged(u_hat, clf, reason, **kw)
         self.qd_prev = qd
         return Command(qd=qd, clf=clf, status=Status.TRACKING, u_hat=u_hat, **kw)
+
+    def guarded_step(self, body: Callable[[float, np.ndarray, float], Command], dt,
+                     on_error: Callable[[], None] | None = None) -> Command:
+        """The step contract around one policy step: ``body(dt_used, qd_sent, t0)`` computes the command
+        (dt checked by ``control.step_period``; ``qd_sent`` the command returned last step; ``t0`` the
+        ``perf_counter`` start); an exception becomes a ``stopped`` command (after ``on_error``), and
+        ``finish`` bounds the result. Shared by ``Policy.step`` and ``OraclePolicy.step``."""
+        t0 = time.perf_counter()
+        qd_sent = self.qd_prev.copy()
+        dt_used, replaced = step_period(dt, self.control)
+        try:
+            cmd = body(dt_used, qd_sent, t0)
+        except Exception as e:  # a bug must not escape into a control loop
+            if on_error is not None:
+                on_error()
+            cmd = self.stop(f"internal error: {type(e).__name__}: {e}")
+        cmd = self.finish(cmd, qd_sent, dt_used, replaced)
+        cmd.timings["total"] = time.perf_counter() - t0
+        return cmd
 
     def finish(self, cmd: Command, qd_sent: np.ndarray, dt: float, dt_replaced: bool) -> Command:
         """Enforce the step contract on ``cmd`` (``control.enforce_limits`` against ``qd_sent``, the

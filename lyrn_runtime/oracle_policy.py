@@ -3,13 +3,12 @@ contract as the network ``Policy``, following the real goal frames instead of th
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from lyrn_runtime.command import Command, check_q
-from lyrn_runtime.control import ControlConfig, step_period
+from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.control_state import ControlState
 from lyrn_runtime.preprocess import check_frame
 
@@ -59,17 +58,11 @@ class OraclePolicy:
 
     def step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float | None = None) -> Command:
         """One step under the same contract as ``Policy.step`` (never raises; bounded, finite commands)."""
-        t0 = time.perf_counter()
-        qd_sent = self._state.qd_prev.copy()
-        dt_used, replaced = step_period(dt, self.control)
-        try:
-            cmd = self._step(image_bgr, q, dt_used)
-        except Exception as e:  # a bug must not escape into a control loop
-            self._descending = None
-            cmd = self._state.stop(f"internal error: {type(e).__name__}: {e}")
-        cmd = self._state.finish(cmd, qd_sent, dt_used, replaced)
-        cmd.timings["total"] = time.perf_counter() - t0
-        return cmd
+        return self._state.guarded_step(lambda dt_used, qd_sent, t0: self._step(image_bgr, q, dt_used), dt,
+                                        on_error=self._forget_descent)
+
+    def _forget_descent(self) -> None:
+        self._descending = None
 
     def _step(self, image_bgr: np.ndarray | None, q: np.ndarray, dt: float) -> Command:
         from lyrn_runtime.lyapunov import clf_control

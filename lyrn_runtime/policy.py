@@ -34,7 +34,6 @@ from lyrn_runtime.control import (
     ControlConfig,
     lift_command,
     no_descent,
-    step_period,
 )
 from lyrn_runtime.control_state import ControlState
 from lyrn_runtime.model_meta import (  # noqa: F401  (re-exported: the policy's public names)
@@ -184,16 +183,10 @@ class Policy:
         period used). A q that is not six finite numbers inside the UR5 joint range, a frame that is not
         (H, W, 3) uint8 of the model's aspect, a failed inference or a non-finite network output stop
         with a reason, and no bad step leaves state that changes later steps."""
-        t0 = time.perf_counter()
-        qd_sent = self._state.qd_prev.copy()  # what went out last step (the clamps' reference)
-        dt_used, replaced = step_period(dt, self.control)
-        try:
-            cmd = self._step(image_bgr, q, dt_used, qd_sent, t0)
-        except Exception as e:  # a bug must not escape into a control loop
-            cmd = self._state.stop(f"internal error: {type(e).__name__}: {e}")
-        cmd = self._state.finish(cmd, qd_sent, dt_used, replaced)
-        cmd.timings["total"] = time.perf_counter() - t0
-        return cmd
+        def body(dt_used: float, qd_sent: np.ndarray, t0: float) -> Command:
+            return self._step(image_bgr, q, dt_used, qd_sent, t0)
+
+        return self._state.guarded_step(body, dt)
 
     def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
         q_ok, why = check_q(q)
