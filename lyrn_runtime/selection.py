@@ -39,6 +39,7 @@ def select_target(
     max_iter: int = AP_MAX_ITER,
     position_weight: float = 0.0,
     preference_scale: float = 1.0,
+    keep: np.ndarray | None = None,
 ) -> Selection:
     """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
     average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
@@ -46,8 +47,9 @@ def select_target(
     ``position_weight`` > 0 appends ``position_weight * (row, col)`` (grid cells) to the clustered vectors
     (9-vectors), so that two adjacent mugs with similar (V, u) are less likely to share a cluster; 0 is
     the paper's 7-vector. The means are of (V, u) either way. ``preference_scale`` multiplies affinity
-    propagation's median preference (1: the paper's; below 1: more, smaller clusters)."""
-    rows, cols = np.nonzero(ioc > threshold)
+    propagation's median preference (1: the paper's; below 1: more, smaller clusters). ``keep`` (S, S)
+    bool: the mask ``ioc > threshold`` when the caller already computed it."""
+    rows, cols = np.nonzero(ioc > threshold if keep is None else keep)
     n = rows.size
     if n == 0:
         return Selection(
