@@ -3,7 +3,8 @@
 Stages (per ``Policy.step``): ``preprocess`` (crop + resize + RGB of a full camera frame), ``inference``
 (onnxruntime), ``postprocess`` (IoC threshold + affinity propagation + min-V selection), ``control``
 (momentum, gain, clamps), ``recovery`` (the blocked-motion test, and the lift when it fires) and
-``end_to_end`` (the whole step). A random-weight network rarely keeps
+``end_to_end`` (the whole step); ``undistort`` is the lens remap a real camera's frame gets before the
+step (``lyrn_runtime.undistort``, not part of ``end_to_end``). A random-weight network rarely keeps
 cells, so ``postprocess`` and ``control`` are also timed on synthetic output grids with a given number
 of kept cells in 3 clusters (``postprocess@N``). Times in ms (p50, p99). JSON keys mirror the table;
 with several ``--model`` the JSON is ``{"runs": [one such object per model, in order]}``.
@@ -140,6 +141,25 @@ def time_steps(policy, imgs: list, qs: np.ndarray, frames: int) -> tuple[dict, l
     return stages, kept
 
 
+def time_undistort(imgs: list, reps: int, dist: tuple = (-0.12, 0.08, 5e-4, -3e-4, 0.0)) -> list[float]:
+    """Times (s) of ``reps`` remaps of ``imgs`` through the undistorter of the shipped camera's ``K`` at
+    the frames' size with ``dist`` (a typical webcam lens; the remap's cost depends on the size only)."""
+    from lyrn_runtime.calibration_file import load
+    from lyrn_runtime.undistort import Undistorter, scale_K
+
+    cal, size = load(), (imgs[0].shape[1], imgs[0].shape[0])
+    undistort = Undistorter(scale_K(cal.K, cal.image_size, size), dist, size)
+    for img in imgs:  # warm-up
+        undistort(img)
+    ts = []
+    for i in range(reps):
+        img = imgs[i % len(imgs)]
+        t = time.perf_counter()
+        undistort(img)
+        ts.append(time.perf_counter() - t)
+    return ts
+
+
 def time_synthetic(policy, cells: tuple, reps: int, seed: int = 0) -> dict:
     """``postprocess@Ncells`` and ``control@Ncells`` (ms) on synthetic grids with N kept cells."""
     out = {}
@@ -174,6 +194,7 @@ def run_bench(
     m = policy.meta
     imgs, qs, source = bench_frames(m, frame_scale, seed)
     stages, kept = time_steps(policy, imgs, qs, frames)
+    stages["undistort"] = time_undistort(imgs, frames)
     W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
     return {
         "model": str(model) if label is None else label,

@@ -42,9 +42,15 @@ def test_run_bench_times_an_onnx_file_without_torch(two_cluster_model):
                           clustering={"5": {}})
     assert res["model"] == str(two_cluster_model) and res["clustering"] == {"5": {}}
     assert res["frames"] == 10 and res["frame_size"] == [128, 77] and res["kept_cells_mean"] == 3.0
-    expected = {*bench.STAGES, "end_to_end", "postprocess@4cells", "control@4cells"}
+    expected = {*bench.STAGES, "end_to_end", "undistort", "postprocess@4cells", "control@4cells"}
     assert set(res["stages_ms"]) == expected
     assert all(v["p50"] >= 0 and v["n"] >= 10 for v in res["stages_ms"].values())
+
+
+def test_undistort_stage_times_a_real_remap():
+    imgs = [np.full((77, 128, 3), 100, np.uint8)]
+    ts = bench.time_undistort(imgs, 5)
+    assert len(ts) == 5 and all(t > 0 for t in ts)
 
 
 def test_bench_cmd_models_and_json(two_cluster_model, tmp_path, monkeypatch):
