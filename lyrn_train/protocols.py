@@ -43,6 +43,7 @@ from functools import lru_cache
 import numpy as np
 
 from lyrn_runtime.objects import MUG
+from lyrn_runtime.sim.distractors import distractor_boxes, mug_footprint
 from lyrn_train.sampling import (
     PURPOSE_DEV,
     PURPOSE_DEV_DYNAMIC,
@@ -211,26 +212,6 @@ def scene_factory_for(cfg: ProtocolConfig) -> Callable[[], object]:
     from lyrn_train.shifts import get_shift  # lyrn_train.shifts builds on this module
 
     return get_shift(cfg.shift).scene_factory
-
-
-def mug_footprint(T_base_mug: np.ndarray) -> list[tuple[np.ndarray, float]]:
-    """``(centre (2,), radius)`` discs covering a standing mug: its body and its handle (along the mug's x;
-    the disc holds the whole handle, ``handle_reach`` long and ``handle_width`` wide)."""
-    xy, x = T_base_mug[:2, 3], T_base_mug[:2, 0] / max(np.linalg.norm(T_base_mug[:2, 0]), 1e-9)
-    r_handle = float(np.hypot(MUG.handle_reach / 2, MUG.handle_width / 2))
-    return [(xy, MUG.outer_radius), (xy + (MUG.outer_radius + MUG.handle_reach / 2) * x, r_handle)]
-
-
-def distractor_boxes(scene) -> list[tuple[np.ndarray, np.ndarray]]:
-    """World-frame ``(low (2,), high (2,))`` xy bounds of every active distractor and added object where it
-    stands now (all its links): its real extent, where ``clutter_footprints``' disc about the base origin
-    misses the parts of the duck and the lego brick off their origin (up to 2.2 cm)."""
-    p, c, out = scene.p, scene.client, []
-    for body in scene.distractor_bodies():
-        boxes = [p.getAABB(body, link, physicsClientId=c) for link in range(-1, p.getNumJoints(body,
-                 physicsClientId=c))]
-        out.append((np.min([b[0][:2] for b in boxes], axis=0), np.max([b[1][:2] for b in boxes], axis=0)))
-    return out
 
 
 def spot_clear(scene, i: int, T_base_mug: np.ndarray, clearance: float) -> bool:

@@ -43,19 +43,17 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from lyrn_runtime.objects import MUG
 from lyrn_runtime.preprocess import CropResize
+from lyrn_runtime.sim.distractors import LookalikeConfig, in_crop, place_lookalikes
 from lyrn_runtime.sim.judge import NoMotionConfig, judge_no_motion
-from lyrn_runtime.sim.scene import OBJECT_KINDS, SceneConfig, SimScene, default_object_size
+from lyrn_runtime.sim.scene import SceneConfig, SimScene
 from lyrn_train.evaluator import Episode
-from lyrn_train.labels import mug_box_input, project_points
-from lyrn_train.protocols import ProtocolConfig, Trajectory, distractor_boxes, mug_footprint
+from lyrn_train.labels import mug_box_input
+from lyrn_train.protocols import ProtocolConfig, Trajectory
 from lyrn_train.sampling import PURPOSE_SHIFTS
 
 _LOOKALIKE_TAG = 41  # a scene's look-alikes: default_rng([scene seed, tag])
 _OCCLUSION_TAG = 43  # a trajectory's occluder: default_rng([scene seed, start, tag])
-_HANDLE_KINDS = ("cylinder", "can", "box")  # kinds that may carry a handle-like part
-ROBOT_CLEARANCE = 0.22  # m, look-alikes keep this plus their radius from the robot base (as the clutter)
 
 
 @dataclass(frozen=True)
@@ -67,9 +65,9 @@ class Shift:
     scene: tuple = ()  # SceneConfig overrides, ((field, value), ...)
     mug_count: int | None = None  # every scene's mug count (None: the protocol's counts)
     lookalikes: tuple = (0, 0)  # look-alikes per scene, inclusive range
-    lookalike_distance: tuple = (0.10, 0.17)  # m, centre to centre from the mug a look-alike stands beside
-    lookalike_scale: tuple = (0.9, 1.1)  # of the kind's mug-size radius and height
-    lookalike_clearance: float = 0.01  # m, from the mugs' footprints, the distractors and each other
+    lookalike_distance: tuple = LookalikeConfig.distance  # m, centre to centre from the mug it stands beside
+    lookalike_scale: tuple = LookalikeConfig.scale  # of the kind's mug-size radius and height
+    lookalike_clearance: float = LookalikeConfig.clearance  # m, from the mugs, the distractors, each other
     occlusion: tuple = (0.0, 0.0)  # fraction of the crop covered by the occluder (0: no occluder)
     occlusion_max_cover: float = 0.5  # largest fraction of a mug's projected box it may cover at the start
     no_motion: NoMotionConfig | None = None  # the judge of a scene without a mug (empty)
@@ -78,9 +76,7 @@ class Shift:
         if self.name not in PURPOSE_SHIFTS:
             raise ValueError(f"shift name must be one of {sorted(PURPOSE_SHIFTS)}, got {self.name!r}")
         self.scene_config()  # validates the overrides
-        lo, hi = self.lookalikes
-        if not (0 <= lo <= hi <= 6):
-            raise ValueError(f"lookalikes must be (low, high) with 0 <= low <= high <= 6, got {(lo, hi)}")
+        self.lookalike_config()  # validates the look-alike parameters
         lo, hi = self.occlusion
         if not (0.0 <= lo <= hi <= 0.5):
             raise ValueError(f"occlusion must be (low, high) with 0 <= low <= high <= 0.5, got {(lo, hi)}")
@@ -90,6 +86,11 @@ class Shift:
     def scene_config(self) -> SceneConfig:
         """The scene sampler of the shift: ``SceneConfig`` with the overrides."""
         return SceneConfig(**dict(self.scene))
+
+    def lookalike_config(self) -> LookalikeConfig:
+        """The shift's look-alikes (``lyrn_runtime.sim.distractors.place_lookalikes``)."""
+        return LookalikeConfig(count=self.lookalikes, distance=self.lookalike_distance,
+                               scale=self.lookalike_scale, clearance=self.lookalike_clearance)
 
     def scene_factory(self) -> SimScene:
         """A fresh simulator for the shift (``Evaluator(scene_factory=...)``)."""
@@ -164,58 +165,7 @@ class ShiftedScene(SimScene):
     def reset(self, seed: int, n_mugs: int | None = None, n_clutter: int | None = None) -> None:
         super().reset(seed, n_mugs=n_mugs, n_clutter=n_clutter)
         rng = np.random.default_rng([int(seed), _LOOKALIKE_TAG])
-        self.lookalikes = place_lookalikes(self, self.shift, rng)
-
-
-def in_crop(scene, X_base: np.ndarray, margin: float = 0.05) -> bool:
-    """Whether the base-frame point projects (through the calibration) inside the crop, ``margin`` of the
-    crop's size from its edges."""
-    cal = scene.camera.calib
-    u, v = project_points(cal.K, cal.T_base_cam, np.asarray(X_base, float)[None])[0]
-    x0, y0, w, h = cal.crop
-    return x0 + margin * w <= u <= x0 + (1 - margin) * w and y0 + margin * h <= v <= y0 + (1 - margin) * h
-
-
-def place_lookalikes(scene, shift: Shift, rng: np.random.Generator) -> list[int]:
-    """Add ``shift.lookalikes`` objects (a count drawn from the range) to ``scene``: each beside a random
-    mug (``lookalike_distance`` from its centre), in the mugs' colour, of a random kind and a mug-size
-    scale, inside the crop, ``lookalike_clearance`` from the mugs, the distractors and the robot base. A
-    look-alike with no free place in 200 draws is left out. Returns the handles."""
-    lo, hi = shift.lookalikes
-    poses = scene.mug_poses()
-    if hi == 0 or not poses:
-        return []
-    mugs = [d for T in poses for d in mug_footprint(T)]
-    handles = []
-    for _ in range(int(rng.integers(lo, hi + 1))):
-        kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
-        handle = kind in _HANDLE_KINDS and bool(rng.random() < 0.5)
-        r, h = (v * rng.uniform(*shift.lookalike_scale) for v in default_object_size(kind))
-        reach = r + (MUG.handle_reach if handle else 0.0)
-        k = int(rng.integers(len(poses)))
-        boxes = distractor_boxes(scene)
-        for _ in range(200):
-            a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*shift.lookalike_distance)
-            xy = poses[k][:2, 3] + d * np.array([np.cos(a), np.sin(a)])
-            yaw = rng.uniform(-np.pi, np.pi)
-            if _lookalike_clear(scene, xy, reach, h, mugs, boxes, shift.lookalike_clearance):
-                T = np.eye(4)
-                T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-                T[:3, 3] = [xy[0], xy[1], scene.calib.table_height]
-                handles.append(scene.add_object(kind, T, (r, h), scene.mug_colors()[k], handle))
-                break
-    return handles
-
-
-def _lookalike_clear(scene, xy, reach, height, mugs, boxes, clearance) -> bool:
-    if np.linalg.norm(xy) < ROBOT_CLEARANCE + reach:
-        return False
-    if not in_crop(scene, [xy[0], xy[1], scene.calib.table_height + height / 2]):
-        return False
-    if any(np.linalg.norm(xy - c) < reach + rc + clearance for c, rc in mugs):
-        return False
-    return all(np.linalg.norm(np.maximum(np.maximum(lo - xy, xy - hi), 0.0)) >= reach + clearance
-               for lo, hi in boxes)
+        self.lookalikes = place_lookalikes(self, self.shift.lookalike_config(), rng)
 
 
 # --- the episode -----------------------------------------------------------------------------------

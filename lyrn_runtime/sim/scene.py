@@ -51,6 +51,7 @@ from lyrn_runtime.calibration_file import load as load_calibration
 from lyrn_runtime.kinematics import Q_HOME
 from lyrn_runtime.objects import MUG, mug_goal
 from lyrn_runtime.sim.camera import Lighting, SimCamera
+from lyrn_runtime.sim.distractors import OBJECT_KINDS, default_object_size, object_parts
 from lyrn_runtime.sim.gripper import (
     FINGER_LEN,
     FINGER_NAMES,
@@ -170,8 +171,6 @@ class _Clutter:
     rgba: tuple
 
 
-#: kinds of ``SimScene.add_object``: objects of mug size that are not mugs (``object_parts``)
-OBJECT_KINDS = ("cylinder", "tube", "can", "bowl", "box")
 _OBJECT_MASS = 0.25  # kg
 
 
@@ -186,66 +185,6 @@ class AddedObject:
     handle: bool
     radius: float  # m, footprint radius about its axis (from the AABB, handle included)
     z_com: float  # m, centre of mass above the bottom face (the body's base frame)
-
-
-def default_object_size(kind: str) -> tuple[float, float]:
-    """``(radius, height)`` m of a kind at mug size: the mug's outer radius and height, a narrower taller
-    can, a wider lower bowl (a box's radius is its half width)."""
-    if kind not in OBJECT_KINDS:
-        raise ValueError(f"object kind must be one of {OBJECT_KINDS}, got {kind!r}")
-    ro, h = MUG.outer_radius, MUG.height
-    return {"cylinder": (ro, h), "tube": (ro, h), "can": (0.75 * ro, 1.2 * h), "bowl": (1.4 * ro, 0.55 * h),
-            "box": (0.9 * ro, h)}[kind]
-
-
-def object_parts(kind: str, radius: float, height: float, handle: bool = False) -> list[tuple]:
-    """Boxes and cylinders ``(kind, dims, position (3,), quaternion (4,))`` of an added object in its frame
-    (centre of the bottom face, z up), the convention of ``mug.mug_parts``: ``cylinder`` and ``box`` are
-    solid, ``can`` a cylinder with a rim, ``tube`` an open hollow cylinder (a glass), ``bowl`` a hollow
-    cone opening upwards; ``handle`` adds a mug-like handle of three boxes along +x."""
-    if kind not in OBJECT_KINDS:
-        raise ValueError(f"object kind must be one of {OBJECT_KINDS}, got {kind!r}")
-    if not (0.005 <= radius <= 0.15 and 0.005 <= height <= 0.3):
-        raise ValueError(f"object size must be radius in [0.005, 0.15] m, height in [0.005, 0.3] m, "
-                         f"got {(radius, height)}")
-    q0 = (0.0, 0.0, 0.0, 1.0)
-    if kind == "cylinder":
-        parts = [("cyl", (radius, height), (0.0, 0.0, height / 2), q0)]
-    elif kind == "box":
-        parts = [("box", (radius, radius, height / 2), (0.0, 0.0, height / 2), q0)]
-    elif kind == "can":
-        rim = min(0.006, height / 10)
-        parts = [("cyl", (0.93 * radius, height - rim), (0.0, 0.0, (height - rim) / 2), q0),
-                 ("cyl", (radius, rim), (0.0, 0.0, height - rim / 2), q0)]
-    else:  # hollow: a floor and 12 wall boxes, vertical (tube) or leaning out by 25 deg (bowl)
-        wall, floor, n = MUG.wall, MUG.bottom, 12
-        tilt = np.radians(25.0) if kind == "bowl" else 0.0
-        r0 = radius - (height - floor) * np.tan(tilt) if kind == "bowl" else radius
-        r0 = max(r0, 0.3 * radius)
-        parts = [("cyl", (r0, floor), (0.0, 0.0, floor / 2), q0)]
-        length = (height - floor) / np.cos(tilt)
-        seg = 2.0 * radius * np.tan(np.pi / n)
-        for i in range(n):
-            a = 2 * np.pi * (i + 0.5) / n
-            rc = r0 - wall / 2 + (length / 2) * np.sin(tilt)
-            pos = (rc * np.cos(a), rc * np.sin(a), floor + (length / 2) * np.cos(tilt))
-            qa = np.array([0.0, 0.0, np.sin(a / 2), np.cos(a / 2)])
-            qt = np.array([0.0, np.sin(tilt / 2), 0.0, np.cos(tilt / 2)])
-            parts.append(("box", (wall / 2, seg / 2, length / 2), pos, tuple(_quat_mul(qa, qt))))
-    if handle:
-        w, (z0, z1), reach = MUG.handle_width, MUG.handle_z, MUG.handle_reach
-        z0, z1 = z0 * height / MUG.height, z1 * height / MUG.height
-        parts += [("box", (reach / 2 + 0.002, w / 2, w / 2), (radius + reach / 2 - 0.002, 0, z1 - w / 2), q0),
-                  ("box", (reach / 2 + 0.002, w / 2, w / 2), (radius + reach / 2 - 0.002, 0, z0 + w / 2), q0),
-                  ("box", (w / 2, w / 2, (z1 - z0) / 2), (radius + reach - w / 2, 0, (z0 + z1) / 2), q0)]
-    return parts
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions ``(x, y, z, w)``."""
-    (ax, ay, az, aw), (bx, by, bz, bw) = a, b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
 
 
 def _cache_dir() -> Path:
