@@ -55,6 +55,13 @@ class ControlConfig:
     v_settle: float = 1e-3
     qd_settle: float = 0.01
     k_settle: int = 25
+    # Dwell: also ``converged`` when, over the last k_dwell frames, the mean V_hat is below v_settle and
+    # the mean of the command's max |qd_i| is below qd_dwell (rad/s). Near the goal a learned V_hat and u
+    # blip (one frame in ~50 reaches 0.02 rad/s), and each blip restarts the settled-arm count above, so a
+    # reach that has arrived waits out the clock 1-2 cm from the goal (``benchmarks/dynamic_trace.py``).
+    # Means over a window ignore the blips. k_dwell = 0 turns it off.
+    k_dwell: int = 0  # frames (0: off)
+    qd_dwell: float = 0.02  # rad/s
     # Target hysteresis. The paper re-selects the min-V cluster every frame; with several mugs at similar
     # V (far from the goal two mugs' V differ by a median 11 %, and MRE V is ~0.4) the arm dithers
     # between neighbours and runs out the clock. Hysteresis keeps following the cluster nearest (within
@@ -143,6 +150,10 @@ class ControlConfig:
             raise ValueError(f"qd_settle must be in (0, 0.5) rad/s, got {self.qd_settle}")
         if int(self.k_settle) != self.k_settle or self.k_settle < 1:
             raise ValueError(f"k_settle must be an integer >= 1 (frames), got {self.k_settle}")
+        if int(self.k_dwell) != self.k_dwell or not 0 <= self.k_dwell <= 1000:
+            raise ValueError(f"k_dwell must be an integer in [0, 1000] (frames), got {self.k_dwell!r}")
+        if not 0.0 < self.qd_dwell < 0.5:
+            raise ValueError(f"qd_dwell must be in (0, 0.5) rad/s, got {self.qd_dwell}")
         if not (0.0 <= self.switch_ratio <= 10.0 and 0.0 <= self.switch_margin <= 1.0):
             raise ValueError(
                 f"need 0 <= switch_ratio <= 10 and 0 <= switch_margin <= 1 (V units), got "

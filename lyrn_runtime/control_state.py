@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -26,6 +27,7 @@ class ControlState:
         self.qd_prev = np.zeros(6)  # (6,) rad/s last command
         self.n_below = 0  # consecutive frames with V < v_converged
         self.n_settled = 0  # consecutive frames with V < v_settle and a command below qd_settle
+        self.dwell: deque = deque(maxlen=max(1, self.control.k_dwell))  # (V_hat, max|qd|) per frame
         self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
         self.motion = MotionWindow(self.control)  # blocked-motion and progress tests (recovery.py)
         self.evident = 0  # consecutive frames with an evident target (ControlConfig.confirm_frames)
@@ -57,6 +59,7 @@ class ControlState:
         if u_hat is None:
             self.confirmed = self.confirmed and self.evident > 0
             self.n_below = self.n_settled = 0
+            self.dwell.clear()
             qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)
             self.qd_prev = qd
             return Command(qd=qd, clf=None, status=Status.NO_TARGET, reason=why_none, **kw)
@@ -70,6 +73,14 @@ class ControlState:
             reason = (f"settled: V < {cfg.v_settle:g} and max|qd| < {cfg.qd_settle:g} rad/s "
                       f"for {self.n_settled} frames")
             return self._converged(u_hat, clf, reason, **kw)
+        if cfg.k_dwell > 0 and cfg.v_settle > 0.0:
+            self.dwell.append((clf, float(np.max(np.abs(qd)))))
+            if len(self.dwell) == cfg.k_dwell:
+                v_mean, qd_mean = np.mean(self.dwell, axis=0)
+                if v_mean < cfg.v_settle and qd_mean < cfg.qd_dwell:
+                    reason = (f"dwelt: mean V {v_mean:.2g} < {cfg.v_settle:g} and mean max|qd| "
+                              f"{qd_mean:.2g} < {cfg.qd_dwell:g} rad/s over {cfg.k_dwell} frames")
+                    return self._converged(u_hat, clf, reason, **kw)
         self.qd_prev = qd
         return Command(qd=qd, clf=clf, status=Status.TRACKING, u_hat=u_hat, **kw)
 

@@ -233,6 +233,7 @@ class Policy:
             s.lift_left -= 1
             qd = lift_command(q, self.T_flange_tcp, c.lift_speed, qd_sent, c, dt)
             s.u_bar, s.qd_prev = np.zeros(6), qd
+            s.dwell.clear()  # the dwell window covers tracking frames only
             return replace(cmd, qd=qd, phase=LIFTING, reason=recovery_reason(LIFTING, s.lift_left))
         if s.hover_left > 0 and cmd.clf is not None and cmd.clf < c.hover_release:
             s.hover_left = 0  # above the goal: descend as the network says

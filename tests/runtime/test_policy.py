@@ -150,6 +150,35 @@ def test_settled_arm_converges_only_when_enabled():
         ControlConfig(qd_settle=0.0)
 
 
+def test_dwell_converges_through_blips_that_restart_the_settled_count():
+    """Near the goal a command that blips above qd_settle every few frames restarts the settled-arm
+    count; the dwell rule's window means ignore the blips. It never fires on a fast or a high-V reach,
+    and forgets its window when the target is lost."""
+    quiet = grid_with_targets([([(1, 1)], 0.0005, np.full(6, 0.005))])
+    blip = grid_with_targets([([(1, 1)], 0.0005, np.full(6, 0.03))])
+    frames = ([quiet] * 4 + [blip]) * 20  # mean max|qd| 0.01 rad/s
+    base = dict(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0), v_settle=1e-3, qd_settle=0.01, k_settle=5)
+    off = Policy(make_meta(grid=GRID), control=ControlConfig(**base))
+    assert all(off.postprocess(*f).status == "tracking" for f in frames)
+    on = Policy(make_meta(grid=GRID), control=ControlConfig(**base, k_dwell=20, qd_dwell=0.02))
+    statuses = [on.postprocess(*f).status for f in frames[:20]]
+    assert statuses == ["tracking"] * 19 + ["converged"]
+    on.reset()
+    fast = grid_with_targets([([(1, 1)], 0.0005, np.full(6, 0.05))])
+    assert all(on.postprocess(*fast).status == "tracking" for _ in range(60))
+    on.reset()
+    high = grid_with_targets([([(1, 1)], 0.004, np.full(6, 0.005))])  # V above v_settle
+    assert all(on.postprocess(*high).status == "tracking" for _ in range(60))
+    on.reset()
+    for f in frames[:15]:
+        on.postprocess(*f)
+    on.postprocess(np.zeros((GRID, GRID)), *quiet[1:])  # target lost: the window restarts
+    assert all(on.postprocess(*f).status == "tracking" for f in frames[:19])
+    for bad in (dict(k_dwell=-1), dict(k_dwell=2.5), dict(qd_dwell=0.0)):
+        with pytest.raises(ValueError, match="dwell"):
+            ControlConfig(**bad)
+
+
 def test_step_on_onnx_graph(const_model):
     ioc, V, u = grid_with_targets(TWO)
     pol = Policy.load(const_model(ioc, V, u), threads=1)
