@@ -62,7 +62,10 @@ class TrainConfig:
     max_samples_per_epoch: int | None = None
     val_max_samples: int | None = None  # evaluate on the first N validation samples only
     pretrained: str | None = None  # local torchvision resnet18 state dict
-    init: str | None = None  # checkpoint whose weights start this run (fine-tuning); optimiser starts fresh
+    init: str | None = None  # checkpoint (or exported .onnx) whose weights start this run; a fresh optimiser
+    # An .onnx init has its batch norms folded into the convolutions (lyrn_train/onnx_import.py); their
+    # statistics are re-estimated on this many training samples (no augmentation) before the first step.
+    bn_recalibration_samples: int = 512
 
     def __post_init__(self):
         get_preset(self.preset)
@@ -78,6 +81,7 @@ class TrainConfig:
             "lr_step_epochs": self.lr_step_epochs,
             "lr_gamma": self.lr_gamma,
             "threads": self.threads,
+            "bn_recalibration_samples": self.bn_recalibration_samples,
         }
         for name, v in positive.items():
             if not v > 0:
@@ -232,6 +236,19 @@ class _Dist:
 def build_model(cfg: TrainConfig) -> LyrnNet:
     torch.manual_seed(cfg.seed)
     model = LyrnNet(get_preset(cfg.preset))
+    if cfg.init and str(cfg.init).endswith(".onnx"):
+        from lyrn_train.onnx_import import OnnxImportError, model_from_onnx
+
+        try:
+            imported = model_from_onnx(cfg.init)
+        except OnnxImportError as e:
+            raise CheckpointError(str(e)) from None
+        if imported.preset.to_dict() != model.preset.to_dict():
+            raise CheckpointError(
+                f"--init {cfg.init} holds a {imported.preset.name!r} model, not {cfg.preset!r}"
+            )
+        click.echo(f"init: weights of {cfg.init} (ONNX, parity-checked)", err=True)
+        return imported.train()
     if cfg.init:
         ck = read_checkpoint(cfg.init)
         preset = ck["config"]["preset"]
@@ -323,6 +340,18 @@ def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dis
     return {k: v / n for k, v in sums.items()}, len(batches), int(sum(len(b) for b in batches))
 
 
+def _recalibrate_from_data(model, ds: LyrnDataset, cfg: TrainConfig, device) -> None:
+    """Batch-norm statistics of an ONNX-initialised model from the first training samples of a
+    seeded order (``onnx_import.recalibrate_batchnorm``; the eval-mode function is unchanged)."""
+    from lyrn_train.onnx_import import recalibrate_batchnorm
+
+    order = np.random.default_rng([cfg.seed, 10**6]).permutation(len(ds))[: cfg.bn_recalibration_samples]
+    chunks = [np.sort(order[i : i + cfg.batch_size]) for i in range(0, len(order), cfg.batch_size)]
+    batches = ((b["image"], b["q"]) for b in (ds.batch(c, device=device) for c in chunks))
+    n = recalibrate_batchnorm(model, batches)
+    click.echo(f"init: batch-norm statistics from {n} training samples", err=True)
+
+
 # ----------------------------------------------------------------------------- the run
 def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) -> list[dict]:
     """Train (or resume) to ``cfg.epochs`` or the time limit; returns this invocation's log rows."""
@@ -342,6 +371,8 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
             _rewrite_log(out / "log.jsonl", ck["epoch"])
     train_ds = LyrnDataset(cfg.data, "train", preset=model.preset)
     val_ds = LyrnDataset(cfg.data, "val", preset=model.preset, max_samples=cfg.val_max_samples)
+    if cfg.init and str(cfg.init).endswith(".onnx") and not resume:
+        _recalibrate_from_data(model, train_ds, cfg, dist.device)
     step_fn = dist.wrap(TrainStep(model))
     rows = []
     for epoch in range(start_epoch, cfg.epochs):
@@ -486,7 +517,8 @@ def _default(name: str):
     "--init",
     type=click.Path(exists=True, dir_okay=False),
     default=None,
-    help="Start from this checkpoint's weights (fine-tuning, e.g. on DAgger data); a fresh optimiser.",
+    help="Start from this checkpoint's weights (fine-tuning, e.g. on DAgger data), or from an exported "
+    "model (.onnx: the shipped file can be fine-tuned); a fresh optimiser.",
 )
 @click.option("--no-augment", is_flag=True, default=False, help="Disable the paper IV-C augmentation.")
 @click.option(
