@@ -4,6 +4,7 @@ lyrn calibrate --sim [--perturb-seed S] [--views N] [--json out.json] -o calib.j
 lyrn calibrate --robot ur-rtde://HOST --camera DEVICE [--save-dir DIR] -o calib.json
 lyrn calibrate --from-dir DIR -o calib.json
 lyrn calibrate board -o board.png --dpi 300
+lyrn calibrate export calib.json --format opencv|camera-info -o calib.yaml
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from calibration.export import FORMATS, CameraInfoConfig
 from calibration.io import CalibrationError, save
 from calibration.io import load as load_calibration
 from lyrn_runtime.atomic import atomic_write_text
@@ -471,3 +473,36 @@ def board_cmd(output, dpi, squares, square_size, marker_size, dictionary):
         f"{h * 1e3:.0f} mm, squares {board.square_size * 1e3:.1f} mm, "
         f"markers {board.marker_size * 1e3:.1f} mm"
     )
+
+
+@calibrate.command("export")
+@click.argument("calibration_file", type=click.Path(dir_okay=False))
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(FORMATS),
+    required=True,
+    help="opencv: cv2.FileStorage YAML (camera_matrix, distortion_coefficients, T_base_cam); "
+    "camera-info: ROS camera_info YAML (camera_calibration_parsers layout).",
+)
+@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="YAML file to write.")
+@click.option(
+    "--camera-name",
+    default=CameraInfoConfig.camera_name,
+    show_default=True,
+    help="camera-info: the camera's ROS name (letters, digits, '_').",
+)
+def export_cmd(calibration_file, fmt, output, camera_name):
+    """Write a calibration JSON (from 'lyrn calibrate') as OpenCV FileStorage or ROS camera_info YAML."""
+    from calibration.export import export
+
+    try:
+        config = CameraInfoConfig(camera_name)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="'--camera-name'") from e
+    try:
+        calib = load_calibration(calibration_file)
+    except CalibrationError as e:
+        raise click.ClickException(str(e)) from e
+    export(calib, fmt, output, config)
+    click.echo(f"wrote {output} ({fmt})")

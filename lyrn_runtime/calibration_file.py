@@ -17,6 +17,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
@@ -69,12 +70,18 @@ class Calibration:
     def T_cam_base(self) -> np.ndarray:
         return np.linalg.inv(self.T_base_cam)
 
-    def project(self, X_base: np.ndarray) -> np.ndarray:
-        """Pinhole projection (no distortion) of base-frame points (N, 3) -> pixels (N, 2)."""
+    def project(self, X_base: np.ndarray, undistorted: bool = False) -> np.ndarray:
+        """Base-frame points (N, 3) -> pixels (N, 2) of the raw camera image: ``cv2.projectPoints`` with
+        ``K`` and ``dist``. ``undistorted``: pixels of the undistorted frame instead (the pinhole ``K``
+        without distortion: ``lyrn_runtime.undistort.Undistorter``'s output and the simulator's frames)."""
         X = np.asarray(X_base, float).reshape(-1, 3)
-        Xc = X @ self.T_cam_base[:3, :3].T + self.T_cam_base[:3, 3]
-        uvw = Xc @ self.K.T
-        return uvw[:, :2] / uvw[:, 2:3]
+        if not len(X):
+            return np.zeros((0, 2))
+        T = self.T_cam_base
+        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        dist = np.zeros(5) if undistorted else self.dist
+        uv, _ = cv2.projectPoints(X, rvec, T[:3, 3], self.K, dist)
+        return add_skew(uv.reshape(-1, 2), self.K)
 
     def to_dict(self) -> dict:
         return {
@@ -88,6 +95,16 @@ class Calibration:
             "residuals": self.residuals,
             "provenance": self.provenance,
         }
+
+
+def add_skew(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of OpenCV's projection, which reads only fx, fy, cx, cy of ``K``, with the skew
+    ``K[0][1]`` applied (``u += s * y_d``, ``y_d = (v - cy) / fy``); unchanged when the skew is 0."""
+    s = K[0, 1]
+    if s:
+        uv = uv.copy()
+        uv[:, 0] += s * (uv[:, 1] - K[1, 2]) / K[1, 1]
+    return uv
 
 
 # --- checks ---------------------------------------------------------------------------------------

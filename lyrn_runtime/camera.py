@@ -5,6 +5,7 @@ is ``time.monotonic()`` seconds at capture (the simulator's camera returns simul
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -70,7 +71,11 @@ class StaleFrameDetector:
 class OpenCVCamera:
     """``cv2.VideoCapture`` on a device index (``0`` or ``"0"``) or a video file path. A file plays at
     its own frame rate in real time (frames are dropped when the caller is slower, never queued), and
-    returns None after its last frame."""
+    returns None after its last frame.
+
+    ``undistort`` (a ``lyrn_runtime.undistort.Undistorter``, or None for raw frames as a calibration
+    capture needs them) is applied once to each new frame, so ``read`` returns the pinhole frames the
+    network is trained on."""
 
     def __init__(
         self,
@@ -78,10 +83,12 @@ class OpenCVCamera:
         width: int | None = None,
         height: int | None = None,
         clock=time.monotonic,
+        undistort: Callable[[np.ndarray], np.ndarray] | None = None,
     ):
         import cv2
 
         self.clock = clock
+        self.undistort = undistort
         src = device_or_file
         if isinstance(src, str) and src.strip().isdigit():
             src = int(src)
@@ -108,7 +115,7 @@ class OpenCVCamera:
         now = self.clock()
         if not self.is_file:
             ok, frame = self.cap.read()
-            return (frame if ok else None), now
+            return (self._undistorted(frame) if ok else None), now
         want = int((now - self._t0) * self.fps)  # the frame a real-time playback shows now
         while self._index < want:
             ok = self.cap.grab()
@@ -119,8 +126,11 @@ class OpenCVCamera:
                 ok, frame = self.cap.retrieve()
                 if not ok:
                     return None, now
-                self._frame, self._frame_t = frame, self._t0 + self._index / self.fps
+                self._frame, self._frame_t = self._undistorted(frame), self._t0 + self._index / self.fps
         return self._frame, self._frame_t
+
+    def _undistorted(self, frame: np.ndarray) -> np.ndarray:
+        return frame if self.undistort is None else self.undistort(frame)
 
     def close(self) -> None:
         self.cap.release()

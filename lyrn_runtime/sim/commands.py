@@ -64,7 +64,7 @@ def snapshot(mugs, clutter, seed, scale, calib_path, output):
         max(1, int(3 * s)),
     )
     for G in scene.mug_goals():  # goal origins, projected with the calibration
-        u, v = scene.calib.project(G[:3, 3][None])[0] * s
+        u, v = scene.calib.project(G[:3, 3][None], undistorted=True)[0] * s  # rendered as a pinhole
         cv2.drawMarker(
             frame, (int(round(u)), int(round(v))), (0, 0, 255), cv2.MARKER_CROSS, max(6, int(20 * s)), 2
         )
