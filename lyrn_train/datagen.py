@@ -16,7 +16,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 
 import click
@@ -25,6 +25,7 @@ import numpy as np
 from lyrn_runtime import kinematics as kin
 from lyrn_runtime.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from lyrn_runtime.lyapunov import DEFAULT_CLF, MUG_SYMMETRY, clf_control, jtqj
+from lyrn_runtime.objects import mug_goal
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.camera import network_render_scale
 from lyrn_train.labels import ioc_and_owner, mug_box_input
@@ -32,6 +33,7 @@ from lyrn_train.presets import get_preset
 from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
 
 DATASET_VERSION = 1
+_OPTIONS_TAG = 61  # a scene's options (empty or not, the look-alikes' count): default_rng([scene seed, tag])
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,9 @@ class ShardedConfig:
 
     #: fields left out of the digest (where a file lies, how many threads): they do not change the data
     DIGEST_SKIP: tuple = ()
+    #: fields that enter the digest only when they differ from their defaults: a config that leaves them
+    #: alone has the digest of a config without them
+    DIGEST_WHEN_SET: tuple = ()
 
     @property
     def k_max(self) -> int:
@@ -72,6 +77,11 @@ class ShardedConfig:
 
     def digest(self) -> str:
         d = {k: v for k, v in self.to_dict().items() if k not in self.DIGEST_SKIP}
+        for f in fields(self):
+            if f.name in self.DIGEST_WHEN_SET:
+                default = f.default if f.default is not MISSING else f.default_factory()
+                if json.loads(json.dumps(asdict(default) if is_dataclass(default) else default)) == d[f.name]:
+                    del d[f.name]
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -87,9 +97,16 @@ class DatagenConfig(ShardedConfig):
     max_sample_tries: int = 10
     start: StartPoseConfig = field(default_factory=StartPoseConfig)
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    # share of scenes without a mug (drawn per scene on a stream of its own): every IoC label 0, no V/u
+    # target; the arm rolls out towards a mug pose drawn in the workspace that holds no mug
+    empty_fraction: float = 0.0
+
+    DIGEST_WHEN_SET = ("empty_fraction",)
 
     def __post_init__(self):
         get_preset(self.preset)
+        if not (0.0 <= self.empty_fraction <= 1.0):
+            raise ValueError(f"empty_fraction must be in [0, 1], got {self.empty_fraction}")
         if self.scenes < 1 or self.samples_per_scene < 1 or self.scenes_per_shard < 1:
             raise ValueError(
                 f"scenes, samples_per_scene and scenes_per_shard must be >= 1, got "
@@ -145,9 +162,12 @@ class SceneSampler:
         seed = scene_seed(cfg.seed, index, PURPOSE_TRAIN)
         rng = np.random.default_rng(seed)
         n_mugs = int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1))
-        self.scene.reset(seed, n_mugs=n_mugs)
-        calib = self.scene.camera.calib  # the (jittered) camera this scene renders with
-        goals = self.scene.mug_goals()
+        options = np.random.default_rng([seed, _OPTIONS_TAG])  # the scene's options, off the main stream
+        empty = bool(options.random() < cfg.empty_fraction) if cfg.empty_fraction > 0 else False
+        self.scene.reset(seed, n_mugs=0 if empty else n_mugs)
+        n_mugs = len(self.scene.mug_poses())
+        calib = self.scene.camera.calib  # the calibration: labels and the crop
+        goals = self.scene.mug_goals() if n_mugs else [self._phantom_goal(options)]
         boxes = np.array(
             [mug_box_input(calib.K, calib.T_base_cam, T, self.cr) for T in self.scene.mug_poses()]
         )
@@ -158,12 +178,12 @@ class SceneSampler:
                 q0 = sample_start_q(rng, cfg.start, self._collides, calib.table_height)
                 if q0 is None:
                     continue
-                k = int(rng.integers(n_mugs))
-                q = rollout(q0, goals[k], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout)
+                k = int(rng.integers(n_mugs)) if n_mugs else -1
+                q = rollout(q0, goals[max(k, 0)], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout)
                 if self._collides(q):
                     continue
                 image = preprocess(self.scene.camera.network_frame(self.cr, self.crop_only), self.cr)
-                s = instance_labels(q, goals, cfg.k_max)
+                s = instance_labels(q, goals[:n_mugs], cfg.k_max)
                 s.update(
                     image=image,
                     q=q.astype(np.float32),
@@ -178,6 +198,16 @@ class SceneSampler:
                 out.append(s)
                 break
         return out
+
+    def _phantom_goal(self, rng: np.random.Generator) -> np.ndarray:
+        """``T_base_goal`` of a mug pose drawn uniformly in the workspace (yaw included): where the rollouts
+        of a scene without a mug head, so that its arm poses are those of a reach."""
+        sc = self.scene.config
+        xy, yaw = (rng.uniform(*sc.workspace_x), rng.uniform(*sc.workspace_y)), rng.uniform(-np.pi, np.pi)
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T[:3, 3] = [xy[0], xy[1], self.scene.calib.table_height]
+        return mug_goal(T)
 
 
 SHARD_KEYS = (

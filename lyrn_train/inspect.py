@@ -61,6 +61,8 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
     for k in range(int(s["n_instances"])):
         V, u = float(s["V"][k]), np.abs(s["u"][k]).max()
         lines.append((f"mug {k}: V={V:.4f}  |u|max={u:.3f} rad/s", PALETTE[k % len(PALETTE)]))
+    if int(s["n_instances"]) == 0:
+        lines.append(("no mug: every IoC 0, no owner, no V/u", grey))
     for i, (t, col) in enumerate(lines):
         cv2.putText(panel, t, (8, 22 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, col, 1, cv2.LINE_AA)
     return np.concatenate([big, panel], 1)

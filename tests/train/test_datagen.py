@@ -192,3 +192,20 @@ def test_inspect_writes_a_picture(dataset, tmp_path):
     assert img is not None and img.shape[0] == 64 * 4 and img.shape[1] > 64 * 4
     r = CliRunner().invoke(main, ["datagen", "inspect", str(dataset), "--index", "999", "-o", str(out)])
     assert r.exit_code == 1 and "out of range" in r.output
+
+
+#: sha1 of CFG's arrays (keys in sorted order, shards concatenated) and CFG's config digest: the options
+#: that are off by default (empty scenes, look-alikes, camera perturbation, textures, image degradation)
+#: leave the default generator's output and its digest as they are
+GOLDEN = ("cca2be138905ae8ab5582e7b2617e93c4b65e737", "810834eb78977105")
+
+
+def test_default_output_is_bit_identical_to_the_golden_hash(dataset):
+    import hashlib
+
+    m, a = _load_all(dataset)
+    h = hashlib.sha1()
+    for k in sorted(a):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(a[k]).tobytes())
+    assert (h.hexdigest(), m["config_digest"]) == GOLDEN
