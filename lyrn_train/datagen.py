@@ -12,10 +12,11 @@ shared ``preprocess``) and, for every instance, ``V``, ``u`` (``clf_control``, d
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import multiprocessing as mp
 import os
 import time
+import zipfile
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 
@@ -23,11 +24,18 @@ import click
 import numpy as np
 
 from lyrn_runtime import kinematics as kin
-from lyrn_runtime.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from lyrn_runtime.atomic import atomic_write_bytes, atomic_write_text
 from lyrn_runtime.lyapunov import DEFAULT_CLF, MUG_SYMMETRY, clf_control, jtqj
 from lyrn_runtime.objects import mug_goal
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.camera import network_render_scale
+from lyrn_train.executor import (
+    Executor,
+    executor_from_options,
+    executor_options,
+    make_executor,
+    run_unordered,
+)
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
 from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
@@ -234,9 +242,17 @@ def shard_scenes(cfg: DatagenConfig, i: int) -> range:
     return range(i * cfg.scenes_per_shard, min((i + 1) * cfg.scenes_per_shard, cfg.scenes))
 
 
-def write_npz_atomic(path: Path, arrays: dict) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+def npz_bytes(arrays: dict) -> bytes:
+    """``np.savez_compressed`` of ``arrays`` with fixed member timestamps: the same arrays give the same
+    bytes, whenever and wherever they are written (``np.load`` reads it)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for k, v in arrays.items():
+            info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with z.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(v), allow_pickle=False)
+    return buf.getvalue()
 
 
 def stack_samples(samples: list[dict]) -> dict:
@@ -261,14 +277,13 @@ def _worker_init(sampler_cls, cfg):
     _WORKER["sampler"] = sampler_cls(cfg)
 
 
-def _worker_shard(args) -> tuple[int, int]:
-    i, out = args
+def _worker_shard(i: int) -> tuple[int, int, bytes]:
+    """(shard index, sample count, the shard file's bytes); the caller writes the file."""
     sampler = _WORKER["sampler"]
     samples = [s for idx in shard_scenes(sampler.cfg, i) for s in sampler.scene_samples(idx)]
     if not samples:
         raise RuntimeError(f"shard {i} produced no sample (scenes {list(shard_scenes(sampler.cfg, i))})")
-    write_npz_atomic(Path(out) / shard_name(i), stack_samples(samples))
-    return i, len(samples)
+    return i, len(samples), npz_bytes(stack_samples(samples))
 
 
 def build_manifest(cfg: ShardedConfig, calib, shards: list[dict], complete: bool) -> dict:
@@ -317,12 +332,15 @@ def generate(
     progress: bool = True,
     sampler_cls=None,
     label: str = "datagen",
+    executor: Executor | None = None,
 ) -> dict:
     """Generate (or resume) the dataset ``out``; returns the manifest. ``sampler_cls(cfg)`` builds one
     worker's sampler, whose ``scene_samples(index)`` lists the samples of scene ``index`` (default
-    ``SceneSampler``; ``lyrn_train.dagger`` passes its closed-loop collector). The progress bar counts
-    scenes."""
+    ``SceneSampler``; ``lyrn_train.dagger`` passes its closed-loop collector). Shards are made on
+    ``executor`` (default: a local pool of ``workers`` processes) and written here. The progress bar
+    counts scenes."""
     sampler_cls = SceneSampler if sampler_cls is None else sampler_cls
+    executor = make_executor(workers=workers) if executor is None else executor
     from calibration.io import load as load_calibration
 
     out = Path(out)
@@ -363,15 +381,9 @@ def generate(
         item_show_func=lambda r: r,
     ) as bar:
         bar.update(sum(len(shard_scenes(cfg, i)) for i in done))
-        if workers <= 1:
-            _worker_init(sampler_cls, cfg)
-            results = (_worker_shard((i, str(out))) for i in todo)
-            pool = None
-        else:
-            pool = mp.get_context("fork").Pool(workers, initializer=_worker_init, initargs=(sampler_cls, cfg))
-            results = pool.imap_unordered(_worker_shard, [(i, str(out)) for i in todo])
-        try:
-            for i, n in results:
+        with run_unordered(executor, _worker_init, (sampler_cls, cfg), _worker_shard, todo) as results:
+            for i, n, data in results:
+                atomic_write_bytes(out / shard_name(i), data)
                 done[i] = n
                 produced += n
                 bar.current_item = f"{produced / max(time.monotonic() - t0, 1e-9):.1f} samples/s"
@@ -379,15 +391,11 @@ def generate(
                 atomic_write_text(
                     mpath, json.dumps(build_manifest(cfg, calib, shards_list(), False), indent=1)
                 )
-        finally:
-            if pool is not None:
-                pool.terminate()
-                pool.join()
     manifest = build_manifest(cfg, calib, shards_list(), True)
     manifest["generation"] = {
         "seconds": time.monotonic() - t0,
         "samples_generated": produced,
-        "workers": workers,
+        **executor.cfg.record(),
     }
     atomic_write_text(mpath, json.dumps(manifest, indent=1))
     return manifest
@@ -423,8 +431,11 @@ def generate(
 @click.option(
     "--out", type=click.Path(file_okay=False), help="Dataset folder (created; resumed if it exists)."
 )
+@executor_options
 @click.pass_context
-def datagen_cmd(ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out):
+def datagen_cmd(
+    ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out, executor, address
+):
     """Generate a labelled dataset in the simulator (resumes an interrupted run in the same --out)."""
     if ctx.invoked_subcommand is not None:
         return
@@ -443,7 +454,7 @@ def datagen_cmd(ctx, scenes, samples_per_scene, preset, workers, seed, scenes_pe
         seed=seed,
         scenes_per_shard=scenes_per_shard,
     )
-    m = generate(cfg, out, workers=workers)
+    m = generate(cfg, out, executor=executor_from_options(executor, workers, address))
     g = m["generation"]
     size = sum(f.stat().st_size for f in Path(out).glob("shard-*.npz"))
     click.echo(
