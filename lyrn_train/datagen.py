@@ -29,6 +29,7 @@ from lyrn_runtime.lyapunov import DEFAULT_CLF, MUG_SYMMETRY, clf_control, jtqj
 from lyrn_runtime.objects import mug_goal
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.camera import network_render_scale
+from lyrn_runtime.sim.distractors import LookalikeConfig, lookalike_corners, place_lookalikes
 from lyrn_train.executor import (
     Executor,
     executor_from_options,
@@ -36,12 +37,14 @@ from lyrn_train.executor import (
     make_executor,
     run_unordered,
 )
-from lyrn_train.labels import ioc_and_owner, mug_box_input
+from lyrn_train.labels import ioc_and_owner, mug_box_input, points_box_input
 from lyrn_train.presets import get_preset
 from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, scene_seed
 
 DATASET_VERSION = 1
-_OPTIONS_TAG = 61  # a scene's options (empty or not, the look-alikes' count): default_rng([scene seed, tag])
+_OPTIONS_TAG = 61  # a scene's options (empty or not, look-alikes or not): default_rng([scene seed, tag])
+_LOOKALIKE_TAG = 62  # a training scene's look-alikes (the lookalikes shift draws from its own tag)
+MAX_LOOKALIKES = 6  # rows of the lookalike_box record (LookalikeConfig.count's bound)
 
 
 @dataclass(frozen=True)
@@ -108,13 +111,18 @@ class DatagenConfig(ShardedConfig):
     # share of scenes without a mug (drawn per scene on a stream of its own): every IoC label 0, no V/u
     # target; the arm rolls out towards a mug pose drawn in the workspace that holds no mug
     empty_fraction: float = 0.0
+    # share of scenes with look-alikes (objects of mug size and colour that are never targets: IoC 0 on
+    # their cells unless a mug covers them), drawn per scene on the scene's own stream
+    lookalike_prob: float = 0.0
+    lookalikes: LookalikeConfig = field(default_factory=LookalikeConfig)  # their count, kinds, placement
 
-    DIGEST_WHEN_SET = ("empty_fraction",)
+    DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes")
 
     def __post_init__(self):
         get_preset(self.preset)
-        if not (0.0 <= self.empty_fraction <= 1.0):
-            raise ValueError(f"empty_fraction must be in [0, 1], got {self.empty_fraction}")
+        for name in ("empty_fraction", "lookalike_prob"):
+            if not (0.0 <= getattr(self, name) <= 1.0):
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.scenes < 1 or self.samples_per_scene < 1 or self.scenes_per_shard < 1:
             raise ValueError(
                 f"scenes, samples_per_scene and scenes_per_shard must be >= 1, got "
@@ -166,24 +174,15 @@ class SceneSampler:
         return bool(self.scene.in_collision())
 
     def scene_samples(self, index: int) -> list[dict]:
-        cfg, p = self.cfg, self.preset
+        cfg = self.cfg
         seed = scene_seed(cfg.seed, index, PURPOSE_TRAIN)
         rng = np.random.default_rng(seed)
-        n_mugs = int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1))
-        options = np.random.default_rng([seed, _OPTIONS_TAG])  # the scene's options, off the main stream
-        empty = bool(options.random() < cfg.empty_fraction) if cfg.empty_fraction > 0 else False
-        self.scene.reset(seed, n_mugs=0 if empty else n_mugs)
-        n_mugs = len(self.scene.mug_poses())
-        calib = self.scene.camera.calib  # the calibration: labels and the crop
-        goals = self.scene.mug_goals() if n_mugs else [self._phantom_goal(options)]
-        boxes = np.array(
-            [mug_box_input(calib.K, calib.T_base_cam, T, self.cr) for T in self.scene.mug_poses()]
-        )
-        ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
+        sc = self._setup_scene(seed, int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1)))
+        n_mugs, goals = sc["n_mugs"], sc["goals"]
         out = []
         for _ in range(cfg.samples_per_scene):
             for _try in range(cfg.max_sample_tries):
-                q0 = sample_start_q(rng, cfg.start, self._collides, calib.table_height)
+                q0 = sample_start_q(rng, cfg.start, self._collides, self.scene.calib.table_height)
                 if q0 is None:
                     continue
                 k = int(rng.integers(n_mugs)) if n_mugs else -1
@@ -196,16 +195,44 @@ class SceneSampler:
                     image=image,
                     q=q.astype(np.float32),
                     n_instances=np.int8(n_mugs),
-                    ioc=ioc,
-                    owner=owner,
+                    ioc=sc["ioc"],
+                    owner=sc["owner"],
                     JtQJ=jtqj(q).astype(np.float32),
                     followed=np.int8(k),
                     scene_id=np.int64(index),
                     split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
+                    **sc["record"],
                 )
                 out.append(s)
                 break
         return out
+
+    def _setup_scene(self, seed: int, n_mugs: int) -> dict:
+        """Reset the simulator to scene ``seed`` with ``n_mugs`` mugs (or none: ``empty_fraction``) and the
+        scene's look-alikes; returns ``n_mugs``, ``goals`` (the mugs', or one phantom goal for a scene
+        without a mug), the ``ioc`` / ``owner`` maps and ``record``, the optional per-sample keys. The
+        options draw from the scene's own stream, so the main stream (mugs, clutter, colours, start poses,
+        rollouts) is the same as without them."""
+        cfg, p, scene = self.cfg, self.preset, self.scene
+        options = np.random.default_rng([seed, _OPTIONS_TAG])
+        empty = bool(options.random() < cfg.empty_fraction) if cfg.empty_fraction > 0 else False
+        lookalikes = bool(options.random() < cfg.lookalike_prob) if cfg.lookalike_prob > 0 else False
+        scene.reset(seed, n_mugs=0 if empty else n_mugs)
+        handles = []
+        if lookalikes:
+            handles = place_lookalikes(scene, cfg.lookalikes, np.random.default_rng([seed, _LOOKALIKE_TAG]))
+        calib = scene.camera.calib  # the calibration: the crop, and the labels' camera
+        poses = scene.mug_poses()
+        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, self.cr) for T in poses])
+        ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
+        record = {}
+        if cfg.lookalike_prob > 0:
+            la = np.full((MAX_LOOKALIKES, 4), np.nan, np.float32)
+            for i, h in enumerate(handles):
+                la[i] = points_box_input(calib.K, calib.T_base_cam, lookalike_corners(scene, h), self.cr)
+            record["lookalike_box"] = la
+        goals = scene.mug_goals() if poses else [self._phantom_goal(options)]
+        return {"n_mugs": len(poses), "goals": goals, "ioc": ioc, "owner": owner, "record": record}
 
     def _phantom_goal(self, rng: np.random.Generator) -> np.ndarray:
         """``T_base_goal`` of a mug pose drawn uniformly in the workspace (yaw included): where the rollouts
@@ -255,8 +282,14 @@ def npz_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
+#: per-sample keys written only by the options that fill them (a default dataset has none of them):
+#: ``lookalike_box`` (N, 6, 4) float32, the look-alikes' projected boxes (input px, NaN rows: none)
+OPTIONAL_KEYS = ("lookalike_box",)
+
+
 def stack_samples(samples: list[dict]) -> dict:
-    return {k: np.stack([s[k] for s in samples]) for k in SHARD_KEYS}
+    keys = SHARD_KEYS + tuple(k for k in OPTIONAL_KEYS if k in samples[0])
+    return {k: np.stack([s[k] for s in samples]) for k in keys}
 
 
 def shard_is_complete(path: Path) -> int | None:

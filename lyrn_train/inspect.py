@@ -12,6 +12,13 @@ import numpy as np
 from lyrn_runtime.model_meta import IOC_THRESHOLD
 
 PALETTE = [(66, 135, 245), (245, 96, 66), (80, 200, 120), (230, 200, 40), (180, 80, 220)]  # BGR
+LOOKALIKE_BGR = (255, 0, 255)
+
+
+def _rows(s: dict, key: str) -> np.ndarray:
+    """The rows of a NaN-padded per-sample record (none when the dataset lacks it)."""
+    a = np.asarray(s.get(key, np.zeros((0, 4))), float)
+    return a[np.isfinite(a).all(axis=1)]
 
 
 def load_sample(data: str | Path, index: int) -> dict:
@@ -49,6 +56,9 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
         x = int(i * cs)
         cv2.line(big, (x, 0), (x, S_in * scale), (200, 200, 200), 1)
         cv2.line(big, (0, x), (S_in * scale, x), (200, 200, 200), 1)
+    for box in _rows(s, "lookalike_box"):  # look-alikes: outlined, never owners
+        p0, p1 = tuple(int(v * scale) for v in box[:2]), tuple(int(v * scale) - 1 for v in box[2:])
+        cv2.rectangle(big, p0, p1, LOOKALIKE_BGR, 1)
     for r in range(G):
         for c in range(G):
             if s["ioc"][r, c] > IOC_THRESHOLD:
@@ -63,6 +73,9 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
         lines.append((f"mug {k}: V={V:.4f}  |u|max={u:.3f} rad/s", PALETTE[k % len(PALETTE)]))
     if int(s["n_instances"]) == 0:
         lines.append(("no mug: every IoC 0, no owner, no V/u", grey))
+    if "lookalike_box" in s:
+        n = len(_rows(s, "lookalike_box"))
+        lines.append((f"look-alikes (outlined, never targets): {n}", LOOKALIKE_BGR))
     for i, (t, col) in enumerate(lines):
         cv2.putText(panel, t, (8, 22 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, col, 1, cv2.LINE_AA)
     return np.concatenate([big, panel], 1)

@@ -28,7 +28,13 @@ def project_points(K: np.ndarray, T_base_cam: np.ndarray, X_base: np.ndarray) ->
 def mug_box_input(K, T_base_cam, T_base_mug, cr: CropResize, mug: MugGeometry = MUG) -> np.ndarray:
     """``(x0, y0, x1, y1)`` network-input pixels of the mug's projected 3D box, clipped to the input."""
     corners = mug.bbox_corners() @ T_base_mug[:3, :3].T + T_base_mug[:3, 3]  # (8, 3) base frame
-    uv = cr.full_to_input(project_points(K, T_base_cam, corners))
+    return points_box_input(K, T_base_cam, corners, cr)
+
+
+def points_box_input(K, T_base_cam, X_base: np.ndarray, cr: CropResize) -> np.ndarray:
+    """``(x0, y0, x1, y1)`` network-input pixels of the box around the projected base-frame points
+    ``X_base`` (N, 3) (an object's 3D box corners), clipped to the input."""
+    uv = cr.full_to_input(project_points(K, T_base_cam, X_base))
     x0, y0 = uv.min(0)
     x1, y1 = uv.max(0)
     s = cr.input_size

@@ -128,6 +128,12 @@ class LookalikeConfig:
     distance: tuple = (0.10, 0.17)  # m, centre to centre from the mug a look-alike stands beside
     scale: tuple = (0.9, 1.1)  # of the kind's mug-size radius and height (each drawn on its own)
     clearance: float = 0.01  # m, from the mugs' footprints, the distractors and each other
+    # probability that a look-alike stands beside a mug; otherwise anywhere in the mug workspace (where a
+    # mug could stand). A scene without a mug places every look-alike anywhere (unless this is 1: none)
+    beside_prob: float = 1.0
+    # m; > 0 rounds radius and height to multiples of it, which bounds the distinct shapes a long run
+    # creates (PyBullet keeps one compound per kind, size and handle for the client's life); 0: continuous
+    size_step: float = 0.0
 
     def __post_init__(self):
         lo, hi = self.count
@@ -144,16 +150,21 @@ class LookalikeConfig:
                              f"got {(lo, hi)}")
         if not (0.0 <= self.clearance <= 0.1):
             raise ValueError(f"look-alike clearance must be in [0, 0.1] m, got {self.clearance}")
+        if not (0.0 <= self.beside_prob <= 1.0):
+            raise ValueError(f"look-alike beside_prob must be in [0, 1], got {self.beside_prob}")
+        if not (0.0 <= self.size_step <= 0.01):
+            raise ValueError(f"look-alike size_step must be in [0, 0.01] m, got {self.size_step}")
 
 
 def place_lookalikes(scene, cfg: LookalikeConfig, rng: np.random.Generator) -> list[int]:
-    """Add look-alikes (a count drawn from ``cfg.count``) to ``scene``: each beside a random mug
-    (``cfg.distance`` from its centre), in the mugs' colour, of a random kind and a mug-size scale, inside
-    the crop, ``cfg.clearance`` from the mugs, the distractors and the robot base. A look-alike with no
-    free place in 200 draws is left out. Returns the handles."""
+    """Add look-alikes (a count drawn from ``cfg.count``) to ``scene``: each of a random kind and a mug-size
+    scale in the colour of the scene's mugs, beside a random mug (``cfg.distance`` from its centre) or, with
+    probability ``1 - cfg.beside_prob``, anywhere in the mug workspace; inside the crop, ``cfg.clearance``
+    from the mugs, the distractors and the robot base. A look-alike with no free place in 200 draws is left
+    out. Returns the handles."""
     lo, hi = cfg.count
     poses = scene.mug_poses()
-    if hi == 0 or not poses:
+    if hi == 0 or (not poses and cfg.beside_prob >= 1.0):
         return []
     mugs = [d for T in poses for d in mug_footprint(T)]
     handles = []
@@ -161,20 +172,38 @@ def place_lookalikes(scene, cfg: LookalikeConfig, rng: np.random.Generator) -> l
         kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
         handle = kind in HANDLE_KINDS and bool(rng.random() < 0.5)
         r, h = (v * rng.uniform(*cfg.scale) for v in default_object_size(kind))
+        if cfg.size_step > 0:
+            r, h = (max(cfg.size_step, cfg.size_step * round(v / cfg.size_step)) for v in (r, h))
         reach = r + (MUG.handle_reach if handle else 0.0)
-        k = int(rng.integers(len(poses)))
+        beside = bool(poses) and (cfg.beside_prob >= 1.0 or bool(rng.random() < cfg.beside_prob))
+        k = int(rng.integers(len(poses))) if beside else None
         boxes = distractor_boxes(scene)
         for _ in range(200):
-            a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*cfg.distance)
-            xy = poses[k][:2, 3] + d * np.array([np.cos(a), np.sin(a)])
+            if beside:
+                a, d = rng.uniform(-np.pi, np.pi), rng.uniform(*cfg.distance)
+                xy = poses[k][:2, 3] + d * np.array([np.cos(a), np.sin(a)])
+            else:
+                ws = scene.config
+                xy = np.array([rng.uniform(*ws.workspace_x), rng.uniform(*ws.workspace_y)])
             yaw = rng.uniform(-np.pi, np.pi)
             if _lookalike_clear(scene, xy, reach, h, mugs, boxes, cfg.clearance):
                 T = np.eye(4)
                 T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
                 T[:3, 3] = [xy[0], xy[1], scene.calib.table_height]
-                handles.append(scene.add_object(kind, T, (r, h), scene.mug_colors()[k], handle))
+                handles.append(scene.add_object(kind, T, (r, h), scene.mug_color(), handle))
                 break
     return handles
+
+
+def lookalike_corners(scene, handle: int) -> np.ndarray:
+    """The 8 corners (8, 3), base frame, of an added object's 3D bounding box where it stands now (handle
+    included), as ``MugGeometry.bbox_corners`` for a mug."""
+    o = scene.objects[handle]
+    r, h = o.size
+    xs = (-r, r + (MUG.handle_reach if o.handle else 0.0))
+    X = np.array([[x, y, z] for x in xs for y in (-r, r) for z in (0.0, h)])
+    T = scene.object_pose(handle)
+    return X @ T[:3, :3].T + T[:3, 3]
 
 
 def _lookalike_clear(scene, xy, reach, height, mugs, boxes, clearance) -> bool:
@@ -189,4 +218,5 @@ def _lookalike_clear(scene, xy, reach, height, mugs, boxes, clearance) -> bool:
 
 
 __all__ = ["HANDLE_KINDS", "OBJECT_KINDS", "ROBOT_CLEARANCE", "LookalikeConfig", "default_object_size",
-           "distractor_boxes", "in_crop", "mug_footprint", "object_parts", "place_lookalikes"]
+           "distractor_boxes", "in_crop", "lookalike_corners", "mug_footprint", "object_parts",
+           "place_lookalikes"]

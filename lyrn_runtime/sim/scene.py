@@ -12,7 +12,8 @@ Ready API (docs/DESIGN.md, stable):
     scene.camera (SimCamera: .calib, .read() -> (frame_bgr, t)), scene.move_mug(i, T_base_mug)
     h = scene.add_object(kind, T_base_obj, size=None, rgba=..., handle=False)  # not a mug (OBJECT_KINDS)
     scene.remove_object(h); scene.objects -> {handle: AddedObject}   # added objects go on the next reset
-    scene.mug_colors() -> list[rgba]                 # the active mugs' colours (for look-alikes)
+    scene.mug_colors() -> list[rgba]                 # the active mugs' colours
+    scene.mug_color() -> rgba                        # their colour, drawn also without a mug (look-alikes)
     scene.client, scene.robot_id, scene.flange_link, scene.p (the pybullet module)
     scene.step(n=1) advances physics by n steps of config.time_step (scene.time in s)
 
@@ -544,6 +545,10 @@ class SimScene:
     def mug_colors(self) -> list[tuple]:
         """RGBA of every active mug (all mugs of a scene share one colour)."""
         return [self._mug_rgba for _ in self.active_mugs]
+
+    def mug_color(self) -> tuple:
+        """RGBA of the scene's mugs, drawn also for a scene without a mug (the look-alikes' colour)."""
+        return self._mug_rgba
 
     def clutter_footprints(self) -> list[tuple[np.ndarray, float]]:
         """``(xy (2,) m, radius m)`` of every active distractor and added object where it stands now (base

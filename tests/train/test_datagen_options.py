@@ -85,3 +85,71 @@ def test_a_dataset_of_empty_scenes_loads_and_inspect_draws_no_owner(tmp_path):
     off_grid[8 * scale - 1 :: 8 * scale], off_grid[:, 8 * scale - 1 :: 8 * scale] = False, False
     picture = img[: 64 * scale, : 64 * scale][off_grid].astype(int)
     assert np.abs(picture - plain[off_grid]).max() <= 1  # no owner shading
+
+
+def _cells(box, S=8, cs=8.0):
+    """(S, S) bool: the cells a box (x0, y0, x1, y1, input px) touches."""
+    c = np.arange(S) * cs
+    cols = (box[0] < c + cs) & (box[2] > c)
+    rows = (box[1] < c + cs) & (box[3] > c)
+    return rows[:, None] & cols[None, :]
+
+
+def test_lookalikes_are_never_labelled_and_change_only_the_image(base, tmp_path):
+    m, a = _generate(replace(BASE, lookalike_prob=1.0), tmp_path)
+    assert m["config"]["lookalikes"]["count"] == [1, 3] and m["config_digest"] != BASE.digest()
+    boxes = a["lookalike_box"]  # (N, 6, 4)
+    placed = np.isfinite(boxes).all(-1)
+    assert placed.any(axis=1).mean() >= 0.8
+    unlabelled, same_q = 0, 0
+    for n in range(len(a["q"])):
+        ref = np.flatnonzero(base["scene_id"] == a["scene_id"][n])[0]
+        _same(a, base, ("ioc", "owner", "n_instances"), n, ref)  # the mugs' labels, with look-alikes beside
+        for box in boxes[n][placed[n]]:
+            unlabelled += int((_cells(box) & (a["ioc"][n] == 0)).sum())
+        match = np.flatnonzero((base["q"] == a["q"][n]).all(1))
+        if match.size and placed[n].any():  # the same arm pose: the image changes where a look-alike stands
+            same_q += 1
+            _same(a, base, ("V", "u", "JtQJ"), n, match[0])
+            diff = np.abs(a["image"][n].astype(int) - base["image"][match[0]]).sum(-1) > 30
+            inside = np.zeros_like(diff)
+            for x0, y0, x1, y1 in boxes[n][placed[n]].astype(int):
+                inside[y0 : y1 + 1, x0 : x1 + 1] = True
+            assert diff.any() and diff[inside].mean() > diff[~inside].mean()
+    assert unlabelled > 0 and same_q > 0
+
+
+def test_lookalikes_in_empty_scenes_stand_in_view_with_every_ioc_zero(tmp_path):
+    la = replace(BASE.lookalikes, beside_prob=0.5)
+    _, a = _generate(replace(BASE, empty_fraction=1.0, lookalike_prob=1.0, lookalikes=la), tmp_path)
+    placed = np.isfinite(a["lookalike_box"]).all(-1)
+    assert placed.any(axis=1).mean() >= 0.8 and np.all(a["ioc"] == 0) and np.all(a["owner"] == -1)
+
+
+def test_training_lookalikes_anywhere_in_the_workspace_in_the_mug_colour_on_a_size_grid():
+    from lyrn_runtime.sim.distractors import LookalikeConfig, in_crop, place_lookalikes
+    from lyrn_runtime.sim.scene import SimScene
+
+    cfg = LookalikeConfig(count=(3, 3), beside_prob=0.0, size_step=0.002)
+    scene = SimScene()
+    try:
+        kinds, placed = set(), 0
+        for seed in range(6):
+            scene.reset(seed, n_mugs=seed % 2)
+            handles = place_lookalikes(scene, cfg, np.random.default_rng([seed, 1]))
+            placed += len(handles)
+            assert len(handles) >= 1  # up to 6 distractors crowd the workspace
+            ws = scene.config
+            for h in handles:
+                o, T = scene.objects[h], scene.object_pose(h)
+                kinds.add(o.kind)
+                assert ws.workspace_x[0] <= T[0, 3] <= ws.workspace_x[1]
+                assert ws.workspace_y[0] <= T[1, 3] <= ws.workspace_y[1]
+                assert in_crop(scene, T[:3, 3]) and o.rgba == scene.mug_color()
+                assert np.allclose(np.asarray(o.size) / 0.002, np.round(np.asarray(o.size) / 0.002))
+            assert not scene.in_collision() and len(scene.mug_goals()) == seed % 2
+        assert len(kinds) >= 3 and placed >= 12
+    finally:
+        scene.close()
+    with pytest.raises(ValueError, match="beside_prob"):
+        LookalikeConfig(beside_prob=1.5)
