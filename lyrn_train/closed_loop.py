@@ -6,7 +6,6 @@ and write the tables (``lyrn_train.report``). The names of those modules are re-
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import asdict
@@ -24,6 +23,13 @@ from lyrn_train.evaluator import (  # noqa: F401  (re-exported)
     FollowedInstance,
     TrajectoryResult,
     majority_owner,
+)
+from lyrn_train.executor import (
+    Executor,
+    executor_from_options,
+    executor_options,
+    make_executor,
+    run_unordered,
 )
 from lyrn_train.protocols import (  # noqa: F401
     MAX_REDRAWS,
@@ -67,10 +73,14 @@ def evaluate_closed_loop(
     u_source: str = "network",
     on_result=None,
     control: dict | None = None,
+    executor: Executor | None = None,
 ) -> dict:
-    """Run the protocol's trajectories (the first ``limit``); ``on_result(partial_output)`` is called after
-    each trajectory with the output so far (the command uses it to keep the JSON file current).
-    ``control``: ``ControlConfig`` field overrides for the network policy (the oracle keeps its own)."""
+    """Run the protocol's trajectories (the first ``limit``) on ``executor`` (default: a local pool of
+    ``workers`` processes); ``on_result(partial_output)`` is called after each trajectory with the output
+    so far (the command uses it to keep the JSON file current). ``control``: ``ControlConfig`` field
+    overrides for the network policy (the oracle keeps its own)."""
+    executor = make_executor(workers=workers) if executor is None else executor
+    run = executor.cfg.record()
     if control and not oracle:
         ControlConfig(**control)  # fail here, with the field's message, not inside a worker
     trs = trajectories(protocol)
@@ -82,31 +92,20 @@ def evaluate_closed_loop(
     sink = None if progress else open("/dev/null", "w")
     label = protocol.name if protocol.shift is None else f"{protocol.name}, shift {protocol.shift}"
     with click.progressbar(length=len(trs), label=f"closed loop ({label})", file=sink, show_pos=True) as bar:
-        if workers <= 1:
-            _init(*args)
-            it = (_run_one(asdict(t)) for t in trs)
-            pool = None
-        else:
-            pool = mp.get_context("fork").Pool(workers, initializer=_init, initargs=args)
-            it = pool.imap_unordered(_run_one, [asdict(t) for t in trs])
-        try:
+        with run_unordered(executor, _init, args, _run_one, [asdict(t) for t in trs]) as it:
             quiet_tty = progress and not sys.stdout.isatty()
             for r in it:
                 results.append(r)
                 bar.update(1)
                 if on_result is not None:
-                    on_result(_output(results, protocol, oracle, model, limit, u_source, workers, t0,
+                    on_result(_output(results, protocol, oracle, model, limit, u_source, run, t0,
                                       len(trs), control))
                 if quiet_tty:  # a log file gets one line per trajectory instead of a progress bar
                     ok = sum(x["success"] for x in results)
                     gss = 100 * ok / len(results)
                     print(f"[{len(results)}/{len(trs)}] #{r['index']} mugs {r['n_mugs']} {r['status']} "
                           f"success={r['success']} t={r['time_s']:.1f}s  running GSS {gss:.1f}%", flush=True)
-        finally:
-            if pool is not None:
-                pool.terminate()
-                pool.join()
-    return _output(results, protocol, oracle, model, limit, u_source, workers, t0, len(trs), control)
+    return _output(results, protocol, oracle, model, limit, u_source, run, t0, len(trs), control)
 
 
 def _control_dict(control: dict | None) -> dict:
@@ -124,7 +123,7 @@ def _shift_record(protocol: ProtocolConfig) -> dict | None:
     return get_shift(protocol.shift).record()
 
 
-def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_total, control=None) -> dict:
+def _output(results, protocol, oracle, model, limit, u_source, run, t0, n_total, control=None) -> dict:
     results = sorted(results, key=lambda r: r["index"])
     return {
         "protocol": asdict(protocol),
@@ -135,7 +134,7 @@ def _output(results, protocol, oracle, model, limit, u_source, workers, t0, n_to
         "u_source": None if oracle else u_source,
         "control_overrides": None if oracle else dict(control or {}),
         "control": None if oracle else _control_dict(control),
-        "workers": workers,
+        **run,  # executor, workers, address
         "complete": len(results) == n_total,
         "wall_s": time.monotonic() - t0,
         "summary": aggregate(results),
@@ -172,6 +171,7 @@ def parse_control_overrides(items) -> dict:
     "scenes x 2 starts, for tuning settings; dev-dynamic: dynamic on other scenes, for tuning.",
 )
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@executor_options
 @click.option(
     "--u-source",
     type=click.Choice(["network", "gradient", "blend"]),
@@ -201,8 +201,8 @@ def parse_control_overrides(items) -> dict:
               help="Run the protocol (table3 or dynamic) under a distribution shift of lyrn_train.shifts, on "
               "scenes of its own: colour, lookalikes, light, camera-error (1.5 deg, 1 cm), occlusion (up to "
               "25 % of the crop), far, packed (4 mugs), empty (no mug: success = no motion; table3 only).")
-def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path, v_converged, control_kv,
-                    shift_name):
+def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, u_source, json_path,
+                    v_converged, control_kv, shift_name):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
@@ -228,7 +228,8 @@ def closed_loop_cmd(model, oracle, protocol, workers, limit, u_source, json_path
         atomic_write_text(json_path, json.dumps(out, indent=1))
 
     out = evaluate_closed_loop(
-        model, oracle, cfg, workers=workers, limit=limit, u_source=u_source, on_result=save, control=control,
+        model, oracle, cfg, limit=limit, u_source=u_source, on_result=save, control=control,
+        executor=executor_from_options(executor, workers, address),
     )
     save(out)
     name = "oracle" if oracle else Path(model).name

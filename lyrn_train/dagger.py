@@ -38,6 +38,7 @@ from lyrn_runtime.lyapunov import jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_train.datagen import ShardedConfig, generate, instance_labels
 from lyrn_train.evaluator import majority_owner
+from lyrn_train.executor import Executor, executor_from_options, executor_options
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
 from lyrn_train.protocols import free_spot
@@ -229,9 +230,14 @@ class DaggerSampler:
         return out
 
 
-def collect(cfg: DaggerConfig, out: str | Path, workers: int = 1, progress: bool = True) -> dict:
-    """Collect (or resume) the closed-loop dataset ``out``; returns its manifest."""
-    m = generate(cfg, out, workers=workers, progress=progress, sampler_cls=DaggerSampler, label="dagger")
+def collect(
+    cfg: DaggerConfig, out: str | Path, workers: int = 1, progress: bool = True,
+    executor: Executor | None = None,
+) -> dict:
+    """Collect (or resume) the closed-loop dataset ``out`` on ``executor`` (default: a local pool of
+    ``workers`` processes); returns its manifest."""
+    m = generate(cfg, out, workers=workers, progress=progress, sampler_cls=DaggerSampler, label="dagger",
+                 executor=executor)
     m["dagger"] = {"model": cfg.model, "model_sha256": cfg.model_sha256, "purpose": PURPOSE_DAGGER}
     from lyrn_runtime.atomic import atomic_write_text
 
@@ -257,9 +263,11 @@ def collect(cfg: DaggerConfig, out: str | Path, workers: int = 1, progress: bool
               help="Probability that a trajectory has its followed mug moved 10-20 cm mid-reach "
               "(the dynamic protocol's perturbation).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@executor_options
 @click.option("--out", type=click.Path(file_okay=False), required=True,
               help="Dataset folder (created; resumed if it exists).")
-def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mugs, move_prob, workers, out):
+def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mugs, move_prob, workers,
+               executor, address, out):
     """Run a trained policy closed loop and label the states it visits with the exact cLf (DAgger)."""
     from lyrn_runtime.policy import Policy, PolicyLoadError
 
@@ -273,7 +281,7 @@ def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mu
                            record_every=record_every, seed=seed, mugs=tuple(mugs), move_prob=move_prob)
     except ValueError as e:
         raise click.UsageError(str(e)) from None
-    m = collect(cfg, out, workers=workers)
+    m = collect(cfg, out, executor=executor_from_options(executor, workers, address))
     g = m["generation"]
     click.echo(
         f"{m['counts']['samples']} closed-loop samples from {cfg.scenes * cfg.starts_per_scene} trajectories "

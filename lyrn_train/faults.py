@@ -19,7 +19,6 @@ trajectory must end in a success or a safe stop with a reason.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -30,6 +29,13 @@ import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
 from lyrn_train.evaluator import Evaluator
+from lyrn_train.executor import (
+    Executor,
+    executor_from_options,
+    executor_options,
+    make_executor,
+    run_unordered,
+)
 from lyrn_train.fault_injection import FAULTS, Fault, FaultInjection, Monitor  # noqa: F401  (re-exported)
 from lyrn_train.protocols import ProtocolConfig, Trajectory
 from lyrn_train.sampling import PURPOSE_FAULTS, scene_seed
@@ -159,35 +165,29 @@ def markdown(summary: dict, title: str) -> str:
 
 
 def run_campaign(model: str, cfg: CampaignConfig, workers: int = 1, progress: bool = True, only=(),
-                 on_result=None) -> dict:
+                 on_result=None, executor: Executor | None = None) -> dict:
+    """The campaign's trajectories (those of the fault types ``only``, else all) on ``executor``
+    (default: a local pool of ``workers`` processes)."""
+    executor = make_executor(workers=workers) if executor is None else executor
+    run = executor.cfg.record()
     plan = [(tr, f) for tr, f in campaign_trajectories(cfg) if not only or f.kind in only]
     args = [(asdict(tr), asdict(f), cfg.seed * 1_000_003 + tr.index) for tr, f in plan]
     t0 = time.monotonic()
     results: list[dict] = []
     sink = None if progress else open("/dev/null", "w")
     with click.progressbar(length=len(plan), label="fault campaign", file=sink, show_pos=True) as bar:
-        if workers <= 1:
-            _init(model, cfg.max_time)
-            it, pool = (_run_one(a) for a in args), None
-        else:
-            pool = mp.get_context("fork").Pool(workers, initializer=_init, initargs=(model, cfg.max_time))
-            it = pool.imap_unordered(_run_one, args)
-        try:
+        with run_unordered(executor, _init, (model, cfg.max_time), _run_one, args) as it:
             for r in it:
                 results.append(r)
                 bar.update(1)
                 if on_result is not None:
-                    on_result(_output(results, model, cfg, workers, t0, len(plan)))
-        finally:
-            if pool is not None:
-                pool.terminate()
-                pool.join()
-    return _output(results, model, cfg, workers, t0, len(plan))
+                    on_result(_output(results, model, cfg, run, t0, len(plan)))
+    return _output(results, model, cfg, run, t0, len(plan))
 
 
-def _output(results, model, cfg, workers, t0, n_total) -> dict:
+def _output(results, model, cfg, run, t0, n_total) -> dict:
     results = sorted(results, key=lambda r: r["index"])
-    return {"model": model, "campaign": asdict(cfg), "workers": workers, "complete": len(results) == n_total,
+    return {"model": model, "campaign": asdict(cfg), **run, "complete": len(results) == n_total,
             "wall_s": time.monotonic() - t0, "summary": summarize(results), "trajectories": results}
 
 
@@ -197,20 +197,22 @@ def _output(results, model, cfg, workers, t0, n_total) -> dict:
 @click.option("--trajectories", "n", type=click.IntRange(1, 100000), default=CampaignConfig.trajectories,
               show_default=True, help="Trajectories; fault types cycle (17 of them), mug counts 1-4.")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True, help="Worker processes.")
+@executor_options
 @click.option("--max-time", type=click.FloatRange(0.5, 120.0), default=CampaignConfig.max_time,
               show_default=True, help="Seconds of robot time for each reach.")
 @click.option("--only", multiple=True, type=click.Choice(FAULTS),
               help="Run only the plan's trajectories of these fault types (repeatable); same seeds.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), required=True,
               help="Summary + per-trajectory results (a Markdown table is written next to it, .md).")
-def faults_cmd(model, n, workers, max_time, only, json_path):
+def faults_cmd(model, n, workers, executor, address, max_time, only, json_path):
     """Closed-loop trajectories, each with one injected fault; counts the unsafe outcomes (must be zero)."""
     cfg = CampaignConfig(trajectories=n, max_time=max_time)
 
     def save(out):
         atomic_write_text(json_path, json.dumps(out, indent=1, default=str))
 
-    out = run_campaign(model, cfg, workers=workers, on_result=save, only=only)
+    out = run_campaign(model, cfg, on_result=save, only=only,
+                       executor=executor_from_options(executor, workers, address))
     save(out)
     title = (f"{Path(model).name}: fault campaign, {len(out['trajectories'])} trajectories in "
              f"{out['wall_s']:.0f} s ({workers} workers)")
