@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import zipfile
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -374,13 +375,17 @@ class LyrnDataset:
         augment: Augment | None = None,
         rng: np.random.Generator | None = None,
         device: str | torch.device = "cpu",
+        draw: AugmentDraw | None = None,
     ) -> dict:
         """Tensors for samples ``idx``: ``image`` (B, 3, S_in, S_in) float in [0, 1], ``q`` (B, 6),
-        ``ioc`` (B, S, S), ``V_cell`` (B, S, S), ``u_cell`` (B, S, S, 6), ``JtQJ`` (B, 6, 6)."""
+        ``ioc`` (B, S, S), ``V_cell`` (B, S, S), ``u_cell`` (B, S, S, 6), ``JtQJ`` (B, 6, 6). With
+        ``augment``, the per-sample transforms are ``draw`` (one row per sample of ``idx``), else drawn
+        from ``rng``."""
         a = {k: v[idx] for k, v in self.arrays.items()}
         image, ioc, owner = a["image"], a["ioc"], a["owner"]
         if augment is not None:
-            image, ioc, owner = augment.geometry(image, ioc, owner, rng)
+            draw = augment.draw(rng, len(idx), image.shape[1]) if draw is None else draw
+            image, ioc, owner = augment.apply_geometry(image, ioc, owner, draw.affine)
         V_cell, u_cell = cell_targets(a["V"], a["u"], owner)
         t = {
             "image": torch.from_numpy(np.ascontiguousarray(image)).permute(0, 3, 1, 2).float().div_(255.0),
@@ -391,7 +396,7 @@ class LyrnDataset:
             "JtQJ": torch.from_numpy(a["JtQJ"].astype(np.float32)),
         }
         if augment is not None:
-            t["image"] = augment.colour(t["image"], rng)
+            t["image"] = augment.apply_colour(t["image"], draw.colour)
         return {k: v.to(device) for k, v in t.items()}
 
 
@@ -442,8 +447,23 @@ def warp_ioc(ioc: np.ndarray, owner: np.ndarray, M: np.ndarray, size: int) -> tu
     return new_ioc.astype(np.float32), new_owner
 
 
+@dataclass(frozen=True)
+class AugmentDraw:
+    """The random part of ``Augment`` for B samples: ``affine`` (B, 2, 3) image affines and ``colour``
+    (4, B) brightness, contrast and saturation factors and the hue draw in [-1, 1]."""
+
+    affine: np.ndarray
+    colour: np.ndarray
+
+    def take(self, rows) -> AugmentDraw:
+        """The draws of samples ``rows`` (a slice or indices into the B samples)."""
+        return AugmentDraw(self.affine[rows], self.colour[:, rows])
+
+
 class Augment:
-    """Paper IV-C augmentation; bounds are the paper's (see module doc)."""
+    """Paper IV-C augmentation; bounds are the paper's (see module doc). ``draw`` takes every random
+    number of a batch from the Generator (the affines sample by sample, then the colour factors), so a
+    batch's augmentation is the same whether it is applied whole or in parts (``AugmentDraw.take``)."""
 
     def __init__(self, scale=(0.95, 1.05), max_deg: float = 1.5, jitter: float = 0.1, hue_turn: float = 0.05):
         if not (0 < scale[0] <= 1 <= scale[1]):
@@ -455,12 +475,25 @@ class Augment:
             )
         self.scale, self.max_deg, self.jitter, self.hue_turn = scale, max_deg, jitter, hue_turn
 
+    def draw(self, rng: np.random.Generator, n: int, size: int) -> AugmentDraw:
+        """The transforms of ``n`` samples of ``size`` px."""
+        affine = np.array([random_affine(rng, size, self.scale, self.max_deg) for _ in range(n)])
+        j = self.jitter
+        colour = np.concatenate([rng.uniform(1 - j, 1 + j, size=(3, n)), rng.uniform(-1, 1, size=(1, n))])
+        return AugmentDraw(affine.reshape(n, 2, 3), colour.astype(np.float32))
+
     def geometry(self, image: np.ndarray, ioc: np.ndarray, owner: np.ndarray, rng: np.random.Generator):
-        """(B, S_in, S_in, 3) uint8, (B, S, S), (B, S, S) -> warped copies."""
+        """(B, S_in, S_in, 3) uint8, (B, S, S), (B, S, S) -> warped copies, affines drawn from ``rng``."""
+        size = image.shape[1]
+        affine = np.array([random_affine(rng, size, self.scale, self.max_deg) for _ in range(len(image))])
+        return self.apply_geometry(image, ioc, owner, affine.reshape(len(image), 2, 3))
+
+    def apply_geometry(self, image: np.ndarray, ioc: np.ndarray, owner: np.ndarray, affine: np.ndarray):
+        """``geometry`` with the affines (B, 2, 3) given."""
         size = image.shape[1]
         img, io, ow = np.empty_like(image), np.empty_like(ioc), np.empty_like(owner)
         for b in range(image.shape[0]):
-            M = random_affine(rng, size, self.scale, self.max_deg)
+            M = affine[b]
             img[b] = cv2.warpAffine(
                 image[b],
                 M,
@@ -473,14 +506,21 @@ class Augment:
         return img, io, ow
 
     def colour(self, x: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
-        """(B, 3, H, W) float RGB in [0, 1] -> jittered, clamped to [0, 1].
+        """``apply_colour`` with the factors drawn from ``rng``."""
+        B, j = x.shape[0], self.jitter
+        f = np.concatenate([rng.uniform(1 - j, 1 + j, size=(3, B)), rng.uniform(-1, 1, size=(1, B))])
+        return self.apply_colour(x, f.astype(np.float32))
+
+    def apply_colour(self, x: torch.Tensor, factors: np.ndarray) -> torch.Tensor:
+        """(B, 3, H, W) float RGB in [0, 1] -> jittered, clamped to [0, 1]; ``factors`` (4, B) are the
+        brightness, contrast and saturation factors and the hue draw in [-1, 1] (``AugmentDraw.colour``).
 
         Brightness ``x f_b``, contrast ``(x - m) f_c + m`` (m = the image's mean luma), saturation
         ``(x - luma) f_s + luma`` and the hue rotation are all linear, so they are applied as one per-image
         3x3 matrix and offset: ``A = f_c f_b Hue Sat``, ``b = (1 - f_c) m`` (Sat and Hue keep grey)."""
-        B, j = x.shape[0], self.jitter
-        f_b, f_c, f_s = torch.from_numpy(rng.uniform(1 - j, 1 + j, size=(3, B)).astype(np.float32))
-        theta = torch.from_numpy(rng.uniform(-1, 1, size=B).astype(np.float32)) * (2 * np.pi * self.hue_turn)
+        B = x.shape[0]
+        f_b, f_c, f_s, hue = torch.from_numpy(np.ascontiguousarray(factors, np.float32))
+        theta = hue * (2 * np.pi * self.hue_turn)
         luma = _RGB2YIQ[0]  # (3,)
         sat = f_s[:, None, None] * torch.eye(3) + (1 - f_s)[:, None, None] * luma[None, None, :]  # (B, 3, 3)
         A = (f_c * f_b)[:, None, None] * hue_matrix(theta) @ sat  # (B, 3, 3)
