@@ -24,6 +24,7 @@ _COMMANDS = {
     "datagen": ("lyrn_train.datagen:datagen_cmd", "Generate a labelled dataset in the simulator."),
     "evaluate": ("lyrn_runtime.cli:evaluate", "Offline (Table I) and closed-loop (Table III) evaluation."),
     "export": ("lyrn_train.export:export_cmd", "Export a checkpoint's single-branch network to ONNX."),
+    "models": ("lyrn_runtime.models:models_cmd", "The shipped models: name, version, size, digest, path."),
     "run": ("lyrn_runtime.run:run_cmd", "Run the closed loop in the simulator or on a real UR5."),
     "sim": ("lyrn_runtime.sim.commands:sim", "Simulator tools: snapshots and oracle grasp checks."),
     "train": ("lyrn_train.train:train_cmd", "Train a LyRN network on a generated dataset."),
@@ -48,28 +49,34 @@ _EXTRAS = {
     "onnx": ("onnx", "train"),
     "rtde_control": ("ur_rtde", "rtde"),
     "rtde_receive": ("ur_rtde", "rtde"),
+    "dashboard_client": ("ur_rtde", "rtde"),
+    "scipy": ("scipy", "sim"),  # the simulator's rotations; the calibration solver's, see _COMMAND_EXTRAS
 }
+#: (subcommand, top-level module) -> the extra to name instead of ``_EXTRAS``'s for that subcommand
+_COMMAND_EXTRAS = {("calibrate", "scipy"): "calibrate"}
 _FILE_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
 
 
-def install_hint(e: ImportError) -> str | None:
+def install_hint(e: ImportError, command: str | None = None) -> str | None:
     """``"<dist> is not installed ...: pip install 'lyrn[<extra>]'"`` when ``e`` is the import of an optional
-    dependency, else None."""
-    dist_extra = _EXTRAS.get((e.name or "").split(".")[0])
+    dependency (by the subcommand ``command``, when known), else None."""
+    module = (e.name or "").split(".")[0]
+    dist_extra = _EXTRAS.get(module)
     if dist_extra is None:
         return None
     dist, extra = dist_extra
+    extra = _COMMAND_EXTRAS.get((command, module), extra)
     return f"{dist} is not installed (needed by this command): pip install 'lyrn[{extra}]'"
 
 
-def user_message(e: BaseException) -> str | None:
+def user_message(e: BaseException, command: str | None = None) -> str | None:
     """The one-line message of an error the user can act on (see the module doc), None for a bug."""
     if isinstance(e, LyrnError):
         return str(e)
     if isinstance(e, _FILE_ERRORS):
         return f"{e.strerror}: {e.filename}" if e.filename and e.strerror else str(e)
     if isinstance(e, ImportError):
-        return install_hint(e)
+        return install_hint(e, command)
     return None
 
 
@@ -99,7 +106,7 @@ class LazyGroup(click.Group):
         try:
             return super().invoke(ctx)
         except Exception as e:
-            message = user_message(e)
+            message = user_message(e, ctx.invoked_subcommand)
             if message is None:
                 raise
             raise click.ClickException(message) from e

@@ -1,6 +1,6 @@
 """``python -m lyrn_runtime.demo`` (``make demo``): one simulated grasp with the shipped model, or the oracle.
 
-Uses ``exports/lyrn-edge.onnx`` when it exists, else says so and runs ``--oracle``; writes the annotated
+Uses ``lyrn_runtime.models.path()`` when it exists, else says so and runs ``--oracle``; writes the annotated
 video ``out/demo.mp4`` (``lyrn_runtime.overlay``), the run's summary ``out/demo.json`` and a picture of
 four of the video's frames ``out/demo.png``, and prints the one-line summary and where the files are.
 """
@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-MODEL = Path("exports/lyrn-edge.onnx")
+from lyrn_runtime import models
+
+MODEL = models.folder() / f"{models.DEFAULT_MODEL}.onnx"  # the shipped model, installed with lyrn
 OUT = Path("out")
 VIDEO, JSON, PICTURE = OUT / "demo.mp4", OUT / "demo.json", OUT / "demo.png"
 

@@ -7,6 +7,8 @@
   difference of every output is printed and must be below 1e-4, else nothing is written.
 - ``metadata_props``: the keys of docs/DESIGN.md (``lyrn_runtime.policy.REQUIRED_KEYS``); crop and full
   size come from the checkpoint's dataset config, else from the default calibration file.
+- The header (``lyrn_runtime.model_meta.ModelInfo``): producer lyrn and its version, ``--model-version``
+  and a one-line ``--description`` (by default what the network maps, from the metadata).
 - ``--int8``: onnxruntime static quantisation (QDQ, per-channel, s8 weights / u8 activations) calibrated on
   dataset images; the accuracy (Table I style, on those samples) and latency of fp32 and int8 are printed.
 Files are written atomically (temporary file in the same folder, then rename).
@@ -21,14 +23,14 @@ import os
 import tempfile
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import click
 import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_bytes
-from lyrn_runtime.model_meta import IOC_THRESHOLD, ModelMeta, stamp_digest
+from lyrn_runtime.model_meta import IOC_THRESHOLD, ModelInfo, ModelMeta, stamp
 from lyrn_runtime.policy import Policy
 
 PARITY_TOL = 1e-4
@@ -78,6 +80,23 @@ def make_meta(
     )
 
 
+def describe(meta: ModelMeta) -> str:
+    """The default one-line description of a model with ``meta``."""
+    return (
+        f"LyRN {meta.preset} network: {meta.input_size} px RGB crop and joint angles -> "
+        f"{meta.grid}x{meta.grid} cells of IoC, V and u"
+    )
+
+
+def model_info(
+    meta: ModelMeta, model_version: int | None = None, description: str | None = None
+) -> ModelInfo:
+    """The header of a model with ``meta``; ``None`` keeps ``ModelInfo``'s default version and
+    ``describe(meta)``. Raises ``ValueError`` for a version < 1 or a description that is not one line."""
+    version = {} if model_version is None else {"model_version": int(model_version)}
+    return ModelInfo(description=description or describe(meta), **version)
+
+
 @dataclass
 class ExportReport:
     path: str
@@ -109,16 +128,16 @@ def _torch_to_onnx_bytes(model, preset, opset: int) -> bytes:
     return f.getvalue()
 
 
-def _attach_metadata(onnx_bytes: bytes, meta: ModelMeta) -> bytes:
+def _attach_metadata(onnx_bytes: bytes, meta: ModelMeta, info: ModelInfo | None = None) -> bytes:
+    """``meta`` as ``metadata_props``, the header ``info`` (default ``model_info(meta)``), the digest."""
     import onnx
 
     m = onnx.load_from_string(onnx_bytes)
     del m.metadata_props[:]
     for k, v in meta.to_props().items():
         m.metadata_props.add(key=k, value=v)
-    m.producer_name = "lyrn"
     onnx.checker.check_model(m, full_check=True)
-    return stamp_digest(m.SerializeToString())
+    return stamp(m.SerializeToString(), info or model_info(meta))
 
 
 def parity(model, onnx_bytes: bytes, preset, n: int = 2, seed: int = 0) -> dict:
@@ -137,10 +156,13 @@ def parity(model, onnx_bytes: bytes, preset, n: int = 2, seed: int = 0) -> dict:
     return {k: float(np.max(np.abs(a - b))) for k, a, b in zip(OUTPUTS, got, ref, strict=False)}
 
 
-def export_model(model, out: str | os.PathLike, meta: ModelMeta, opset: int = DEFAULT_OPSET) -> ExportReport:
-    """Export ``model`` (a ``LyrnNet``) with ``meta``; raises ``click.ClickException`` on failed parity."""
+def export_model(
+    model, out: str | os.PathLike, meta: ModelMeta, opset: int = DEFAULT_OPSET, info: ModelInfo | None = None
+) -> ExportReport:
+    """Export ``model`` (a ``LyrnNet``) with ``meta`` and the header ``info`` (default
+    ``model_info(meta)``); raises ``click.ClickException`` on failed parity."""
     model = model.eval()
-    data = _attach_metadata(_torch_to_onnx_bytes(model, model.preset, opset), meta)
+    data = _attach_metadata(_torch_to_onnx_bytes(model, model.preset, opset), meta, info)
     diffs = parity(model, data, model.preset)
     worst = max(diffs.values())
     if not np.isfinite(worst) or worst >= PARITY_TOL:
@@ -151,12 +173,19 @@ def export_model(model, out: str | os.PathLike, meta: ModelMeta, opset: int = DE
     return ExportReport(path=str(out), opset=opset, max_abs_diff=diffs, bytes=len(data))
 
 
-def export_checkpoint(ckpt_path: str | os.PathLike, out: str | os.PathLike, opset: int = DEFAULT_OPSET):
+def export_checkpoint(
+    ckpt_path: str | os.PathLike,
+    out: str | os.PathLike,
+    opset: int = DEFAULT_OPSET,
+    model_version: int | None = None,
+    description: str | None = None,
+):
     from lyrn_train.train import load_model  # a CheckpointError names a missing or corrupt file
 
     model, ckpt = load_model(ckpt_path)
     meta = make_meta(model.preset, ckpt.get("config"), ckpt.get("version", "0"), opset)
-    return export_model(model, out, meta, opset), model, ckpt
+    info = model_info(meta, model_version, description)
+    return export_model(model, out, meta, opset, info), model, ckpt
 
 
 def random_model_onnx(
@@ -172,10 +201,9 @@ def random_model_onnx(
     torch.manual_seed(seed)
     preset = get_preset(preset_name)
     model = LyrnNet(preset).eval()
-    data = _attach_metadata(
-        _torch_to_onnx_bytes(model, preset, DEFAULT_OPSET),
-        make_meta(preset, {"random_init": True, "seed": seed}, "random"),
-    )
+    meta = make_meta(preset, {"random_init": True, "seed": seed}, "random")
+    info = model_info(meta, description=f"randomly initialised {describe(meta)} (seed {seed})")
+    data = _attach_metadata(_torch_to_onnx_bytes(model, preset, DEFAULT_OPSET), meta, info)
     if out is not None:
         atomic_write_bytes(out, data)
     return data
@@ -246,9 +274,14 @@ def latency_ms(sess, samples: dict, n: int = 200) -> dict:
 
 
 def quantize_int8(
-    fp32_path: str | os.PathLike, out: str | os.PathLike, samples: dict, meta: ModelMeta
+    fp32_path: str | os.PathLike,
+    out: str | os.PathLike,
+    samples: dict,
+    meta: ModelMeta,
+    info: ModelInfo | None = None,
 ) -> None:
-    """Static QDQ int8 quantisation (per-channel weights) calibrated on ``samples``; metadata re-attached."""
+    """Static QDQ int8 quantisation (per-channel weights) calibrated on ``samples``; metadata and the
+    header re-attached (``info``, default ``model_info(meta)``, its description marked int8)."""
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
@@ -284,7 +317,16 @@ def quantize_int8(
     props["lyrn.quantization"] = "int8 static QDQ per-channel (onnxruntime)"
     for k, v in props.items():
         m.metadata_props.add(key=k, value=v)
-    atomic_write_bytes(out, stamp_digest(m.SerializeToString()))
+    info = info or model_info(meta)
+    info = replace(info, description=_int8_description(info.description))
+    atomic_write_bytes(out, stamp(m.SerializeToString(), info))
+
+
+def _int8_description(description: str, tag: str = " (int8 static QDQ)") -> str:
+    """``description`` marked as the int8 variant's, cut to fit ``ModelInfo.MAX_DESCRIPTION``."""
+    if description.endswith(tag):
+        return description
+    return description[: ModelInfo.MAX_DESCRIPTION - len(tag)] + tag
 
 
 def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 2) -> dict:
@@ -297,6 +339,16 @@ def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 
         "int8": {**table1_metrics(p_q8, samples), "latency_ms": latency_ms(q8, samples)},
         "max_abs_diff_vs_fp32": {k: float(np.max(np.abs(p_fp[k] - p_q8[k]))) for k in OUTPUTS},
     }
+
+
+def _one_line(ctx, param, value: str | None) -> str | None:
+    """Reject a --description that ``ModelInfo`` would refuse, before anything is exported."""
+    if value is not None:
+        try:
+            ModelInfo(description=value)
+        except ValueError as e:
+            raise click.BadParameter(str(e)) from None
+    return value
 
 
 @click.command("export")
@@ -340,15 +392,29 @@ def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 
     help="onnxruntime intra-op threads for the int8 latency comparison.",
 )
 @click.option(
+    "--model-version",
+    default=ModelInfo.model_version,
+    show_default=True,
+    type=click.IntRange(1),
+    help="The model's integer version, written as the ONNX model_version.",
+)
+@click.option(
+    "--description",
+    callback=_one_line,
+    help="One-line description, written as the ONNX doc_string (default: what the network maps).",
+)
+@click.option(
     "--json", "json_path", type=click.Path(dir_okay=False), help="Write the export report here (JSON)."
 )
-def export_cmd(ckpt, out, opset, int8, calib_data, calib_samples, threads, json_path):
+def export_cmd(
+    ckpt, out, opset, int8, calib_data, calib_samples, threads, model_version, description, json_path
+):
     """Export CKPT's single-branch network to ONNX with the runtime's metadata (parity-checked vs torch)."""
     from lyrn_runtime.atomic import atomic_write_text
 
     if int8 and not calib_data:
         raise click.UsageError("--int8 needs --calib-data DIR (a dataset folder written by 'lyrn datagen')")
-    rep, model, ck = export_checkpoint(ckpt, out, opset)
+    rep, model, ck = export_checkpoint(ckpt, out, opset, model_version, description)
     diffs = ", ".join(f"{k} {v:.2e}" for k, v in rep.max_abs_diff.items())
     click.echo(
         f"wrote {out} ({rep.bytes / 1e6:.1f} MB, opset {opset}, preset {model.preset.name}); "
@@ -365,7 +431,7 @@ def export_cmd(ckpt, out, opset, int8, calib_data, calib_samples, threads, json_
         out8 = Path(out).with_name(Path(out).stem + "-int8.onnx")
         samples = load_calibration_samples(calib_data, calib_samples)
         meta = make_meta(model.preset, ck.get("config"), ck.get("version", "0"), opset)
-        quantize_int8(out, out8, samples, meta)
+        quantize_int8(out, out8, samples, meta, model_info(meta, model_version, description))
         r8 = int8_report(Path(out), out8, samples, threads)
         report["int8"] = {"path": str(out8), **r8}
         click.echo(f"wrote {out8}; on {r8['n_samples']} calibration samples:")

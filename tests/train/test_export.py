@@ -69,3 +69,49 @@ def test_export_cli(tiny, tmp_path):
     assert Policy.load(out).meta.full_size == (1280, 768)  # default calibration
     r = CliRunner().invoke(export_cmd, [str(ckpt), "-o", str(out), "--int8"])
     assert r.exit_code != 0 and "--calib-data" in r.output
+
+
+def test_export_writes_the_header(tiny, tmp_path):
+    from click.testing import CliRunner
+
+    from lyrn_runtime import __version__
+    from lyrn_runtime.model_meta import read_header
+    from lyrn_train.export import describe, export_cmd
+
+    meta = make_meta(tiny.preset, {"preset": tiny.preset.to_dict()}, "0.1.0")
+    out = tmp_path / "h.onnx"
+    export_model(tiny, out, meta)
+    assert read_header(out.read_bytes()) == {
+        "producer_name": "lyrn",
+        "producer_version": __version__,
+        "model_version": 1,
+        "doc_string": describe(meta),
+    }
+    assert describe(meta).startswith("LyRN tiny network: 64 px") and "8x8 cells" in describe(meta)
+    ckpt = tmp_path / "c.pt"
+    torch.save({"model": tiny.state_dict(), "config": {"preset": tiny.preset.to_dict()}, "version": "t",
+                "epoch": 0, "step": 0, "metrics": {}}, ckpt)
+    args = [str(ckpt), "-o", str(out), "--model-version", "3", "--description", "the tiny test network"]
+    r = CliRunner().invoke(export_cmd, args)
+    assert r.exit_code == 0, r.output
+    h = read_header(out.read_bytes())
+    assert h["model_version"] == 3 and h["doc_string"] == "the tiny test network"
+    Policy.load(out, threads=1)  # the digest covers the header and verifies
+    r = CliRunner().invoke(export_cmd, [str(ckpt), "-o", str(tmp_path / "n.onnx"), "--description", "a\nb"])
+    assert r.exit_code == 2 and "one non-empty line" in r.output and not (tmp_path / "n.onnx").exists()
+
+
+def test_int8_variant_carries_the_header_of_its_source(tiny, tmp_path):
+    from lyrn_runtime.model_meta import read_header
+    from lyrn_train.export import model_info, quantize_int8
+
+    meta = make_meta(tiny.preset, {"preset": tiny.preset.to_dict()}, "0.1.0")
+    info = model_info(meta, 2, "the tiny test network")
+    export_model(tiny, tmp_path / "f.onnx", meta, info=info)
+    rng = np.random.default_rng(0)
+    samples = {"image": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8), "q": np.zeros((2, 6))}
+    quantize_int8(tmp_path / "f.onnx", tmp_path / "q.onnx", samples, meta, info)
+    h = read_header((tmp_path / "q.onnx").read_bytes())
+    assert h["producer_name"] == "lyrn" and h["model_version"] == 2
+    assert h["doc_string"] == "the tiny test network (int8 static QDQ)"
+    assert Policy.load(tmp_path / "q.onnx", threads=1).meta.extra["lyrn.quantization"].startswith("int8")
