@@ -30,6 +30,7 @@ from lyrn_runtime.objects import mug_goal
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.camera import network_render_scale
 from lyrn_runtime.sim.distractors import LookalikeConfig, lookalike_corners, place_lookalikes
+from lyrn_runtime.sim.scene_config import SceneConfig
 from lyrn_train.executor import (
     Executor,
     executor_from_options,
@@ -45,6 +46,7 @@ DATASET_VERSION = 1
 _OPTIONS_TAG = 61  # a scene's options (empty or not, look-alikes or not): default_rng([scene seed, tag])
 _LOOKALIKE_TAG = 62  # a training scene's look-alikes (the lookalikes shift draws from its own tag)
 MAX_LOOKALIKES = 6  # rows of the lookalike_box record (LookalikeConfig.count's bound)
+IOC_VIEWS = ("calibration", "render")  # DatagenConfig.ioc_view
 
 
 @dataclass(frozen=True)
@@ -115,14 +117,23 @@ class DatagenConfig(ShardedConfig):
     # their cells unless a mug covers them), drawn per scene on the scene's own stream
     lookalike_prob: float = 0.0
     lookalikes: LookalikeConfig = field(default_factory=LookalikeConfig)  # their count, kinds, placement
+    # the simulator's scene sampler: randomisation ranges, the rendering camera's perturbation
+    # (camera_perturb_*: the frames move, the crop, intrinsics and labels stay the calibration's), textures
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    # the camera the IoC boxes are projected through: "calibration" (the calibration pose, whatever the
+    # rendering camera) or "render" (the pose the frame is rendered from: the cells where the mugs are seen).
+    # V, u and T_base_goal are base-frame labels and do not depend on it
+    ioc_view: str = "calibration"
 
-    DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes")
+    DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view")
 
     def __post_init__(self):
         get_preset(self.preset)
         for name in ("empty_fraction", "lookalike_prob"):
             if not (0.0 <= getattr(self, name) <= 1.0):
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.ioc_view not in IOC_VIEWS:
+            raise ValueError(f"ioc_view must be one of {IOC_VIEWS}, got {self.ioc_view!r}")
         if self.scenes < 1 or self.samples_per_scene < 1 or self.scenes_per_shard < 1:
             raise ValueError(
                 f"scenes, samples_per_scene and scenes_per_shard must be >= 1, got "
@@ -161,7 +172,7 @@ class SceneSampler:
 
         self.cfg = cfg
         self.preset = get_preset(cfg.preset)
-        self.scene = scene if scene is not None else SimScene()
+        self.scene = scene if scene is not None else SimScene(config=cfg.scene)
         calib = self.scene.camera.calib
         self.cr = CropResize(calib.crop, calib.image_size, self.preset.input_size)
         # crop-only frames (lyrn_runtime/sim/camera.py): the same labels, the network image within
@@ -221,16 +232,20 @@ class SceneSampler:
         handles = []
         if lookalikes:
             handles = place_lookalikes(scene, cfg.lookalikes, np.random.default_rng([seed, _LOOKALIKE_TAG]))
-        calib = scene.camera.calib  # the calibration: the crop, and the labels' camera
+        calib = scene.camera.calib  # the calibration: the crop and the intrinsics
+        T_render = calib.T_base_cam if scene.camera.T_base_cam is None else scene.camera.T_base_cam
+        T_view = T_render if cfg.ioc_view == "render" else calib.T_base_cam
         poses = scene.mug_poses()
-        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, self.cr) for T in poses])
+        boxes = np.array([mug_box_input(calib.K, T_view, T, self.cr) for T in poses])
         ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
         record = {}
         if cfg.lookalike_prob > 0:
             la = np.full((MAX_LOOKALIKES, 4), np.nan, np.float32)
             for i, h in enumerate(handles):
-                la[i] = points_box_input(calib.K, calib.T_base_cam, lookalike_corners(scene, h), self.cr)
+                la[i] = points_box_input(calib.K, T_view, lookalike_corners(scene, h), self.cr)
             record["lookalike_box"] = la
+        if _moves_camera(cfg.scene):
+            record["camera_error"] = np.array(pose_error(calib.T_base_cam, T_render), np.float32)
         goals = scene.mug_goals() if poses else [self._phantom_goal(options)]
         return {"n_mugs": len(poses), "goals": goals, "ioc": ioc, "owner": owner, "record": record}
 
@@ -243,6 +258,18 @@ class SceneSampler:
         T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
         T[:3, 3] = [xy[0], xy[1], self.scene.calib.table_height]
         return mug_goal(T)
+
+
+def _moves_camera(sc: SceneConfig) -> bool:
+    """Whether the scene config moves the rendering camera by more than the default jitter."""
+    return any((sc.camera_perturb_pos, sc.camera_perturb_rot, sc.camera_offset_pos, sc.camera_offset_rot))
+
+
+def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(rotation deg, translation m) between two poses."""
+    Ta, Tb = np.asarray(T_a, float), np.asarray(T_b, float)
+    c = np.clip((np.trace(Ta[:3, :3].T @ Tb[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c))), float(np.linalg.norm(Tb[:3, 3] - Ta[:3, 3]))
 
 
 SHARD_KEYS = (
@@ -283,8 +310,9 @@ def npz_bytes(arrays: dict) -> bytes:
 
 
 #: per-sample keys written only by the options that fill them (a default dataset has none of them):
-#: ``lookalike_box`` (N, 6, 4) float32, the look-alikes' projected boxes (input px, NaN rows: none)
-OPTIONAL_KEYS = ("lookalike_box",)
+#: ``lookalike_box`` (N, 6, 4) float32, the look-alikes' projected boxes (input px, NaN rows: none; through
+#: the IoC's camera); ``camera_error`` (N, 2) float32, the rendering camera against the calibration (deg, m)
+OPTIONAL_KEYS = ("lookalike_box", "camera_error")
 
 
 def stack_samples(samples: list[dict]) -> dict:

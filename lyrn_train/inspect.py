@@ -73,6 +73,9 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
         lines.append((f"mug {k}: V={V:.4f}  |u|max={u:.3f} rad/s", PALETTE[k % len(PALETTE)]))
     if int(s["n_instances"]) == 0:
         lines.append(("no mug: every IoC 0, no owner, no V/u", grey))
+    if "camera_error" in s:
+        deg, m = (float(v) for v in s["camera_error"])
+        lines.append((f"rendering camera: {deg:.2f} deg, {100 * m:.1f} cm off", grey))
     if "lookalike_box" in s:
         n = len(_rows(s, "lookalike_box"))
         lines.append((f"look-alikes (outlined, never targets): {n}", LOOKALIKE_BGR))

@@ -30,9 +30,11 @@ whichever factors are switched off, and the defaults give the same frames as a s
 (tests/sim/test_scene.py holds their hashes). Options that are not randomisation draw from streams of
 their own (``default_rng([seed, tag])``), so they leave the default stream alone: a fixed rendering-camera
 error (``camera_offset_pos`` / ``camera_offset_rot``: the camera the frames come from, not the
-calibration the runtime reads), mugs at the workspace's edge (``mug_edge_band``) or close together
-(``mug_max_gap``). ``lyrn_train.shifts`` builds its distribution shifts from these options and from
-``add_object``.
+calibration the runtime reads), a per-scene perturbation of that camera of random size up to a bound
+(``camera_perturb_pos`` / ``camera_perturb_rot``: training data tolerant to calibration error), mugs at
+the workspace's edge (``mug_edge_band``) or close together (``mug_max_gap``). ``lyrn_train.shifts``
+builds its distribution shifts from these options and from ``add_object``; ``lyrn_train.datagen`` its
+training scenes (``DatagenConfig.scene``).
 """
 
 from __future__ import annotations
@@ -63,13 +65,14 @@ from lyrn_runtime.sim.gripper import (
     gripper_urdf_links,
 )
 from lyrn_runtime.sim.mug import MAX_COMPOUND, MUG_FRICTION, MugModel
+from lyrn_runtime.sim.scene_config import MAX_MUGS, SceneConfig
 from lyrn_runtime.sim.ur5 import ARM_JOINTS, robot_urdf
 from lyrn_runtime.sim.util import pose_to_pq, pq_to_pose
 
-MAX_MUGS = 4
 PARK_X = 30.0  # m, where unused bodies wait (far outside the view)
 _CAMERA_OFFSET_TAG = 31  # the rendering-camera error's stream: default_rng([scene seed, tag])
 _PLACEMENT_TAG = 37  # the stream of mug placements under mug_edge_band / mug_max_gap
+_CAMERA_PERTURB_TAG = 47  # the rendering camera's per-scene perturbation: default_rng([scene seed, tag])
 
 #: Distractors from pybullet_data (none of them mugs): (urdf, globalScaling, copies in the pool).
 CLUTTER = (
@@ -85,83 +88,6 @@ CLUTTER = (
     ("random_urdfs/002/002.urdf", 1.0, 1),
     ("random_urdfs/003/003.urdf", 1.0, 1),
 )
-
-
-@dataclass(frozen=True)
-class SceneConfig:
-    """Scene sampler and physics settings (metres, radians, seconds)."""
-
-    n_mugs: tuple = (1, 4)  # inclusive range when reset() gets n_mugs=None
-    n_clutter: tuple = (0, 6)
-    workspace_x: tuple = (-0.16, 0.16)  # mug centres, base frame
-    workspace_y: tuple = (-0.62, -0.38)
-    clutter_x: tuple = (-0.36, 0.36)  # distractor centres
-    clutter_y: tuple = (-0.78, -0.26)
-    gap: float = 0.008  # m, minimum free space between footprints
-    mug_edge_band: float = 0.0  # m; > 0: every mug centre within this of the workspace's boundary
-    mug_max_gap: float = 0.0  # m; > 0: each mug after the first at most this (body to body) from another
-    randomize: bool = True  # master switch of the four factors below (False: all off, the fixed look)
-    randomize_colors: bool = True  # mug, table, floor, wall, arm and distractor colours (off: fixed ones)
-    randomize_texture: bool = True  # the table texture (off: plain)
-    randomize_light: bool = True  # light direction, colour and coefficients (off: ``camera.Lighting()``)
-    randomize_camera: bool = True  # the rendering camera's pose jitter (off: the calibration pose)
-    mug_hue: tuple = (0.0, 1.0)  # HSV ranges of the mug colour (one colour for all mugs of a scene)
-    mug_saturation: tuple = (0.0, 0.9)
-    mug_value: tuple = (0.35, 1.0)
-    light_dir_xy: tuple = (-1.0, 1.0)  # x and y of the light direction (base frame, not normalised)
-    light_dir_z: tuple = (0.6, 1.5)  # its z (up): small values give grazing light
-    light_color: tuple = (0.85, 1.0)  # each of r, g, b
-    light_ambient: tuple = (0.35, 0.7)  # TinyRenderer coefficients
-    light_diffuse: tuple = (0.3, 0.7)
-    light_specular: tuple = (0.0, 0.3)
-    camera_jitter_pos: float = 0.005  # m, std of the camera position jitter per axis
-    camera_jitter_rot: float = 0.004  # rad, std of the camera rotation jitter per axis
-    camera_offset_pos: float = 0.0  # m, rendering camera moved by exactly this (random direction per scene)
-    camera_offset_rot: float = 0.0  # rad, and turned by exactly this about its centre (random axis)
-    shadows: bool = False  # TinyRenderer shadows double the render time
-    time_step: float = 1.0 / 500.0  # s, physics step
-    solver_iterations: int = 50
-    collision_margin: float = 0.0  # m, in_collision reports pairs closer than this
-
-    def __post_init__(self):
-        lo, hi = self.n_mugs
-        if not (0 <= lo <= hi <= MAX_MUGS):
-            raise ValueError(f"n_mugs range must lie in [0, {MAX_MUGS}], got {self.n_mugs}")
-        lo, hi = self.n_clutter
-        if not (0 <= lo <= hi <= 6):
-            raise ValueError(f"n_clutter range must lie in [0, 6], got {self.n_clutter}")
-        for name in ("workspace_x", "workspace_y", "clutter_x", "clutter_y"):
-            a, b = getattr(self, name)
-            if not a < b:
-                raise ValueError(f"{name} must be (low, high) with low < high, got {(a, b)}")
-        if not (0.0 < self.time_step <= 0.01):
-            raise ValueError(f"time_step must be in (0, 0.01] s, got {self.time_step}")
-        if not (0.0 <= self.camera_jitter_pos <= 0.05 and 0.0 <= self.camera_jitter_rot <= 0.05):
-            raise ValueError(
-                "camera jitter must be in [0, 0.05] (m, rad), got "
-                f"{self.camera_jitter_pos}, {self.camera_jitter_rot}"
-            )
-        if self.solver_iterations < 1:
-            raise ValueError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
-        ranges = [("mug_hue", 0, 1), ("mug_saturation", 0, 1), ("mug_value", 0, 1), ("light_dir_xy", -5, 5),
-                  ("light_dir_z", 0.01, 5), ("light_color", 0, 1), ("light_ambient", 0, 1),
-                  ("light_diffuse", 0, 2), ("light_specular", 0, 2)]
-        for name, lo, hi in ranges:
-            a, b = getattr(self, name)
-            if not (lo <= a <= b <= hi):
-                raise ValueError(f"{name} must be (low, high) with {lo} <= low <= high <= {hi}, got {(a, b)}")
-        if not (0.0 <= self.camera_offset_pos <= 0.1 and 0.0 <= self.camera_offset_rot <= 0.2):
-            raise ValueError(
-                "camera offset must be in [0, 0.1] m and [0, 0.2] rad, got "
-                f"{self.camera_offset_pos}, {self.camera_offset_rot}"
-            )
-        half = min(self.workspace_x[1] - self.workspace_x[0], self.workspace_y[1] - self.workspace_y[0]) / 2
-        if not (0.0 <= self.mug_edge_band < half):
-            raise ValueError(f"mug_edge_band must be in [0, {half:.3f}) m (half the workspace), "
-                             f"got {self.mug_edge_band}")
-        if self.mug_max_gap != 0.0 and not (self.gap < self.mug_max_gap <= 0.2):
-            raise ValueError(f"mug_max_gap must be 0 (off) or in ({self.gap}, 0.2] m (above gap), "
-                             f"got {self.mug_max_gap}")
 
 
 @dataclass
@@ -471,11 +397,13 @@ class SimScene:
 
     def _render_pose(self, draws: dict | None) -> np.ndarray | None:
         """The pose the frames are rendered from: the calibration pose with the jitter of ``draws`` (None:
-        none) and then the fixed error ``camera_offset_rot`` about a random axis through the camera centre
-        and ``camera_offset_pos`` along a random direction (the scene's own stream); None when it is the
-        calibration pose itself."""
+        none), then the perturbation (an angle uniform in ``[0, camera_perturb_rot]`` about a random axis
+        through the camera centre and a distance uniform in ``[0, camera_perturb_pos]`` along a random
+        direction) and the fixed error (``camera_offset_rot`` and ``camera_offset_pos``, random axis and
+        direction), each from a stream of the scene's own; None when it is the calibration pose itself."""
         cfg = self.config
-        if draws is None and cfg.camera_offset_pos == 0.0 and cfg.camera_offset_rot == 0.0:
+        moves = (cfg.camera_offset_pos, cfg.camera_offset_rot, cfg.camera_perturb_pos, cfg.camera_perturb_rot)
+        if draws is None and not any(moves):
             return None
         from scipy.spatial.transform import Rotation
 
@@ -483,6 +411,12 @@ class SimScene:
         if draws is not None:
             T[:3, :3] = Rotation.from_rotvec(draws["cam_dr"]).as_matrix() @ T[:3, :3]
             T[:3, 3] += draws["cam_dp"]
+        if cfg.camera_perturb_pos or cfg.camera_perturb_rot:
+            r = np.random.default_rng([int(self.seed), _CAMERA_PERTURB_TAG])
+            axis, direction = (v / np.linalg.norm(v) for v in r.normal(size=(2, 3)))
+            angle, distance = r.uniform(0.0, cfg.camera_perturb_rot), r.uniform(0.0, cfg.camera_perturb_pos)
+            T[:3, :3] = Rotation.from_rotvec(angle * axis).as_matrix() @ T[:3, :3]
+            T[:3, 3] += distance * direction
         if cfg.camera_offset_pos or cfg.camera_offset_rot:
             r = np.random.default_rng([int(self.seed), _CAMERA_OFFSET_TAG])
             axis, direction = (v / np.linalg.norm(v) for v in r.normal(size=(2, 3)))
