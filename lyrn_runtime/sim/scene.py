@@ -32,7 +32,8 @@ their own (``default_rng([seed, tag])``), so they leave the default stream alone
 error (``camera_offset_pos`` / ``camera_offset_rot``: the camera the frames come from, not the
 calibration the runtime reads), a per-scene perturbation of that camera of random size up to a bound
 (``camera_perturb_pos`` / ``camera_perturb_rot``: training data tolerant to calibration error), mugs at
-the workspace's edge (``mug_edge_band``) or close together (``mug_max_gap``). ``lyrn_train.shifts``
+the workspace's edge (``mug_edge_band``) or close together (``mug_max_gap``), noise textures on the
+table, floor, wall and distractors (``noise_textures``, under ``randomize_texture``). ``lyrn_train.shifts``
 builds its distribution shifts from these options and from ``add_object``; ``lyrn_train.datagen`` its
 training scenes (``DatagenConfig.scene``).
 """
@@ -73,6 +74,7 @@ PARK_X = 30.0  # m, where unused bodies wait (far outside the view)
 _CAMERA_OFFSET_TAG = 31  # the rendering-camera error's stream: default_rng([scene seed, tag])
 _PLACEMENT_TAG = 37  # the stream of mug placements under mug_edge_band / mug_max_gap
 _CAMERA_PERTURB_TAG = 47  # the rendering camera's per-scene perturbation: default_rng([scene seed, tag])
+_TEXTURE_TAG = 53  # the noise textures' draws (noise_textures)
 
 #: Distractors from pybullet_data (none of them mugs): (urdf, globalScaling, copies in the pool).
 CLUTTER = (
@@ -158,6 +160,35 @@ def _make_textures(n: int = 8) -> list[Path]:
     return out
 
 
+def _make_noise_textures(n: int = 12) -> list[Path]:
+    """Procedural noise textures (fractal value noise between two colours, in places speckled or
+    banded), content-addressed in the cache folder."""
+    import cv2
+
+    rng = np.random.default_rng(4321)
+    out = []
+    for i in range(n):
+        v = np.zeros((256, 256))
+        for octave, res in enumerate((4, 8, 16, 32, 64)):
+            grid = rng.uniform(0, 1, (res, res))
+            v += 0.55**octave * cv2.resize(grid, (256, 256), interpolation=cv2.INTER_CUBIC)
+        v = (v - v.min()) / max(v.max() - v.min(), 1e-9)
+        if i % 3 == 1:  # banded (marble-like)
+            v = 0.5 + 0.5 * np.sin(2 * np.pi * (rng.uniform(2, 8) * v + rng.uniform(0, 1)))
+        a, b = rng.uniform(0, 255, 3), rng.uniform(0, 255, 3)
+        img = a[None, None, :] + (b - a)[None, None, :] * v[..., None]
+        if i % 3 == 2:  # speckle
+            img += rng.normal(0, 25, (256, 256, 1))
+        ok, buf = cv2.imencode(".png", np.clip(img, 0, 255).astype(np.uint8))
+        path = _cache_dir() / f"noise_tex_{hashlib.sha1(buf.tobytes()).hexdigest()[:12]}.png"
+        if not path.exists():
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.png")
+            tmp.write_bytes(buf.tobytes())
+            os.replace(tmp, path)
+        out.append(path)
+    return out
+
+
 class SimScene:
     """One PyBullet client holding the lab; ``reset`` re-samples it deterministically from a seed."""
 
@@ -199,6 +230,8 @@ class SimScene:
         pcol = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[3, 3, 0.05], physicsClientId=c)
         self.park_id = pb.createMultiBody(0, pcol, -1, basePosition=[PARK_X, 0, zt - 0.05], physicsClientId=c)
         self.textures = [pb.loadTexture(str(t), physicsClientId=c) for t in _make_textures()]
+        noise = _make_noise_textures() if cfg.noise_textures else []
+        self.noise_textures = [pb.loadTexture(str(t), physicsClientId=c) for t in noise]
 
     def _build_robot(self) -> None:
         c = self.client
@@ -388,6 +421,8 @@ class SimScene:
         on = cfg.randomize
         self._apply_colors(draws if on and cfg.randomize_colors else None,
                            draws["tex"] if on and cfg.randomize_texture else -1)
+        if on and cfg.randomize_texture and cfg.noise_textures:
+            self._apply_noise_textures(np.random.default_rng([int(self.seed), _TEXTURE_TAG]))
         if on and cfg.randomize_light:
             self.camera.lighting = Lighting(draws["light_dir"], draws["light_col"], draws["ambient"],
                                             draws["diffuse"], draws["specular"], cfg.shadows)
@@ -435,6 +470,19 @@ class SimScene:
         for cl in self.clutter_pool:
             if cl.body not in active:
                 pb_.changeVisualShape(cl.body, -1, rgbaColor=(1.0, 1.0, 1.0, 0.0), physicsClientId=c)
+
+    def _apply_noise_textures(self, rng: np.random.Generator) -> None:
+        """``noise_textures``: the table's texture drawn again from the table and noise textures (or plain),
+        a noise texture on the floor, the wall and each active distractor (tinted by its colour). Mugs and
+        added objects stay plain."""
+        pb_, c, pool = self.p, self.client, self.noise_textures
+        table = self.textures + pool
+        k = int(rng.integers(-1, len(table)))
+        tex = table[k] if k >= 0 else -1
+        pb_.changeVisualShape(self.table_id, -1, textureUniqueId=tex, physicsClientId=c)
+        for body in [self.floor_id, self.wall_id] + [cl.body for cl in self.active_clutter]:
+            pb_.changeVisualShape(body, -1, textureUniqueId=pool[int(rng.integers(len(pool)))],
+                                  physicsClientId=c)
 
     def _apply_colors(self, d: dict | None, tex: int) -> None:
         """The colours of ``d`` (None: the fixed ones) and the table texture ``tex`` (-1: plain)."""

@@ -25,6 +25,7 @@ class SceneConfig:
     randomize: bool = True  # master switch of the four factors below (False: all off, the fixed look)
     randomize_colors: bool = True  # mug, table, floor, wall, arm and distractor colours (off: fixed ones)
     randomize_texture: bool = True  # the table texture (off: plain)
+    noise_textures: bool = False  # noise textures on table, floor, wall and distractors (own stream)
     randomize_light: bool = True  # light direction, colour and coefficients (off: ``camera.Lighting()``)
     randomize_camera: bool = True  # the rendering camera's pose jitter (off: the calibration pose)
     mug_hue: tuple = (0.0, 1.0)  # HSV ranges of the mug colour (one colour for all mugs of a scene)

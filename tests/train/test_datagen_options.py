@@ -253,3 +253,37 @@ def test_ioc_view_render_projects_the_ioc_through_the_rendering_camera(base, tmp
         scene.close()
     with pytest.raises(ValueError, match="ioc_view"):
         DatagenConfig(ioc_view="camera")
+
+
+def test_noise_textures_change_the_frames_seeded_and_follow_the_texture_switch():
+    from lyrn_runtime.preprocess import CropResize
+    from lyrn_runtime.sim.scene import SceneConfig, SimScene
+
+    noisy, plain = SimScene(config=SceneConfig(noise_textures=True)), SimScene()
+    off = SimScene(config=SceneConfig(noise_textures=True, randomize_texture=False))
+    ref = SimScene(config=SceneConfig(randomize_texture=False))
+    try:
+        cr = CropResize(plain.camera.calib.crop, plain.camera.calib.image_size, 64)
+        for seed in (1, 2, 3):
+            frames = []
+            for s in (noisy, plain, off, ref):
+                s.reset(seed, n_mugs=2)
+                frames.append(s.camera.crop_frame(cr))
+            assert not np.array_equal(frames[0], frames[1]) and np.array_equal(frames[2], frames[3])
+            pairs = zip(noisy.mug_poses(), plain.mug_poses(), strict=True)
+            assert all(np.array_equal(a, b) for a, b in pairs)
+            assert noisy.camera.lighting == plain.camera.lighting
+            noisy.reset(seed, n_mugs=2)
+            assert np.array_equal(noisy.camera.crop_frame(cr), frames[0])
+    finally:
+        for s in (noisy, plain, off, ref):
+            s.close()
+
+
+def test_noise_textures_change_the_image_and_no_label(base, tmp_path):
+    from lyrn_runtime.sim.scene import SceneConfig
+
+    _, a = _generate(replace(BASE, scene=SceneConfig(noise_textures=True)), tmp_path)
+    _same(a, base, LABELS)
+    changed = np.abs(a["image"].astype(int) - base["image"]).sum(-1) > 30
+    assert changed.mean(axis=(1, 2)).mean() > 0.2
