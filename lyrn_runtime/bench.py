@@ -9,6 +9,11 @@ cells, so ``postprocess`` and ``control`` are also timed on synthetic output gri
 of kept cells in 3 clusters (``postprocess@N``). Times in ms (p50, p99). JSON keys mirror the table;
 with several ``--model`` the JSON is ``{"runs": [one such object per model, in order]}``.
 
+``floor`` (``lyrn_runtime.floor``, needs the onnx package): the network's FLOPs and parameters, its
+GEMM twin and a large GEMM timed interleaved with inference (a fifth of ``--frames`` runs each), the
+efficiency and onnxruntime's per-operator profile. ``compare`` (``--compare``,
+``lyrn_runtime.bench_compare``): onnxruntime settings against the policy's defaults in one interleaved run.
+
 Only ONNX files are timed here (no torch): ``lyrn bench-preset``, in the training half, exports a
 random-weight network of a preset and times it through ``run_bench``.
 """
@@ -185,9 +190,14 @@ def run_bench(
     seed: int = 0,
     label: str | None = None,
     clustering: dict | None = None,
+    floor: bool = True,
+    compare: Sequence[str] = (),
+    compare_period: float | None = None,
 ) -> dict:
     """Time the ONNX ``model``, named ``label`` in the result (default: its path). ``clustering``: a
-    ``bench_clustering`` result to attach (computed when None, so several models can share one)."""
+    ``bench_clustering`` result to attach (computed when None, so several models can share one).
+    ``floor``: add the floor; ``compare``: settings to compare (``bench_compare``), one step every
+    ``compare_period`` s (default ``InterleaveConfig.period``)."""
     from lyrn_runtime.policy import Policy
 
     policy = Policy.load(model, threads=threads)
@@ -210,7 +220,38 @@ def run_bench(
             **time_synthetic(policy, cells, max(frames // 2, 50), seed),
         },
         "clustering": bench_clustering() if clustering is None else clustering,
+        **({"floor": bench_floor(policy, model, imgs, qs, threads, frames)} if floor else {}),
+        **({"compare": bench_compare(model, compare, imgs, qs, threads, frames, compare_period)}
+           if compare else {}),
     }
+
+
+def bench_floor(policy, model, imgs: list, qs: np.ndarray, threads: int, frames: int) -> dict:
+    """``floor.run_floor`` on the first frame, ``frames // 5`` runs; without onnx, the reason."""
+    from pathlib import Path
+
+    from lyrn_runtime.floor import FloorConfig, run_floor
+    from lyrn_runtime.preprocess import preprocess
+
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        return {"skipped": "the floor needs the onnx package: pip install onnx (or 'lyrn[train]')"}
+    rgb = preprocess(imgs[0], policy.crop_resize)
+    cfg = FloorConfig(runs=max(frames // 5, 2))
+    return run_floor(policy, Path(model).read_bytes(), rgb, qs[0], threads, cfg)
+
+
+def bench_compare(model, specs, imgs: list, qs: np.ndarray, threads: int, frames: int,
+                  period: float | None) -> dict:
+    """``bench_compare.run_compare`` of ``specs`` with ``frames`` steps per setting."""
+    from dataclasses import replace
+
+    from lyrn_runtime.bench_compare import run_compare
+    from lyrn_runtime.interleave import InterleaveConfig
+
+    cfg = InterleaveConfig() if period is None else replace(InterleaveConfig(), period=period)
+    return run_compare(model, specs, imgs, qs, threads, frames, cfg)
 
 
 def format_table(res: dict) -> str:
@@ -234,6 +275,14 @@ def format_table(res: dict) -> str:
             )
         else:
             lines.append(f"{'N = ' + n:24s} {r['ours_ms']['p50']:9.3f} {'(no sklearn)':>9s}")
+    if "floor" in res:
+        from lyrn_runtime.floor import format_floor
+
+        lines.append(res["floor"]["skipped"] if "skipped" in res["floor"] else format_floor(res["floor"]))
+    if "compare" in res:
+        from lyrn_runtime.bench_compare import format_compare
+
+        lines.append(format_compare(res["compare"]))
     return "\n".join(lines)
 
 
@@ -289,16 +338,42 @@ def report(results: Sequence[dict], json_path: str | None) -> None:
     help="ONNX model to time; repeat to time several. A random-weight network of a preset: "
     "'lyrn bench-preset' (needs torch).",
 )
+@click.option("--no-floor", is_flag=True, help="Skip the floor (FLOPs, GEMM twin, efficiency, profile).")
+@click.option(
+    "--compare",
+    "compare",
+    multiple=True,
+    metavar="SETTING",
+    help="onnxruntime setting to time against the defaults in one interleaved run (--frames steps each): "
+    "field=value[,field=value] over policy.OrtOptions and threads, e.g. spinning=false, feed=binding, "
+    "threads=1; 'standard' = every single-field change. Repeatable.",
+)
+@click.option(
+    "--compare-period",
+    type=click.FloatRange(0.0, 1000.0),
+    help="ms from one step's start to the next in --compare (0 = back to back; the camera's period is "
+    "ControlConfig.dt).",
+)
 @bench_options
-def bench_cmd(models, frames, threads, frame_scale, json_path):
-    """Time every runtime stage (p50/p99 ms) and compare our affinity propagation with scikit-learn's."""
+def bench_cmd(models, no_floor, compare, compare_period, frames, threads, frame_scale, json_path):
+    """Time every runtime stage (p50/p99 ms), compare our affinity propagation with scikit-learn's, and
+    state the floor (network FLOPs against this CPU's GEMM speed)."""
     if not models:
         raise click.UsageError(
             "pass --model PATH (an ONNX file; repeatable); for a random-weight network of a preset "
             "use 'lyrn bench-preset --preset edge' (needs torch)"
         )
+    from lyrn_runtime.bench_compare import expand, parse_setting
+
+    for spec in expand(compare, threads):
+        try:
+            parse_setting(spec, threads)
+        except ValueError as e:
+            raise click.BadParameter(str(e), param_hint="--compare") from None
     results: list[dict] = []
     for m in models:  # the clustering rows are timed once, after the first model loads
         clustering = results[0]["clustering"] if results else None
-        results.append(run_bench(m, frames, threads, frame_scale, clustering=clustering))
+        period = None if compare_period is None else compare_period * 1e-3
+        results.append(run_bench(m, frames, threads, frame_scale, clustering=clustering, floor=not no_floor,
+                                 compare=compare, compare_period=period))
     report(results, json_path)

@@ -13,9 +13,11 @@ a bad ``q``, frame or network output gives ``status="stopped"``, zero velocity a
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
@@ -60,20 +62,67 @@ from lyrn_runtime.selection import (  # noqa: F401  (re-exported)
 U_SOURCES = ("network", "gradient", "blend")
 
 
-def make_session_options(threads: int):
-    """onnxruntime options tuned for one small model at batch 1 on a few CPU cores."""
+class Feed(str, Enum):
+    """How ``Policy.infer`` hands the frame to onnxruntime: fresh arrays every frame (``run``), a
+    pre-allocated input written in place (``buffer``), or pre-allocated inputs and outputs bound once
+    (``binding``, onnxruntime's I/O binding)."""
+
+    RUN = "run"
+    BUFFER = "buffer"
+    BINDING = "binding"
+
+
+@dataclass(frozen=True)
+class OrtOptions:
+    """onnxruntime settings of the policy's network: one small model at batch 1 on a few CPU cores.
+    ``lyrn bench --compare`` measures each against these defaults in one interleaved run."""
+
+    spinning: bool = True  # intra-op workers spin between operators instead of sleeping
+    mem_pattern: bool = True  # reuse the first run's memory plan (SessionOptions.enable_mem_pattern)
+    pin_threads: bool = False  # pin the intra-op workers to the 2nd, 3rd, ... allowed CPU (thread_affinities)
+    block_base: int = 0  # onnxruntime's dynamic_block_base (work split into shrinking blocks); 0 = off
+    parallel: bool = False  # ORT_PARALLEL: independent branches on inter-op threads (as many as intra-op)
+    feed: Feed = Feed.RUN
+
+    def __post_init__(self):
+        if not 0 <= int(self.block_base) <= 64:
+            raise ValueError(f"block_base must be in [0, 64], got {self.block_base}")
+        object.__setattr__(self, "feed", Feed(self.feed))
+
+
+def thread_affinities(threads: int, cpus: Sequence[int] | None = None) -> str:
+    """onnxruntime's ``intra_op_thread_affinities`` string pinning the ``threads - 1`` intra-op workers to
+    the 2nd, 3rd, ... of ``cpus`` (0-based CPU ids, default: this process's allowed CPUs); onnxruntime
+    numbers processors from 1 and never pins the caller's thread, which runs worker 0's share."""
+    cpus = sorted(os.sched_getaffinity(0)) if cpus is None else list(cpus)
+    if threads > len(cpus):
+        raise ValueError(f"cannot pin {threads} threads to {len(cpus)} CPUs {cpus}")
+    return ";".join(str(c + 1) for c in cpus[1:threads])
+
+
+def make_session_options(threads: int, options: OrtOptions | None = None):
+    """onnxruntime ``SessionOptions`` for ``threads`` intra-op threads and ``options`` (default
+    ``OrtOptions()``): all graph optimisations, sequential execution, the memory arena."""
     import onnxruntime as ort
 
     if int(threads) < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
+    o = OrtOptions() if options is None else options
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.execution_mode = ort.ExecutionMode.ORT_PARALLEL if o.parallel else ort.ExecutionMode.ORT_SEQUENTIAL
     so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.enable_mem_pattern = True
+    so.inter_op_num_threads = int(threads) if o.parallel else 1
+    so.enable_mem_pattern = o.mem_pattern
     so.enable_cpu_mem_arena = True
     so.log_severity_level = 3
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if o.spinning else "0")
+    if o.parallel:
+        so.add_session_config_entry("session.inter_op.allow_spinning", "1" if o.spinning else "0")
+    if o.pin_threads and threads > 1:
+        so.add_session_config_entry("session.intra_op_thread_affinities", thread_affinities(int(threads)))
+    if o.block_base > 0:
+        so.add_session_config_entry("session.dynamic_block_base", str(int(o.block_base)))
     return so
 
 
@@ -89,6 +138,7 @@ class Policy:
         ioc_threshold: float | None = None,
         u_source: str = "network",
         grad_step: float = 0.02,
+        ort_options: OrtOptions | None = None,
     ):
         if u_source not in U_SOURCES:
             raise ValueError(f"u_source must be one of {U_SOURCES}, got {u_source!r}")
@@ -97,6 +147,7 @@ class Policy:
         self.u_source, self.grad_step = u_source, float(grad_step)
         self.meta = meta
         self.session = session
+        self.ort_options = OrtOptions() if ort_options is None else ort_options
         control = control if control is not None else ControlConfig()
         # precedence: an explicit ControlConfig.eta, else the model's lyrn.momentum_eta
         self.control = replace(control, eta=meta.momentum_eta) if control.eta is None else control
@@ -119,9 +170,10 @@ class Policy:
         providers: Sequence[str] = ("CPUExecutionProvider",),
         u_source: str = "network",
         grad_step: float = 0.02,
+        ort_options: OrtOptions | None = None,
     ) -> Policy:
-        """Open ``path`` with onnxruntime (``threads`` intra-op threads, all graph optimisations), read and
-        validate the lyrn metadata and check the model digest (``lyrn.model_sha256``). Raises
+        """Open ``path`` with onnxruntime (``threads`` intra-op threads, ``ort_options``), read and validate
+        the lyrn metadata and check the model digest (``lyrn.model_sha256``). Raises
         ``PolicyLoadError`` with the reason for a missing, corrupt, modified or invalid file."""
         import onnxruntime as ort
 
@@ -134,7 +186,7 @@ class Policy:
             raise PolicyLoadError(f"cannot read model file {path}: {e}") from None
         try:
             sess = ort.InferenceSession(
-                data, sess_options=make_session_options(threads), providers=list(providers)
+                data, sess_options=make_session_options(threads, ort_options), providers=list(providers)
             )
         except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
             raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
@@ -142,7 +194,7 @@ class Policy:
         meta = ModelMeta.from_props(props, source=str(path))
         verify_digest(data, props, source=str(path))  # the very bytes onnxruntime loaded
         return cls(meta, session=sess, control=control, ioc_threshold=ioc_threshold, u_source=u_source,
-                   grad_step=grad_step)
+                   grad_step=grad_step, ort_options=ort_options)
 
     def _check_session(self, sess) -> None:
         ins = {i.name: i for i in sess.get_inputs()}
@@ -152,6 +204,20 @@ class Policy:
                 f"model inputs {sorted(ins)} / outputs {outs} are not lyrn's (image, q) -> (ioc, V, u)"
             )
         self._out_names = ["ioc", "V", "u"]
+        S_in, S = self.meta.input_size, self.meta.grid
+        feed = self.ort_options.feed
+        self._x = np.empty((1, 3, S_in, S_in), np.float32) if feed != Feed.RUN else None
+        self._q = np.empty((1, 6), np.float32) if feed != Feed.RUN else None
+        self._binding = None
+        if feed == Feed.BINDING:
+            self._outs = [np.empty((1, S, S), np.float32), np.empty((1, S, S), np.float32),
+                          np.empty((1, S, S, 6), np.float32)]
+            b = sess.io_binding()
+            b.bind_cpu_input("image", self._x)
+            b.bind_cpu_input("q", self._q)
+            for name, a in zip(self._out_names, self._outs, strict=True):
+                b.bind_output(name, "cpu", 0, np.float32, a.shape, a.ctypes.data)
+            self._binding = b
 
     # -- state ---------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -167,9 +233,17 @@ class Policy:
         """Network only: (S_in, S_in, 3) uint8 RGB and q (6,) -> ioc (S,S), V (S,S), u (S,S,6)."""
         if self.session is None:
             raise RuntimeError("this Policy has no onnxruntime session (build it with Policy.load)")
-        feeds = {"image": to_network_input(image_rgb), "q": np.asarray(q, np.float32).reshape(1, 6)}
-        ioc, V, u = self.session.run(self._out_names, feeds)
-        return ioc[0], V[0], u[0]
+        if self._x is None:
+            feeds = {"image": to_network_input(image_rgb), "q": np.asarray(q, np.float32).reshape(1, 6)}
+            ioc, V, u = self.session.run(self._out_names, feeds)
+            return ioc[0], V[0], u[0]
+        to_network_input(image_rgb, out=self._x)
+        self._q[0] = q
+        if self._binding is None:
+            ioc, V, u = self.session.run(self._out_names, {"image": self._x, "q": self._q})
+            return ioc[0], V[0], u[0]
+        self.session.run_with_iobinding(self._binding)
+        return tuple(a[0].copy() for a in self._outs)  # the bound buffers are rewritten next frame
 
     def step(self, image_bgr: np.ndarray, q: np.ndarray, dt: float | None = None) -> Command:
         """One frame: (H, W, 3) uint8 BGR full camera frame (any scale of ``full_size``) and q (6,) rad

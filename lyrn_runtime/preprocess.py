@@ -79,9 +79,12 @@ def preprocess(image_bgr: np.ndarray, cr: CropResize) -> np.ndarray:
     return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
 
 
-def to_network_input(images_rgb: np.ndarray) -> np.ndarray:
-    """(S, S, 3) or (B, S, S, 3) uint8 RGB -> (B, 3, S, S) float32 in [0, 1]."""
+def to_network_input(images_rgb: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(S, S, 3) or (B, S, S, 3) uint8 RGB -> (B, 3, S, S) float32 in [0, 1], written into ``out`` (a
+    (B, 3, S, S) float32 array, the same values) when given."""
     x = np.asarray(images_rgb)
     if x.ndim == 3:
         x = x[None]
-    return np.ascontiguousarray(x.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1.0 / 255.0)
+    if out is None:
+        return np.ascontiguousarray(x.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1.0 / 255.0)
+    return np.multiply(x.transpose(0, 3, 1, 2), np.float32(1.0 / 255.0), out=out)

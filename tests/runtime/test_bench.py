@@ -70,3 +70,14 @@ def test_bench_cmd_models_and_json(two_cluster_model, tmp_path, monkeypatch):
 def test_bench_cmd_without_model_points_at_bench_preset():
     r = CliRunner().invoke(bench.bench_cmd, [])
     assert r.exit_code == 2 and "lyrn bench-preset" in r.output
+
+
+def test_run_bench_states_the_floor(tmp_path):
+    from _onnx_graphs import conv_policy_model_bytes
+
+    path = tmp_path / "conv.onnx"
+    path.write_bytes(conv_policy_model_bytes())
+    res = bench.run_bench(path, frames=10, threads=1, frame_scale=0.1, cells=(4,), clustering={})
+    f = res["floor"]
+    assert f["flops"] == 2 * 3072 and f["params"] == 192 and f["inference_ms"]["n"] == 20
+    assert f["efficiency"]["ratio"] > 0 and "GEMM twin" in bench.format_table(res)

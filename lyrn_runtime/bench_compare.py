@@ -1,0 +1,141 @@
+"""``lyrn bench --compare``: onnxruntime settings of the policy against its defaults, in one interleaved run.
+
+A setting is ``field=value[,field=value]`` over the fields of ``policy.OrtOptions`` and ``threads``
+(``spinning=false``, ``feed=binding``, ``threads=1``, ``pin_threads=true,spinning=false``); ``standard``
+stands for every single-field change from the defaults. Each setting gets its own ``Policy`` of the same
+model; all step the same frames in interleaved blocks (``interleave.interleaved``), so each setting's
+p50 / p99 over the default's is a ratio measured under the same load. The 1-minute load average is
+reported with them: absolute times on a loaded machine are not the machine's figures, the ratios are
+the finding.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, fields, replace
+
+import numpy as np
+
+from lyrn_runtime.interleave import InterleaveConfig, interleaved, pct_ms, ratio
+
+BASELINE = "default"
+STANDARD = "standard"
+#: the per-step durations compared (``Command.timings`` keys, and the whole step)
+KEYS = ("end_to_end", "inference")
+
+
+def _parse_value(name: str, text: str, default):
+    t = text.strip().lower()
+    if isinstance(default, bool):
+        if t not in ("true", "false", "1", "0", "on", "off"):
+            raise ValueError(f"{name} takes true or false, got {text!r}")
+        return t in ("true", "1", "on")
+    if isinstance(default, int):
+        return int(t)
+    return type(default)(t)  # an Enum field such as feed
+
+
+def parse_setting(spec: str, threads: int):
+    """``"field=value[,field=value]"`` -> ``(threads, OrtOptions)``; unknown fields or values raise
+    ``ValueError`` naming the known ones."""
+    from lyrn_runtime.policy import OrtOptions
+
+    base = OrtOptions()
+    known = {f.name for f in fields(OrtOptions)}
+    changes = {}
+    for part in spec.split(","):
+        name, sep, text = part.partition("=")
+        name = name.strip()
+        if not sep or (name not in known and name != "threads"):
+            raise ValueError(f"setting {spec!r}: expected field=value with a field among "
+                             f"{sorted(known | {'threads'})}")
+        if name == "threads":
+            threads = int(text)
+            if threads < 1:
+                raise ValueError(f"setting {spec!r}: threads must be >= 1")
+        else:
+            changes[name] = _parse_value(name, text, getattr(base, name))
+    return threads, replace(base, **changes)
+
+
+def standard_settings(threads: int) -> list[str]:
+    """Every single-field change from ``OrtOptions()`` (and 1 thread when ``threads`` > 1)."""
+    from lyrn_runtime.policy import Feed, OrtOptions
+
+    out = []
+    for f in fields(OrtOptions):
+        v = getattr(OrtOptions(), f.name)
+        if isinstance(v, bool):
+            out.append(f"{f.name}={str(not v).lower()}")
+        elif isinstance(v, Feed):
+            out += [f"{f.name}={x.value}" for x in Feed if x != v]
+        elif f.name == "block_base":
+            out.append(f"block_base={4 if v == 0 else 0}")
+    return out + (["threads=1"] if threads > 1 else [])
+
+
+def expand(specs, threads: int) -> list[str]:
+    """The settings named on the command line, ``standard`` expanded, duplicates dropped, in order."""
+    out: list[str] = []
+    for s in specs:
+        for x in (standard_settings(threads) if s == STANDARD else [s]):
+            if x not in out and x != BASELINE:
+                out.append(x)
+    return out
+
+
+def run_compare(model, specs, imgs: list, qs: np.ndarray, threads: int, frames: int,
+                cfg: InterleaveConfig = InterleaveConfig()) -> dict:
+    """Step ``model`` on ``imgs`` / ``qs`` under the default options and each setting of ``specs`` (after
+    ``expand``), ``frames`` timed steps per setting in ``cfg.blocks`` interleaved blocks."""
+    from lyrn_runtime.policy import OrtOptions, Policy
+
+    settings = {BASELINE: (threads, OrtOptions())}
+    for s in expand(specs, threads):
+        settings[s] = parse_setting(s, threads)
+    policies = {n: Policy.load(model, threads=t, ort_options=o) for n, (t, o) in settings.items()}
+
+    def stepper(policy):
+        def step(i: int) -> dict:
+            t = time.perf_counter()
+            cmd = policy.step(imgs[i % len(imgs)], qs[i % len(qs)])
+            return {"end_to_end": time.perf_counter() - t, "inference": cmd.timings.get("inference", 0.0)}
+        return step
+
+    per_block = max(1, frames // cfg.blocks)
+    times, load = interleaved({n: stepper(p) for n, p in policies.items()}, per_block, cfg)
+    rows = {}
+    for n, (t, o) in settings.items():
+        row = {"threads": t, "options": {k: getattr(v, "value", v) for k, v in asdict(o).items()},
+               **{k: pct_ms(times[n][k]) for k in KEYS}}
+        if n != BASELINE:
+            row["ratio"] = {k: ratio(times[BASELINE][k], times[n][k], cfg) for k in KEYS}
+        rows[n] = row
+    return {"baseline": BASELINE, "blocks": cfg.blocks, "frames_per_block": per_block,
+            "period_ms": 1e3 * cfg.period, "interval": cfg.level, "load_1min": load,
+            "cpus": len(os.sched_getaffinity(0)), "settings": rows}
+
+
+def format_compare(res: dict) -> str:
+    """The comparison table: per setting, p50 / p99 (ms) of the step and of inference, and the step's
+    p50 / p99 over the default's with their intervals."""
+    ld = res["load_1min"]
+    pace = "back to back" if res["period_ms"] == 0 else f"one step every {res['period_ms']:g} ms"
+    lvl = f"{100 * res['interval']:.0f}%"
+    lines = [
+        f"interleaved comparison: {res['blocks']} blocks x {res['frames_per_block']} steps per setting, "
+        f"{pace}; load (1 min) {ld['min']:.2f}-{ld['max']:.2f} on {res['cpus']} CPUs",
+        f"{'setting':34s} {'step p50':>8s} {'step p99':>8s} {'inf p50':>8s} {'inf p99':>8s}"
+        f"   {'p50 ratio [' + lvl + ']':>20s}   {'p99 ratio [' + lvl + ']':>20s}",
+    ]
+    for n, r in res["settings"].items():
+        e, i = r["end_to_end"], r["inference"]
+        cells = f"{n:34s} {e['p50']:8.3f} {e['p99']:8.3f} {i['p50']:8.3f} {i['p99']:8.3f}"
+        if "ratio" in r:
+            x = r["ratio"]["end_to_end"]
+            cells += "".join(f"   {x[q]['ratio']:5.2f} [{x[q]['lo']:5.2f}, {x[q]['hi']:5.2f}]  "
+                             for q in ("p50", "p99"))
+        lines.append(cells.rstrip())
+    lines.append("ratios < 1: faster than the default; absolute times depend on the load shown")
+    return "\n".join(lines)
