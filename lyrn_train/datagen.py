@@ -31,6 +31,7 @@ from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.camera import network_render_scale
 from lyrn_runtime.sim.distractors import LookalikeConfig, lookalike_corners, place_lookalikes
 from lyrn_runtime.sim.scene_config import SceneConfig
+from lyrn_train.degrade import OccluderConfig, SensorConfig, apply_occluder, apply_sensor
 from lyrn_train.executor import (
     Executor,
     executor_from_options,
@@ -45,6 +46,7 @@ from lyrn_train.sampling import PURPOSE_TRAIN, StartPoseConfig, sample_start_q, 
 DATASET_VERSION = 1
 _OPTIONS_TAG = 61  # a scene's options (empty or not, look-alikes or not): default_rng([scene seed, tag])
 _LOOKALIKE_TAG = 62  # a training scene's look-alikes (the lookalikes shift draws from its own tag)
+_IMAGE_TAG = 63  # a sample's image degradations: default_rng([scene seed, tag, sample index in the scene])
 MAX_LOOKALIKES = 6  # rows of the lookalike_box record (LookalikeConfig.count's bound)
 IOC_VIEWS = ("calibration", "render")  # DatagenConfig.ioc_view
 
@@ -124,8 +126,13 @@ class DatagenConfig(ShardedConfig):
     # rendering camera) or "render" (the pose the frame is rendered from: the cells where the mugs are seen).
     # V, u and T_base_goal are base-frame labels and do not depend on it
     ioc_view: str = "calibration"
+    # the network image's degradations (lyrn_train.degrade), per sample on its own stream: an occluder,
+    # then the camera's blur, noise and JPEG compression; the labels do not change
+    occluders: OccluderConfig = field(default_factory=OccluderConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
 
-    DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view")
+    DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view", "occluders",
+                       "sensor")
 
     def __post_init__(self):
         get_preset(self.preset)
@@ -201,6 +208,8 @@ class SceneSampler:
                 if self._collides(q):
                     continue
                 image = preprocess(self.scene.camera.network_frame(self.cr, self.crop_only), self.cr)
+                image_rng = np.random.default_rng([seed, _IMAGE_TAG, len(out)])
+                image, degraded = self._degrade(image, sc["boxes"], image_rng)
                 s = instance_labels(q, goals[:n_mugs], cfg.k_max)
                 s.update(
                     image=image,
@@ -213,6 +222,7 @@ class SceneSampler:
                     scene_id=np.int64(index),
                     split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
                     **sc["record"],
+                    **degraded,
                 )
                 out.append(s)
                 break
@@ -247,7 +257,21 @@ class SceneSampler:
         if _moves_camera(cfg.scene):
             record["camera_error"] = np.array(pose_error(calib.T_base_cam, T_render), np.float32)
         goals = scene.mug_goals() if poses else [self._phantom_goal(options)]
-        return {"n_mugs": len(poses), "goals": goals, "ioc": ioc, "owner": owner, "record": record}
+        return {"n_mugs": len(poses), "goals": goals, "ioc": ioc, "owner": owner, "record": record,
+                "boxes": [b / p.input_size for b in boxes]}
+
+    def _degrade(self, image: np.ndarray, mug_boxes: list, rng: np.random.Generator) -> tuple:
+        """(image, record): the sample's occluder and sensor effects (``DatagenConfig.occluders`` /
+        ``sensor``) and their records (``OPTIONAL_KEYS``); the image unchanged and no record when both are
+        off."""
+        cfg, record = self.cfg, {}
+        if cfg.occluders.prob > 0:
+            image, box = apply_occluder(image, cfg.occluders, mug_boxes, rng)
+            record["occluder"] = np.array(box if box is not None else [np.nan] * 4, np.float32)
+        if cfg.sensor.on:
+            image, applied = apply_sensor(image, cfg.sensor, rng)
+            record["sensor"] = np.array(applied, np.float32)
+        return image, record
 
     def _phantom_goal(self, rng: np.random.Generator) -> np.ndarray:
         """``T_base_goal`` of a mug pose drawn uniformly in the workspace (yaw included): where the rollouts
@@ -311,8 +335,10 @@ def npz_bytes(arrays: dict) -> bytes:
 
 #: per-sample keys written only by the options that fill them (a default dataset has none of them):
 #: ``lookalike_box`` (N, 6, 4) float32, the look-alikes' projected boxes (input px, NaN rows: none; through
-#: the IoC's camera); ``camera_error`` (N, 2) float32, the rendering camera against the calibration (deg, m)
-OPTIONAL_KEYS = ("lookalike_box", "camera_error")
+#: the IoC's camera); ``camera_error`` (N, 2) float32, the rendering camera against the calibration (deg, m);
+#: ``occluder`` (N, 4) float32, its box in fractions of the image (NaN: none); ``sensor`` (N, 3) float32, the
+#: blur sigma (px), noise std (grey levels) and JPEG quality applied (0: not applied)
+OPTIONAL_KEYS = ("lookalike_box", "camera_error", "occluder", "sensor")
 
 
 def stack_samples(samples: list[dict]) -> dict:

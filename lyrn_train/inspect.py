@@ -13,11 +13,12 @@ from lyrn_runtime.model_meta import IOC_THRESHOLD
 
 PALETTE = [(66, 135, 245), (245, 96, 66), (80, 200, 120), (230, 200, 40), (180, 80, 220)]  # BGR
 LOOKALIKE_BGR = (255, 0, 255)
+OCCLUDER_BGR = (0, 255, 255)
 
 
 def _rows(s: dict, key: str) -> np.ndarray:
     """The rows of a NaN-padded per-sample record (none when the dataset lacks it)."""
-    a = np.asarray(s.get(key, np.zeros((0, 4))), float)
+    a = np.asarray(s.get(key, np.zeros((0, 4))), float).reshape(-1, 4)
     return a[np.isfinite(a).all(axis=1)]
 
 
@@ -56,6 +57,9 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
         x = int(i * cs)
         cv2.line(big, (x, 0), (x, S_in * scale), (200, 200, 200), 1)
         cv2.line(big, (0, x), (S_in * scale, x), (200, 200, 200), 1)
+    for box in _rows(s, "occluder") * S_in:  # the occluder (fractions of the image)
+        p0, p1 = tuple(int(v * scale) for v in box[:2]), tuple(int(v * scale) - 1 for v in box[2:])
+        cv2.rectangle(big, p0, p1, OCCLUDER_BGR, 2)
     for box in _rows(s, "lookalike_box"):  # look-alikes: outlined, never owners
         p0, p1 = tuple(int(v * scale) for v in box[:2]), tuple(int(v * scale) - 1 for v in box[2:])
         cv2.rectangle(big, p0, p1, LOOKALIKE_BGR, 1)
@@ -76,6 +80,13 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
     if "camera_error" in s:
         deg, m = (float(v) for v in s["camera_error"])
         lines.append((f"rendering camera: {deg:.2f} deg, {100 * m:.1f} cm off", grey))
+    if "occluder" in s:
+        occ = _rows(s, "occluder")
+        text = "none" if not len(occ) else f"{100 * (occ[0, 2] - occ[0, 0]) * (occ[0, 3] - occ[0, 1]):.0f} %"
+        lines.append((f"occluder (outlined): {text}", OCCLUDER_BGR))
+    if "sensor" in s:
+        blur, noise, jpeg = (float(v) for v in s["sensor"])
+        lines.append((f"blur {blur:.2f} px, noise {noise:.1f}, JPEG {jpeg:.0f} (0: off)", grey))
     if "lookalike_box" in s:
         n = len(_rows(s, "lookalike_box"))
         lines.append((f"look-alikes (outlined, never targets): {n}", LOOKALIKE_BGR))

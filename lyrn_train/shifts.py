@@ -47,6 +47,7 @@ from lyrn_runtime.preprocess import CropResize
 from lyrn_runtime.sim.distractors import LookalikeConfig, in_crop, place_lookalikes
 from lyrn_runtime.sim.judge import NoMotionConfig, judge_no_motion
 from lyrn_runtime.sim.scene import SceneConfig, SimScene
+from lyrn_train.degrade import occluder_box
 from lyrn_train.evaluator import Episode
 from lyrn_train.labels import mug_box_input
 from lyrn_train.protocols import ProtocolConfig, Trajectory
@@ -201,27 +202,9 @@ def draw_occluder(scene, shift: Shift, rng: np.random.Generator) -> dict:
     cal = scene.camera.calib
     cr = CropResize(cal.crop, cal.image_size, 128)
     mugs = [mug_box_input(cal.K, cal.T_base_cam, T, cr) / cr.input_size for T in scene.mug_poses()]
-    best = None
-    for _ in range(200):
-        f, aspect = rng.uniform(*shift.occlusion), np.exp(rng.uniform(np.log(0.5), np.log(2.0)))
-        w, h = min(1.0, np.sqrt(f * aspect)), min(1.0, np.sqrt(f / aspect))
-        u0, v0 = rng.uniform(0.0, 1.0 - w), rng.uniform(0.0, 1.0 - h)
-        box = (float(u0), float(v0), float(u0 + w), float(v0 + h))
-        cover = max((_cover(box, m) for m in mugs), default=0.0)
-        if best is None or cover < best[1]:
-            best = (box, cover, float(w * h))
-        if cover <= shift.occlusion_max_cover:
-            break
+    best = occluder_box(rng, shift.occlusion, mugs, shift.occlusion_max_cover)
     color = tuple(int(c) for c in rng.integers(0, 256, 3))
     return {"box": list(best[0]), "area": best[2], "color": list(color), "mug_cover": float(best[1])}
-
-
-def _cover(box, m) -> float:
-    """Fraction of box ``m`` (x0, y0, x1, y1) that ``box`` covers."""
-    ix = max(0.0, min(box[2], m[2]) - max(box[0], m[0]))
-    iy = max(0.0, min(box[3], m[3]) - max(box[1], m[1]))
-    area = max((m[2] - m[0]) * (m[3] - m[1]), 1e-12)
-    return float(ix * iy / area)
 
 
 class CommandLog:
