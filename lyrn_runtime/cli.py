@@ -24,6 +24,7 @@ _COMMANDS = {
     "datagen": ("lyrn_train.datagen:datagen_cmd", "Generate a labelled dataset in the simulator."),
     "evaluate": ("lyrn_runtime.cli:evaluate", "Offline (Table I) and closed-loop (Table III) evaluation."),
     "export": ("lyrn_train.export:export_cmd", "Export a checkpoint's single-branch network to ONNX."),
+    "quantize": ("lyrn_train.quantize:quantize_cmd", "int8 variant of an exported model, against fp32."),
     "models": ("lyrn_runtime.models:models_cmd", "The shipped models: name, version, size, digest, path."),
     "run": ("lyrn_runtime.run:run_cmd", "Run the closed loop in the simulator or on a real UR5."),
     "sim": ("lyrn_runtime.sim.commands:sim", "Simulator tools: snapshots and oracle grasp checks."),

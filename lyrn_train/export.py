@@ -9,8 +9,10 @@
   size come from the checkpoint's dataset config, else from the default calibration file.
 - The header (``lyrn_runtime.model_meta.ModelInfo``): producer lyrn and its version, ``--model-version``
   and a one-line ``--description`` (by default what the network maps, from the metadata).
-- ``--int8``: onnxruntime static quantisation (QDQ, per-channel, s8 weights / u8 activations) calibrated on
-  dataset images; the accuracy (Table I style, on those samples) and latency of fp32 and int8 are printed.
+- ``--int8``: onnxruntime static quantisation (``lyrn_train.quantize``: QDQ, per-channel, s8 weights / u8
+  activations, the backbone's convolutions) calibrated on dataset images; the accuracy (Table I style, on
+  those samples) and latency of fp32 and int8 are printed. ``lyrn quantize`` does the same for an
+  exported file.
 Files are written atomically (temporary file in the same folder, then rename).
 """
 
@@ -20,10 +22,8 @@ import hashlib
 import io
 import json
 import os
-import tempfile
-import time
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
@@ -31,7 +31,6 @@ import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_bytes
 from lyrn_runtime.model_meta import IOC_THRESHOLD, ModelInfo, ModelMeta, stamp
-from lyrn_runtime.policy import Policy
 
 PARITY_TOL = 1e-4
 DEFAULT_OPSET = 17
@@ -209,138 +208,6 @@ def random_model_onnx(
     return data
 
 
-# --- int8 -----------------------------------------------------------------------------------------
-def load_calibration_samples(folder: str | os.PathLike, n: int = 64) -> dict:
-    """Up to ``n`` samples (image uint8 RGB, q, ioc, V, u, owner) from a dataset's first shards."""
-    from lyrn_train.dataset import read_manifest
-
-    folder = Path(folder)
-    man = read_manifest(folder)
-    keys = ("image", "q", "ioc", "V", "u", "owner")
-    parts: dict = {k: [] for k in keys}
-    have = 0
-    for shard in man["shards"]:
-        with np.load(folder / shard["name"], allow_pickle=False) as z:
-            take = min(n - have, z["image"].shape[0])
-            for k in keys:
-                parts[k].append(z[k][:take])
-        have += take
-        if have >= n:
-            break
-    if have == 0:
-        raise click.ClickException(f"dataset {folder} has no samples")
-    return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-def _run_all(sess, samples: dict) -> dict:
-    from lyrn_runtime.preprocess import to_network_input
-
-    outs = {k: [] for k in OUTPUTS}
-    for i in range(samples["image"].shape[0]):
-        r = sess.run(
-            list(OUTPUTS),
-            {"image": to_network_input(samples["image"][i]), "q": samples["q"][i : i + 1].astype(np.float32)},
-        )
-        for k, v in zip(OUTPUTS, r, strict=False):
-            outs[k].append(v[0])
-    return {k: np.stack(v) for k, v in outs.items()}
-
-
-def table1_metrics(pred: dict, samples: dict) -> dict:
-    """MAE of V and u on object cells (``ioc > 0``, targets of the cell's owner) and IoC accuracy at 0.6."""
-    from lyrn_train.dataset import cell_targets
-
-    V_cell, u_cell = cell_targets(samples["V"], samples["u"], samples["owner"])
-    obj = samples["ioc"] > 0
-    return {
-        "mae_V": float(np.mean(np.abs(pred["V"][obj] - V_cell[obj]))) if obj.any() else float("nan"),
-        "mae_u": float(np.mean(np.abs(pred["u"][obj] - u_cell[obj]))) if obj.any() else float("nan"),
-        "ioc_acc@0.6": float(np.mean((pred["ioc"] > IOC_THRESHOLD) == (samples["ioc"] > IOC_THRESHOLD))),
-    }
-
-
-def latency_ms(sess, samples: dict, n: int = 200) -> dict:
-    from lyrn_runtime.preprocess import to_network_input
-
-    feeds = {"image": to_network_input(samples["image"][0]), "q": samples["q"][:1].astype(np.float32)}
-    for _ in range(10):
-        sess.run(None, feeds)
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        sess.run(None, feeds)
-        ts.append(time.perf_counter() - t)
-    return {"p50": 1e3 * float(np.percentile(ts, 50)), "p99": 1e3 * float(np.percentile(ts, 99))}
-
-
-def quantize_int8(
-    fp32_path: str | os.PathLike,
-    out: str | os.PathLike,
-    samples: dict,
-    meta: ModelMeta,
-    info: ModelInfo | None = None,
-) -> None:
-    """Static QDQ int8 quantisation (per-channel weights) calibrated on ``samples``; metadata and the
-    header re-attached (``info``, default ``model_info(meta)``, its description marked int8)."""
-    import onnx
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-
-    from lyrn_runtime.preprocess import to_network_input
-
-    class Reader(CalibrationDataReader):
-        def __init__(self):
-            self.i = 0
-
-        def get_next(self):
-            if self.i >= samples["image"].shape[0]:
-                return None
-            i, self.i = self.i, self.i + 1
-            return {
-                "image": to_network_input(samples["image"][i]),
-                "q": samples["q"][i : i + 1].astype(np.float32),
-            }
-
-    with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d) / "int8.onnx"
-        quantize_static(
-            str(fp32_path),
-            str(tmp),
-            Reader(),
-            quant_format=QuantFormat.QDQ,
-            per_channel=True,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-        )
-        m = onnx.load(str(tmp))
-    del m.metadata_props[:]
-    props = meta.to_props()
-    props["lyrn.quantization"] = "int8 static QDQ per-channel (onnxruntime)"
-    for k, v in props.items():
-        m.metadata_props.add(key=k, value=v)
-    info = info or model_info(meta)
-    info = replace(info, description=_int8_description(info.description))
-    atomic_write_bytes(out, stamp(m.SerializeToString(), info))
-
-
-def _int8_description(description: str, tag: str = " (int8 static QDQ)") -> str:
-    """``description`` marked as the int8 variant's, cut to fit ``ModelInfo.MAX_DESCRIPTION``."""
-    if description.endswith(tag):
-        return description
-    return description[: ModelInfo.MAX_DESCRIPTION - len(tag)] + tag
-
-
-def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 2) -> dict:
-    fp = Policy.load(fp32_path, threads=threads).session
-    q8 = Policy.load(int8_path, threads=threads).session
-    p_fp, p_q8 = _run_all(fp, samples), _run_all(q8, samples)
-    return {
-        "n_samples": int(samples["image"].shape[0]),
-        "fp32": {**table1_metrics(p_fp, samples), "latency_ms": latency_ms(fp, samples)},
-        "int8": {**table1_metrics(p_q8, samples), "latency_ms": latency_ms(q8, samples)},
-        "max_abs_diff_vs_fp32": {k: float(np.max(np.abs(p_fp[k] - p_q8[k]))) for k in OUTPUTS},
-    }
-
-
 def _one_line(ctx, param, value: str | None) -> str | None:
     """Reject a --description that ``ModelInfo`` would refuse, before anything is exported."""
     if value is not None:
@@ -428,6 +295,8 @@ def export_cmd(
         "parity_max_abs_diff": rep.max_abs_diff,
     }
     if int8:
+        from lyrn_train.quantize import int8_report, load_calibration_samples, quantize_int8
+
         out8 = Path(out).with_name(Path(out).stem + "-int8.onnx")
         samples = load_calibration_samples(calib_data, calib_samples)
         meta = make_meta(model.preset, ck.get("config"), ck.get("version", "0"), opset)

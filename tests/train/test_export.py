@@ -103,7 +103,8 @@ def test_export_writes_the_header(tiny, tmp_path):
 
 def test_int8_variant_carries_the_header_of_its_source(tiny, tmp_path):
     from lyrn_runtime.model_meta import read_header
-    from lyrn_train.export import model_info, quantize_int8
+    from lyrn_train.export import model_info
+    from lyrn_train.quantize import quantize_int8
 
     meta = make_meta(tiny.preset, {"preset": tiny.preset.to_dict()}, "0.1.0")
     info = model_info(meta, 2, "the tiny test network")
@@ -115,3 +116,41 @@ def test_int8_variant_carries_the_header_of_its_source(tiny, tmp_path):
     assert h["producer_name"] == "lyrn" and h["model_version"] == 2
     assert h["doc_string"] == "the tiny test network (int8 static QDQ)"
     assert Policy.load(tmp_path / "q.onnx", threads=1).meta.extra["lyrn.quantization"].startswith("int8")
+
+
+def test_quantize_scope_keeps_the_heads_float_and_the_cli_compares(tiny, tmp_path, dataset_writer):
+    """``backbone`` scope: only the backbone's and FPN's convolutions get QuantizeLinear inputs; ``lyrn
+    quantize`` writes the variant of an exported file with its comparison, and refuses to quantise twice."""
+    import json
+
+    import onnx
+    from click.testing import CliRunner
+
+    from lyrn_train.quantize import SCOPES, nodes_in_scope, quantize_cmd
+
+    meta = make_meta(tiny.preset, {"preset": tiny.preset.to_dict()}, "0.1.0")
+    export_model(tiny, tmp_path / "f.onnx", meta)
+    names = nodes_in_scope(onnx.load(str(tmp_path / "f.onnx")), "backbone")
+    assert names and all(n.startswith(SCOPES["backbone"]) for n in names)
+    assert nodes_in_scope(onnx.load(str(tmp_path / "f.onnx")), "all") is None
+    with pytest.raises(ValueError, match="scope"):
+        nodes_in_scope(onnx.load(str(tmp_path / "f.onnx")), "heads")
+    dataset_writer(tmp_path / "d", n=8, seed=1)
+    data = tmp_path / "d"
+    args = [str(tmp_path / "f.onnx"), "--calib-data", str(data), "--samples", "4",
+            "-o", str(tmp_path / "q.onnx"), "--threads", "1", "--json", str(tmp_path / "q.json")]
+    r = CliRunner().invoke(quantize_cmd, args)
+    assert r.exit_code == 0, r.output
+    q = onnx.load(str(tmp_path / "q.onnx"))
+    produced_by = {o: n for n in q.graph.node for o in n.output}
+    for n in q.graph.node:
+        if n.op_type == "Conv":
+            src = produced_by.get(n.input[1])
+            quantised = src is not None and src.op_type == "DequantizeLinear"
+            assert quantised == n.name.startswith(SCOPES["backbone"]), n.name
+    rep = json.loads((tmp_path / "q.json").read_text())
+    assert rep["scope"] == "backbone" and rep["n_samples"] == 4 and np.isfinite(rep["int8"]["mae_V"])
+    assert Policy.load(tmp_path / "q.onnx", threads=1).meta.extra["lyrn.quantization"].endswith("backbone")
+    again = CliRunner().invoke(quantize_cmd, [str(tmp_path / "q.onnx"), "--calib-data", str(data),
+                                              "-o", str(tmp_path / "qq.onnx")])
+    assert again.exit_code == 2 and "already quantised" in again.output
