@@ -130,20 +130,43 @@ def bench_frames(meta, frame_scale: float, seed: int = 0) -> tuple[list, np.ndar
 STAGES = ("preprocess", "inference", "postprocess", "control", "recovery")
 
 
-def time_steps(policy, imgs: list, qs: np.ndarray, frames: int) -> tuple[dict, list[int]]:
-    """Per-stage times (s) of ``frames`` policy steps after a 20-step warm-up, and the kept cells."""
+def time_steps(policy, imgs: list, qs: np.ndarray, frames: int) -> tuple[dict, list[int], list[int]]:
+    """Per-stage times (s) of ``frames`` policy steps after a 20-step warm-up, the kept cells, and the
+    involuntary context switches of this process's threads during each step (the scheduler preempting
+    them for another process)."""
+    import resource
+
     for i in range(20):
         policy.step(imgs[i % len(imgs)], qs[i % len(qs)])
     stages: dict[str, list[float]] = {k: [] for k in (*STAGES, "end_to_end")}
     kept: list[int] = []
+    switches: list[int] = []
     for i in range(frames):
+        c0 = resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw
         t = time.perf_counter()
         cmd = policy.step(imgs[i % len(imgs)], qs[i % len(qs)])
         stages["end_to_end"].append(time.perf_counter() - t)
+        switches.append(resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw - c0)
         kept.append(cmd.n_cells)
         for k in STAGES:
             stages[k].append(cmd.timings.get(k, 0.0))
-    return stages, kept
+    return stages, kept, switches
+
+
+def tail_summary(stages: dict, switches: list[int]) -> dict:
+    """Where the slowest 1 % of steps lose their time: each stage's mean excess (ms) over its median in
+    those steps, the share of all steps and of those steps that were preempted (an involuntary context
+    switch), and the end-to-end percentiles of the steps that never were (None under 50 such steps)."""
+    e2e = np.asarray(stages["end_to_end"])
+    slow = e2e >= np.percentile(e2e, 99)
+    sw = np.asarray(switches) > 0
+    excess = {k: 1e3 * float(np.mean(np.asarray(v)[slow]) - np.median(v)) for k, v in stages.items()}
+    return {
+        "slowest_1pct_excess_ms": excess,
+        "preempted_steps": float(sw.mean()),
+        "preempted_slowest_1pct": float(sw[slow].mean()),
+        "end_to_end_unpreempted": _pct(list(e2e[~sw])) if np.count_nonzero(~sw) >= 50 else None,
+    }
 
 
 def time_undistort(imgs: list, reps: int, dist: tuple = (-0.12, 0.08, 5e-4, -3e-4, 0.0)) -> list[float]:
@@ -203,7 +226,8 @@ def run_bench(
     policy = Policy.load(model, threads=threads)
     m = policy.meta
     imgs, qs, source = bench_frames(m, frame_scale, seed)
-    stages, kept = time_steps(policy, imgs, qs, frames)
+    stages, kept, switches = time_steps(policy, imgs, qs, frames)
+    tail = tail_summary(stages, switches)
     stages["undistort"] = time_undistort(imgs, frames)
     W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
     return {
@@ -219,6 +243,7 @@ def run_bench(
             **{k: _pct(v) for k, v in stages.items()},
             **time_synthetic(policy, cells, max(frames // 2, 50), seed),
         },
+        "tail": tail,
         "clustering": bench_clustering() if clustering is None else clustering,
         **({"floor": bench_floor(policy, model, imgs, qs, threads, frames)} if floor else {}),
         **({"compare": bench_compare(model, compare, imgs, qs, threads, frames, compare_period)}
@@ -263,6 +288,8 @@ def format_table(res: dict) -> str:
     ]
     for k, v in res["stages_ms"].items():
         lines.append(f"{k:24s} {v['p50']:9.3f} {v['p99']:9.3f}")
+    if "tail" in res:
+        lines.append(format_tail(res["tail"]))
     backend = next(iter(res["clustering"].values()), {}).get("backend", "?")
     lines.append(f"{'affinity propagation':24s} {'ours p50':>9s} {'sk p50':>9s} {'speedup':>8s} {'same':>5s}"
                  f" {'numpy loop':>10s}   (ours: the {backend} loop)")
@@ -284,6 +311,18 @@ def format_table(res: dict) -> str:
 
         lines.append(format_compare(res["compare"]))
     return "\n".join(lines)
+
+
+def format_tail(t: dict) -> str:
+    """Two lines: the slowest 1 % of steps' excess per stage, and how many steps were preempted."""
+    ex = t["slowest_1pct_excess_ms"]
+    parts = ", ".join(f"{k} {v:+.2f}" for k, v in ex.items() if k != "end_to_end" and abs(v) >= 0.005)
+    clean = t["end_to_end_unpreempted"]
+    clean = (f"; steps never preempted: p50 {clean['p50']:.3f}, p99 {clean['p99']:.3f} ms (n {clean['n']})"
+             if clean else "")
+    return (f"tail: the slowest 1% of steps take {ex['end_to_end']:+.2f} ms over the median ({parts})\n"
+            f"preempted (an involuntary context switch): {100 * t['preempted_steps']:.0f}% of steps, "
+            f"{100 * t['preempted_slowest_1pct']:.0f}% of the slowest 1%{clean}")
 
 
 def bench_options(f: Callable) -> Callable:
