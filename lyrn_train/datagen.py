@@ -7,6 +7,26 @@ instance picked at random; the cLf controller run kinematically (``q += dt * gai
 the joint speed limit) for a duration uniform in ``[0, T_max]``; at the end, the image (through the
 shared ``preprocess``) and, for every instance, ``V``, ``u`` (``clf_control``, damped and bounded),
 ``T_base_goal``; ``J^T Q J`` at q; and the grid's ``ioc`` / ``owner`` maps. Format: docs/DESIGN.md.
+
+Scene and image options (``DatagenConfig``; all off by default, ``PROFILES["robust"]`` sets them for the
+robust model), each drawn from a seed stream of its own so that the main stream, and with it every
+sample of a config that leaves them off, stays as it is:
+
+- ``empty_fraction``: scenes without a mug (every IoC 0, owner -1, V/u NaN, ``followed`` -1); the arm
+  rolls out towards a mug pose in the workspace that holds none, so its poses are those of a reach.
+- ``lookalike_prob`` / ``lookalikes``: look-alikes (``lyrn_runtime.sim.distractors``, the family of the
+  ``lookalikes`` shift) in a share of the scenes, beside the mugs or anywhere in the workspace; never
+  targets: IoC 0 on their cells unless a mug covers them.
+- ``scene``: the simulator's ``SceneConfig``: randomisation ranges (light, colours), ``noise_textures``,
+  and ``camera_perturb_pos`` / ``camera_perturb_rot``, which move the camera the frames are rendered from
+  while the crop, the intrinsics and the labels stay the calibration's. ``ioc_view`` says whether the IoC
+  boxes follow the rendering camera (``render``: the cells where the mugs are seen) or the calibration;
+  V, u and T_base_goal are base-frame labels either way.
+- ``occluders`` / ``sensor``: an occluder, then blur, noise and JPEG on the network image
+  (``lyrn_train.degrade``); the labels do not change.
+
+Options enter the config digest only when set (``ShardedConfig.DIGEST_WHEN_SET``), and the manifest's
+``config`` records all of them; the per-sample records they add are ``OPTIONAL_KEYS``.
 """
 
 from __future__ import annotations
@@ -17,7 +37,7 @@ import json
 import os
 import time
 import zipfile
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 
 import click
@@ -130,9 +150,10 @@ class DatagenConfig(ShardedConfig):
     # then the camera's blur, noise and JPEG compression; the labels do not change
     occluders: OccluderConfig = field(default_factory=OccluderConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    profile: str = "default"  # the PROFILES entry the options came from (a label: the fields are the data)
 
     DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view", "occluders",
-                       "sensor")
+                       "sensor", "profile")
 
     def __post_init__(self):
         get_preset(self.preset)
@@ -141,6 +162,8 @@ class DatagenConfig(ShardedConfig):
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.ioc_view not in IOC_VIEWS:
             raise ValueError(f"ioc_view must be one of {IOC_VIEWS}, got {self.ioc_view!r}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
         if self.scenes < 1 or self.samples_per_scene < 1 or self.scenes_per_shard < 1:
             raise ValueError(
                 f"scenes, samples_per_scene and scenes_per_shard must be >= 1, got "
@@ -148,6 +171,47 @@ class DatagenConfig(ShardedConfig):
             )
         if not (1 <= self.mugs[0] <= self.mugs[1] <= 4):
             raise ValueError(f"mugs must be (lo, hi) with 1 <= lo <= hi <= 4, got {self.mugs}")
+
+    @classmethod
+    def from_profile(cls, name: str = "default", **overrides) -> DatagenConfig:
+        """The config of profile ``name`` (``PROFILES``) with ``overrides`` on top."""
+        if name not in PROFILES:
+            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {name!r}")
+        return cls(**{**PROFILES[name], **overrides, "profile": name})
+
+
+#: Named option sets of ``DatagenConfig`` (``lyrn datagen --profile NAME``). ``robust``: data that teaches
+#: absence and difference and tolerates calibration error: 10 % of scenes without a mug; look-alikes in
+#: half the scenes (1-3, half of them beside a mug, scale 0.8-1.2, sizes on a 2 mm grid); the rendering
+#: camera perturbed per scene by up to 2 deg and 2 cm (uniform; the camera-error shift's 1.5 deg / 1 cm lie
+#: inside) on top of the default jitter, with the IoC where the mugs are seen; noise textures; mug colours
+#: of any saturation and HSV value 0.08-1; light from grazing to steep (direction z 0.15-1.5), tinted
+#: (channels 0.55-1), ambient 0.12-0.7, diffuse 0.3-1, specular 0-0.6; an occluder (5-25 % of the image) on
+#: 20 % of the samples; blur (0.3-1.2 px) on 30 %, noise (std 1-8) and JPEG (quality 30-90) on 50 % each.
+#: The light and mug-colour ranges contain those of the light and colour shifts (lyrn_train.shifts).
+PROFILES: dict[str, dict] = {
+    "default": {},
+    "robust": dict(
+        empty_fraction=0.10,
+        lookalike_prob=0.5,
+        lookalikes=LookalikeConfig(count=(1, 3), beside_prob=0.5, scale=(0.8, 1.2), size_step=0.002),
+        ioc_view="render",
+        scene=SceneConfig(
+            camera_perturb_rot=float(np.radians(2.0)),
+            camera_perturb_pos=0.02,
+            noise_textures=True,
+            mug_saturation=(0.0, 1.0),
+            mug_value=(0.08, 1.0),
+            light_dir_z=(0.15, 1.5),
+            light_color=(0.55, 1.0),
+            light_ambient=(0.12, 0.7),
+            light_diffuse=(0.3, 1.0),
+            light_specular=(0.0, 0.6),
+        ),
+        occluders=OccluderConfig(prob=0.2),
+        sensor=SensorConfig(blur_prob=0.3, noise_prob=0.5, jpeg_prob=0.5),
+    ),
+}
 
 
 def rollout(q0: np.ndarray, T_base_goal: np.ndarray, duration: float, cfg: RolloutConfig) -> np.ndarray:
@@ -518,10 +582,43 @@ def generate(
 @click.option(
     "--out", type=click.Path(file_okay=False), help="Dataset folder (created; resumed if it exists)."
 )
+@click.option(
+    "--profile",
+    type=click.Choice(sorted(PROFILES)),
+    default=DatagenConfig.profile,
+    show_default=True,
+    help="Scene and image options (lyrn_train.datagen.PROFILES): 'robust' adds empty scenes, look-alikes, "
+    "camera pose perturbation, wider light and colours, noise textures, occluders, blur, noise and JPEG.",
+)
+@click.option(
+    "--empty-fraction",
+    type=click.FloatRange(0.0, 1.0),
+    default=None,
+    help="Share of scenes without a mug (default: the profile's).",
+)
+@click.option(
+    "--lookalike-prob",
+    type=click.FloatRange(0.0, 1.0),
+    default=None,
+    help="Share of scenes with 1-3 look-alikes, never targets (default: the profile's).",
+)
+@click.option(
+    "--camera-perturb-deg",
+    type=click.FloatRange(0.0, 5.7),
+    default=None,
+    help="Rendering camera turned per scene by up to this, deg (default: the profile's).",
+)
+@click.option(
+    "--camera-perturb-cm",
+    type=click.FloatRange(0.0, 10.0),
+    default=None,
+    help="Rendering camera moved per scene by up to this, cm (default: the profile's).",
+)
 @executor_options
 @click.pass_context
 def datagen_cmd(
-    ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out, executor, address
+    ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out, profile, empty_fraction,
+    lookalike_prob, camera_perturb_deg, camera_perturb_cm, executor, address
 ):
     """Generate a labelled dataset in the simulator (resumes an interrupted run in the same --out)."""
     if ctx.invoked_subcommand is not None:
@@ -534,13 +631,23 @@ def datagen_cmd(
             f"--scenes {scenes} gives no validation scene (scene i is validation when i % {n_val} == "
             f"{n_val - 1}; 'lyrn train' needs one): give --scenes >= {n_val}"
         )
-    cfg = DatagenConfig(
+    options = {"empty_fraction": empty_fraction, "lookalike_prob": lookalike_prob}
+    cfg = DatagenConfig.from_profile(
+        profile,
         preset=preset,
         scenes=scenes,
         samples_per_scene=samples_per_scene,
         seed=seed,
         scenes_per_shard=scenes_per_shard,
+        **{k: v for k, v in options.items() if v is not None},
     )
+    camera = {}
+    if camera_perturb_deg is not None:
+        camera["camera_perturb_rot"] = float(np.radians(camera_perturb_deg))
+    if camera_perturb_cm is not None:
+        camera["camera_perturb_pos"] = camera_perturb_cm / 100.0
+    if camera:
+        cfg = replace(cfg, scene=replace(cfg.scene, **camera))
     m = generate(cfg, out, executor=executor_from_options(executor, workers, address))
     g = m["generation"]
     size = sum(f.stat().st_size for f in Path(out).glob("shard-*.npz"))

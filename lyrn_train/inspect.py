@@ -30,6 +30,7 @@ def load_sample(data: str | Path, index: int) -> dict:
             with np.load(data / sh["name"], allow_pickle=False) as z:
                 s = {k: z[k][index] for k in z.files}
             s["grid"] = manifest["grid"]
+            s["profile"] = (manifest.get("config") or {}).get("profile", "default")
             return s
         index -= sh["n"]
     raise IndexError(f"sample index out of range: the dataset has {manifest['counts']['samples']} samples")
@@ -75,6 +76,8 @@ def render_sample(s: dict, scale: int = 4) -> np.ndarray:
     for k in range(int(s["n_instances"])):
         V, u = float(s["V"][k]), np.abs(s["u"][k]).max()
         lines.append((f"mug {k}: V={V:.4f}  |u|max={u:.3f} rad/s", PALETTE[k % len(PALETTE)]))
+    if s.get("profile", "default") != "default":
+        lines.append((f"profile: {s['profile']}", grey))
     if int(s["n_instances"]) == 0:
         lines.append(("no mug: every IoC 0, no owner, no V/u", grey))
     if "camera_error" in s:
