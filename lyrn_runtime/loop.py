@@ -9,10 +9,14 @@ interfaces or ``lyrn_runtime.sim.rtde``'s can be passed.
 
 The arm is stopped (``speedStop``) on any exception, on a stale or missing frame, on a ``stopped``
 policy command, on timeout and on exit (the runner is a context manager). On ``converged`` it stops,
-opens the gripper inside the cavity (``gripper.open()``; the paper's inner grasp), then lifts the tcp
-``grasp_lift_height`` straight up: Cartesian ``speedJ`` along the tcp's -z axis (the goal z points down
-into the mug) through the body Jacobian, re-evaluated every period, so the watchdog keeps being kicked and
-no IK is needed. Success is the caller's to judge (``judge``).
+opens the gripper inside the cavity (``gripper.open()``; the paper's inner grasp), holds for
+``gripper_settle`` and then while ``gripper.is_moving()`` (at most ``gripper_timeout``), records
+``gripper.object_detected()``, then lifts the tcp ``grasp_lift_height`` straight up: Cartesian ``speedJ``
+along the tcp's -z axis (the goal z points down into the mug) through the body Jacobian, re-evaluated every
+period, so the watchdog keeps being kicked and no IK is needed. The gripper is a
+``lyrn_runtime.gripper.Gripper``; a refused ``open()``, a ``GripperError`` or fingers that never come to
+rest end the run as ``stopped`` with the arm at rest, and without a gripper the run ends at convergence
+(a reach-only run). Success is the caller's to judge (``judge``).
 
 Clocks: wall time is ``time.monotonic()``; robot time is ``rtde_r.getTimestamp()`` (simulated time in
 the simulator); frame staleness compares the camera's timestamps with ``clock()`` (``time.monotonic``
@@ -29,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from lyrn_runtime.camera import FrozenFrameDetector, StaleFrameDetector
+from lyrn_runtime.gripper import GripperError
 from lyrn_runtime.kinematics import QD_MAX, QDD_MAX, T_FLANGE_TCP, body_jacobian, forward_kinematics
 from lyrn_runtime.policy import Command, Status
 
@@ -45,6 +50,8 @@ class LoopConfig:
     stop_deceleration: float = 10.0  # rad/s^2, speedStop's argument
     grasp: bool = True  # on converged: open the gripper inside the cavity and lift
     gripper_settle: float = 0.5  # s of robot time (periods) after gripper.open() before lifting
+    gripper_timeout: float = 3.0  # s after the settle for the fingers to come to rest (else a stop)
+    gripper_poll: float = 0.02  # s of robot time between gripper.is_moving() reads while waiting
     grasp_lift_height: float = 0.10  # m, along the tcp -z axis (up)
     grasp_lift_speed: float = 0.05  # m/s, Cartesian speed of the post-grasp lift (not the recovery's)
     hold_time: float = 0.5  # s of robot time to hold after the lift before judging
@@ -60,6 +67,8 @@ class LoopConfig:
             ("speedj_acceleration", self.speedj_acceleration, 0.01, 40.0, "rad/s^2"),
             ("stop_deceleration", self.stop_deceleration, 0.01, 40.0, "rad/s^2"),
             ("gripper_settle", self.gripper_settle, 0.0, 10.0, "s"),
+            ("gripper_timeout", self.gripper_timeout, 0.0, 30.0, "s"),
+            ("gripper_poll", self.gripper_poll, 1e-3, 1.0, "s"),
             ("grasp_lift_height", self.grasp_lift_height, 0.0, 0.5, "m"),
             ("grasp_lift_speed", self.grasp_lift_speed, 1e-3, 0.5, "m/s"),
             ("hold_time", self.hold_time, 0.0, 10.0, "s"),
@@ -87,6 +96,7 @@ class LoopResult:
     status_counts: dict = field(default_factory=dict)  # Command.status -> frames
     target_switches: int = 0  # times the followed target changed
     grasped: bool = False  # the gripper was opened and the lift done
+    object_detected: bool | None = None  # the gripper's report once its fingers rested (None: not opened)
     q_final: list = field(default_factory=list)  # (6,) rad at the end of the reach
     q_end: list = field(default_factory=list)  # (6,) rad after the lift
     trace_t: list = field(default_factory=list)  # robot time of each frame, s
@@ -131,7 +141,7 @@ class LoopRunner:
     """``with LoopRunner(rtde_c, rtde_r, camera, policy, gripper=...) as r: result = r.run()``.
 
     ``policy``: anything with ``step(image_bgr, q, dt) -> Command`` and ``reset()`` (``Policy``,
-    ``OraclePolicy``). ``gripper``: an object with ``open()`` (None skips the grasp). ``on_frame``:
+    ``OraclePolicy``). ``gripper``: a ``lyrn_runtime.gripper.Gripper`` (None skips the grasp). ``on_frame``:
     called as ``on_frame(frame_bgr, cmd, q, t_robot)`` after each policy step (video, logging).
     ``on_reach_end``: ``on_reach_end(result) -> dict`` called when the reach ends, before the grasp
     (store ground-truth errors there: the grasp moves the object). ``judge``: ``judge(result) -> dict`` with
@@ -194,6 +204,8 @@ class LoopRunner:
             raise
         except Refused as e:
             res.status, res.reason, res.grasped = "stopped", str(e), False
+        except GripperError as e:
+            res.status, res.reason, res.grasped = "stopped", f"gripper: {e}; the grasp did not happen", False
         except Exception as e:
             res.status, res.reason, res.grasped = "error", f"{type(e).__name__}: {e}", False
         finally:
@@ -320,11 +332,24 @@ class LoopRunner:
         self._lift_prev = self._lift_prev + np.clip(qd - self._lift_prev, -step, step)
         return self._lift_prev
 
+    def _wait_for_fingers(self) -> None:
+        """Hold (periods, watchdog kicked) while ``gripper.is_moving()``, reading it every ``gripper_poll``;
+        ``Refused`` after ``gripper_timeout`` s."""
+        cfg, r = self.config, self.r
+        t_end = float(r.getTimestamp()) + cfg.gripper_timeout
+        while self.gripper.is_moving():
+            if float(r.getTimestamp()) >= t_end - 1e-9:
+                raise Refused(f"the gripper's fingers still move {cfg.gripper_timeout} s after the settle; "
+                              "the grasp did not happen")
+            self._hold(cfg.gripper_poll, what="gripper settle")
+
     def _grasp_and_lift(self, res: LoopResult) -> None:
         cfg = self.config
         if self.gripper.open() is False:
             raise Refused("gripper.open() refused; the grasp did not happen")
         self._hold(cfg.gripper_settle, what="gripper settle")
+        self._wait_for_fingers()
+        res.object_detected = bool(self.gripper.object_detected())
         self._lift_prev = np.zeros(6)
         self._hold(cfg.grasp_lift_height / cfg.grasp_lift_speed, self._lift_qd, what="lift")
         self.stop()

@@ -1,10 +1,13 @@
 """Connection to a real UR5 through ur_rtde (optional extra ``lyrn[rtde]``).
 
-``connect("ur-rtde://192.168.1.10")`` returns ``(control, receive)``: an
-``rtde_control.RTDEControlInterface`` / ``rtde_receive.RTDEReceiveInterface`` pair with the control
-script's watchdog armed, the same interface the simulator's ``SimRTDEControl`` / ``SimRTDEReceive``
-offer. Query options: ``frequency`` (Hz, 500 or 125) and ``watchdog`` (minimum kick frequency, Hz),
-e.g. ``ur-rtde://10.0.0.2?frequency=125&watchdog=20``; keyword arguments override them.
+``connect("ur-rtde://192.168.1.10")`` returns a ``RobotConnection``: ``control`` (an
+``rtde_control.RTDEControlInterface`` with the control script's watchdog armed), ``receive``
+(``rtde_receive.RTDEReceiveInterface``: joint state, ``isProtectiveStopped()``, ``getSafetyMode()``, ...)
+and ``dashboard`` (a connected ``dashboard_client.DashboardClient``: ``unlockProtectiveStop()``,
+``closeSafetyPopup()``, ``powerOn()``, ``brakeRelease()``), the interfaces the simulator's twins
+(``lyrn_runtime.sim.rtde``) offer. Query options: ``frequency`` (Hz, 500 or 125) and ``watchdog`` (minimum
+kick frequency, Hz), e.g. ``ur-rtde://10.0.0.2?frequency=125&watchdog=20``; keyword arguments override them.
+The gripper is separate (``lyrn_runtime.gripper``): its socket is the URCap's, not ur_rtde's.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import ipaddress
 import re
 from dataclasses import dataclass
+from typing import Any
 from urllib.parse import parse_qs, urlparse
 
 from lyrn_runtime.errors import LyrnError
@@ -27,7 +31,7 @@ class RobotURLError(LyrnError, ValueError):
 
 
 class RobotConnectionError(LyrnError, ConnectionError):
-    """The arm at a valid URL does not answer or refuses the RTDE session (the message names the host)."""
+    """The arm at a valid URL does not answer or refuses the RTDE connection (the message names the host)."""
 
 
 @dataclass(frozen=True)
@@ -68,12 +72,45 @@ def parse_url(url: str) -> RobotURL:
     return RobotURL(host, **values)
 
 
-def connect(url: str, frequency: float | None = None, watchdog: float | None = None):
-    """``(RTDEControlInterface, RTDEReceiveInterface)`` of the real arm at ``url``, watchdog set.
+@dataclass
+class RobotConnection:
+    """The ur_rtde interfaces of one arm (see the module docstring); ``close()`` (or leaving a ``with``
+    block) stops the control script and closes all three."""
 
-    A bad URL is a ``RobotURLError``; an arm that does not answer, refuses the session or the watchdog is
-    a ``RobotConnectionError`` naming the host (a half-opened control session is closed first); a missing
-    ur_rtde is an ``ImportError`` with the install hint."""
+    control: Any  # rtde_control.RTDEControlInterface
+    receive: Any  # rtde_receive.RTDEReceiveInterface
+    dashboard: Any  # dashboard_client.DashboardClient, connected
+
+    def close(self) -> None:
+        """Best effort, never raises: the link may already be gone."""
+        for interface in (self.control, self.receive, self.dashboard):
+            _disconnect(interface)
+
+    def __enter__(self) -> RobotConnection:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _import_ur_rtde():
+    try:
+        import dashboard_client
+        import rtde_control
+        import rtde_receive
+    except ImportError as e:
+        raise ImportError(
+            f"connecting to a real UR5 needs ur_rtde: pip install 'lyrn[rtde]' ({e})", name=e.name
+        ) from e
+    return rtde_control, rtde_receive, dashboard_client
+
+
+def connect(url: str, frequency: float | None = None, watchdog: float | None = None) -> RobotConnection:
+    """The ``RobotConnection`` of the real arm at ``url``: watchdog set, dashboard connected.
+
+    A bad URL is a ``RobotURLError``; an arm that does not answer, refuses the RTDE connection or the
+    watchdog, or whose dashboard server does not answer is a ``RobotConnectionError`` naming the host (what
+    was opened is closed first); a missing ur_rtde is an ``ImportError`` with the install hint."""
     r = parse_url(url)
     if frequency is not None or watchdog is not None:
         r = RobotURL(
@@ -81,35 +118,40 @@ def connect(url: str, frequency: float | None = None, watchdog: float | None = N
             frequency if frequency is not None else r.frequency,
             watchdog if watchdog is not None else r.watchdog,
         )
-    try:
-        import rtde_control
-        import rtde_receive
-    except ImportError as e:
-        raise ImportError(
-            f"connecting to a real UR5 needs ur_rtde: pip install 'lyrn[rtde]' ({e})", name=e.name
-        ) from e
+    rtde_control, rtde_receive, dashboard_client = _import_ur_rtde()
     where = f"the UR5 at {r.host} (RTDE, {r.frequency:g} Hz)"
-    try:  # ur_rtde raises RuntimeError when the controller does not answer or refuses the session
+    try:  # ur_rtde raises RuntimeError when the controller does not answer or refuses the connection
         control = rtde_control.RTDEControlInterface(r.host, r.frequency)
     except RuntimeError as e:
         raise RobotConnectionError(f"cannot connect to {where}: {e}") from e
     try:
         receive = rtde_receive.RTDEReceiveInterface(r.host, r.frequency)
-        if not control.setWatchdog(r.watchdog):
-            raise RobotConnectionError(f"{where} refused the RTDE watchdog of {r.watchdog:g} Hz")
     except RuntimeError as e:
         _disconnect(control)
         raise RobotConnectionError(f"cannot open the RTDE receive interface of {where}: {e}") from e
-    except RobotConnectionError:
-        _disconnect(control)
-        raise
-    return control, receive
-
-
-def _disconnect(control) -> None:
-    """Stop the control script of a half-opened connection (best effort: the link may already be gone)."""
+    dashboard = dashboard_client.DashboardClient(r.host)
     try:
-        control.stopScript()
-        control.disconnect()
-    except Exception:  # noqa: BLE001 - the error being reported is the connect failure
+        dashboard.connect()
+    except (RuntimeError, OSError) as e:  # ur_rtde: a timeout or a refused connection on port 29999
+        _disconnect(control)
+        _disconnect(receive)
+        raise RobotConnectionError(
+            f"cannot connect to the dashboard server (port 29999) of {where}: {e}"
+        ) from e
+    conn = RobotConnection(control, receive, dashboard)
+    # armed last: from here the script stops the arm unless kicked every 1/watchdog s
+    if not control.setWatchdog(r.watchdog):
+        conn.close()
+        raise RobotConnectionError(f"{where} refused the RTDE watchdog of {r.watchdog:g} Hz")
+    return conn
+
+
+def _disconnect(interface) -> None:
+    """Stop the control script of a control interface, then disconnect (best effort: the link may already be
+    gone, and the error being reported is another one)."""
+    try:
+        if hasattr(interface, "stopScript"):
+            interface.stopScript()
+        interface.disconnect()
+    except Exception:  # noqa: BLE001
         pass

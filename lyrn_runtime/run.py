@@ -9,17 +9,27 @@ video of ``lyrn_runtime.overlay.VideoOverlay``: the camera view with the kept ce
 cluster's V and of max |qd| on the run's time axis.
 JSON keys: ``LoopResult.to_dict()`` plus ``judge`` (``pos_error_m``, ``axis_error_deg``, ``mug``,
 ``mug_height_m``, ``success``), ``mode``, ``seed``, ``mugs``, ``model``.
+
+Real arm (``--robot ur-rtde://HOST``): the camera (``--camera``), the calibration and the model, and the
+gripper (``--gripper``): ``robotiq``, a Robotiq 2F-85 through the URCap's socket (``--gripper-host``, default
+the robot's host, ``--gripper-port`` 63352), activated and closed before the reach; success = converged,
+grasped and an object still between the fingers after the lift (``judge.object_held``). ``none``: a
+reach-only run that ends at convergence (``REACHED``, ``success`` null). JSON keys: ``LoopResult.to_dict()``
+plus ``mode``, ``robot``, ``model``, ``gripper``.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
+from contextlib import ExitStack
 
 import click
 import numpy as np
 
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.errors import LyrnError
+from lyrn_runtime.gripper import GripperError, GripperKind, RobotiqConfig, open_robotiq
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
 from lyrn_runtime.overlay import PALETTE, VideoOverlay  # noqa: F401  (re-exported: the run's video overlay)
 
@@ -84,7 +94,7 @@ def run_sim(
     try:
         scene.reset(seed, n_mugs=mugs)
         random_start(scene, np.random.default_rng([seed, 7]), 0.35)
-        ctrl, recv, grip = connect_sim(scene)
+        conn = connect_sim(scene)
         if oracle:
             policy = OraclePolicy(scene.mug_goals, control=control or ControlConfig(**ORACLE_CONTROL))
             crop, grid, input_size = calib.crop, 1, 128
@@ -107,14 +117,14 @@ def run_sim(
                 return overview_image(scene, size)
 
             overlay = VideoOverlay(crop, calib.image_size, grid, overview=view, keep=2)  # 25 fps
-        cfg = LoopConfig(period=ctrl.robot.period, max_time=max_time)
+        cfg = LoopConfig(period=conn.sim.period, max_time=max_time)
         tcp = policy.T_flange_tcp
         with LoopRunner(
-            ctrl,
-            recv,
+            conn.control,
+            conn.receive,
             scene.camera,
             policy,
-            gripper=grip,
+            gripper=conn.gripper,
             config=cfg,
             clock=lambda: scene.time,
             on_frame=overlay,
@@ -146,9 +156,15 @@ def summary_line(d: dict) -> str:
     if ang is not None:
         err += f" / {ang:.1f} deg"
     why = f": {d['reason']}" if d.get("reason") else ""
+    if d.get("gripper") == str(GripperKind.NONE):
+        why += "; reach only (--gripper none): no grasp"
     v_txt = "n/a" if v is None else f"{v:.2e}"
+    if d.get("success") is None and d["status"] == "converged":
+        verdict = "REACHED"
+    else:
+        verdict = "SUCCESS" if d.get("success") else "FAIL"
     return (
-        f"{'SUCCESS' if d.get('success') else 'FAIL'} ({d['status']}{why})  time {d['time_s']:.2f} s"
+        f"{verdict} ({d['status']}{why})  time {d['time_s']:.2f} s"
         f"  final error {err}  final V {v_txt}  frames {d['frames']}  wall-clock rates (simulation and "
         f"rendering included): loop {d['loop_hz']:.0f} Hz, frames {d['policy_hz']:.0f} Hz"
     )
@@ -172,28 +188,54 @@ def check_crop(meta, calib) -> None:
         )
 
 
+def gripper_judge(gripper) -> Callable[[LoopResult], dict]:
+    """``judge(result)`` of a real grasp: success = converged, the grasp sequence done (``grasped``) and the
+    gripper still reporting an object between its fingers after the lift and hold (``object_held``)."""
+
+    def judge(res: LoopResult) -> dict:
+        held = bool(res.grasped and gripper.object_detected())
+        return {"success": res.status == "converged" and held, "object_held": held}
+
+    return judge
+
+
 def run_robot(
     robot: str, camera: str, calibration: str, model: str, threads: int = 2,
-    max_time: float = LoopConfig.max_time,
+    max_time: float = LoopConfig.max_time, gripper: str = GripperKind.ROBOTIQ,
+    gripper_host: str | None = None, gripper_port: int = RobotiqConfig.port,
 ) -> dict:
+    """One run on the real arm. ``gripper``: ``robotiq`` (activated and closed before the reach, opened
+    in the cavity on convergence) or ``none`` (reach only: the run ends at convergence, ``success`` None).
+    The camera and the gripper are ready before the RTDE connection arms the watchdog, which the loop then
+    kicks from its first period."""
     from lyrn_runtime.calibration_file import load as load_calibration
     from lyrn_runtime.camera import OpenCVCamera
     from lyrn_runtime.policy import Policy
     from lyrn_runtime.robot import connect, parse_url
 
+    kind = GripperKind(gripper)
     url = parse_url(robot)  # RobotURLError (one line in the CLI) before anything connects
     calib = load_calibration(calibration)
     policy = Policy.load(model, threads=threads, control=None)
     check_crop(policy.meta, calib)
-    ctrl, recv = connect(robot)  # RobotConnectionError names the host
-    cam = OpenCVCamera(camera)
-    try:
-        cfg = LoopConfig(period=1.0 / float(url.frequency), max_time=max_time)
-        with LoopRunner(ctrl, recv, cam, policy, gripper=None, config=cfg) as runner:
+    with ExitStack() as stack:
+        cam = OpenCVCamera(camera)
+        stack.callback(cam.close)
+        grip = None
+        if kind is GripperKind.ROBOTIQ:
+            try:
+                grip = open_robotiq(RobotiqConfig(gripper_host or url.host, gripper_port))
+            except GripperError as e:
+                raise GripperError(f"{e} (a run without a gripper: --gripper none)") from e
+            stack.callback(grip.disconnect)
+        conn = stack.enter_context(connect(robot))  # RobotConnectionError names the host
+        cfg = LoopConfig(period=1.0 / float(url.frequency), max_time=max_time, watchdog_hz=url.watchdog)
+        judge = gripper_judge(grip) if grip is not None else None
+        with LoopRunner(
+            conn.control, conn.receive, cam, policy, gripper=grip, config=cfg, judge=judge
+        ) as runner:
             res = runner.run()
-    finally:
-        cam.close()
-    return {"mode": "robot", "robot": robot, "model": model, **res.to_dict()}
+    return {"mode": "robot", "robot": robot, "model": model, "gripper": str(kind), **res.to_dict()}
 
 
 @click.command("run")
@@ -228,14 +270,41 @@ def run_robot(
     type=click.FloatRange(0.1, 3600),
     help="Give up after this many seconds of robot time.",
 )
+@click.option(
+    "--gripper",
+    "gripper_kind",
+    type=click.Choice([k.value for k in GripperKind]),
+    default=GripperKind.ROBOTIQ.value,
+    show_default=True,
+    help="Gripper on the real arm: a Robotiq 2F-85 through its URCap socket, or none (reach only: the run "
+    "ends at convergence, no grasp).",
+)
+@click.option("--gripper-host", help="Host of the Robotiq URCap server [default: the robot's host].")
+@click.option(
+    "--gripper-port",
+    default=RobotiqConfig.port,
+    show_default=True,
+    type=click.IntRange(1, 65535),
+    help="TCP port of the Robotiq URCap server.",
+)
+@click.pass_context
 def run_cmd(
-    sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui, calibration, threads, max_time
+    ctx, sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui, calibration, threads, max_time,
+    gripper_kind, gripper_host, gripper_port,
 ):
     """Run the closed loop: reach the mug the policy follows, open the gripper inside it and lift."""
+    from click.core import ParameterSource
+
     from lyrn_runtime.atomic import atomic_write_text
 
     if sim == bool(robot):
         raise click.UsageError("choose exactly one of --sim or --robot ur-rtde://HOST")
+    flags = {"gripper_kind": "--gripper", "gripper_host": "--gripper-host", "gripper_port": "--gripper-port"}
+    given = [f for n, f in flags.items() if ctx.get_parameter_source(n) is not ParameterSource.DEFAULT]
+    if sim and given:
+        raise click.UsageError(f"{', '.join(given)}: for --robot (the simulator has its own gripper)")
+    if gripper_kind == GripperKind.NONE and (gripper_host or "--gripper-port" in given):
+        raise click.UsageError("--gripper-host and --gripper-port are for --gripper robotiq")
     if sim:
         d = run_sim(model, mugs, seed, oracle, video, gui, calibration, threads, max_time)
     else:
@@ -246,7 +315,8 @@ def run_cmd(
             raise click.UsageError(f"--robot needs {', '.join(missing)}")
         if oracle:
             raise click.UsageError("--oracle needs the simulator's ground truth (use --sim)")
-        d = run_robot(robot, camera, calibration, model, threads, max_time)
+        d = run_robot(robot, camera, calibration, model, threads, max_time, gripper_kind, gripper_host,
+                      gripper_port)
     click.echo(summary_line(d))
     if json_path:
         atomic_write_text(json_path, json.dumps(d, indent=2, default=float) + "\n")

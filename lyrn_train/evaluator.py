@@ -29,9 +29,11 @@ MRE_EPS = 1e-3  # paper IV-C
 @dataclass
 class Episode:
     """What one closed-loop trajectory runs on: the scene, the ur_rtde-style control / receive pair, the
-    gripper, the camera, the policy, the loop configuration and the trajectory's random generator, and the
-    judge (None: the grasp judge, ``run.sim_judge``). A perturbation or a shift replaces some of them
-    (``Evaluator.run(perturb=...)``, ``lyrn_train.shifts``)."""
+    gripper, the camera, the policy, the loop configuration and the trajectory's random generator, the
+    judge (None: the grasp judge, ``run.sim_judge``) and ``sim``, the simulated controller behind the
+    interfaces (``lyrn_runtime.sim.rtde.SimRobot``: period, stops; for perturbations only, the loop never
+    sees it). A perturbation or a shift replaces some of them (``Evaluator.run(perturb=...)``,
+    ``lyrn_train.shifts``)."""
 
     scene: object
     control: object
@@ -42,6 +44,7 @@ class Episode:
     config: object  # LoopConfig
     rng: np.random.Generator
     judge: Callable | None = None  # judge(LoopResult) -> dict with "success"
+    sim: object = None  # SimRobot
 
 
 @dataclass
@@ -186,7 +189,7 @@ class Evaluator:
         if q0 is None:
             raise RuntimeError(f"no start pose for trajectory {tr.index}")
         scene.set_q(q0)
-        ctrl, recv, grip = connect_sim(scene)
+        conn = connect_sim(scene)
         scene.camera.set_network_view(self.crop_resize, self.crop_only)
         follow = FollowedInstance(scene, self.grid, self.input_size)
         tcp = self.policy.T_flange_tcp
@@ -219,8 +222,9 @@ class Evaluator:
             errs["u_rel"].append(float(np.mean(du / (np.abs(u) + MRE_EPS))))
 
         self._follow = follow
-        cfg = LoopConfig(period=ctrl.robot.period, max_time=p.max_time)
-        ep = Episode(scene, ctrl, recv, grip, scene.camera, self.policy, cfg, rng)
+        cfg = LoopConfig(period=conn.sim.period, max_time=p.max_time)
+        ep = Episode(scene, conn.control, conn.receive, conn.gripper, scene.camera, self.policy, cfg, rng,
+                     sim=conn.sim)
         shifted = None if self.shift is None else self.shift.perturbation(tr)
         if shifted is not None:
             ep = shifted.wrap(ep)
@@ -253,7 +257,7 @@ class Evaluator:
             time_s=res.time_s,
             converged=res.status == "converged",
             target_switches=switches["n"],
-            protective_stops=int(ctrl.robot.n_protective_stops),
+            protective_stops=int(conn.sim.n_protective_stops),
             no_target_frames=int(res.status_counts.get("no_target", 0)),
             frames=res.frames,
             pos_error_m=j.get("pos_error_m"),

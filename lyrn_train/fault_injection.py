@@ -103,18 +103,15 @@ class _Proxy:
 
 class FaultControl(_Proxy):
     """The control interface with the monitor on ``speedJ`` / ``speedStop`` and the control-side faults
-    (protective stops, a watchdog not kicked)."""
+    (protective stops raised on ``sim``, the simulated controller; a watchdog not kicked)."""
 
-    def __init__(self, inner, fault: Fault, monitor: Monitor, scene, state: dict):
+    def __init__(self, inner, fault: Fault, monitor: Monitor, scene, state: dict, sim):
         super().__init__(inner)
-        self.fault, self.monitor, self.scene, self.state = fault, monitor, scene, state
+        self.fault, self.monitor, self.scene, self.state, self.sim = fault, monitor, scene, state, sim
 
     def _inject_stop(self) -> None:
-        r = self._inner.robot
-        if not r.protective_stop:
-            r.protective_stop, r.stop_reason = True, "injected protective stop"
-            r.qd_cmd[:] = 0.0
-            r.qd_target[:] = 0.0
+        if not self.sim.protective_stop:
+            self.sim.trigger_protective_stop("injected protective stop")
             self.state["injected"] = self.state["fired"] = True
 
     def speedJ(self, qd, acceleration=0.5, time=0.0):
@@ -253,19 +250,18 @@ class FaultInjection:
         cal = scene.camera.calib
         W, H = cal.image_size
         x0, y0, w, h = cal.crop
-        control = FaultControl(ep.control, f, self.monitor, scene, self.state)
+        control = FaultControl(ep.control, f, self.monitor, scene, self.state, ep.sim)
         receive = FaultReceive(ep.receive, f, scene, np.random.default_rng([self.seed, 11]), self.state)
         camera = FaultCamera(ep.camera, f, scene, (x0 / W, y0 / H, w / W, h / H), self.state)
         policy = ep.policy
         if f.kind == "compute-stall":
-            policy = StallPolicy(ep.policy, f, ep.control.robot, scene, self.state)
+            policy = StallPolicy(ep.policy, f, ep.sim, scene, self.state)
         gripper = GripperWatch(ep.gripper, scene, self.state)
         self.state["tcp"] = np.asarray(ep.policy.T_flange_tcp, float)
         return replace(ep, control=control, receive=receive, camera=camera, policy=policy, gripper=gripper)
 
     def result(self, res, ep: Episode) -> dict:
-        robot = ep.control.robot if not isinstance(ep.control, FaultControl) else ep.control._inner.robot
-        table = "with the table" in (robot.stop_reason or "") and not self.state.get("injected")
+        table = "with the table" in (ep.sim.stop_reason or "") and not self.state.get("injected")
         rise = None
         if res.q_final and res.q_end:
             tcp = self.state["tcp"]

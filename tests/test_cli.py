@@ -110,6 +110,20 @@ def refusing_arm(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "rtde_control", types.SimpleNamespace(RTDEControlInterface=Control))
     monkeypatch.setitem(sys.modules, "rtde_receive", types.SimpleNamespace(RTDEReceiveInterface=object))
+    monkeypatch.setitem(sys.modules, "dashboard_client", types.SimpleNamespace(DashboardClient=_Dashboard))
+
+
+class _Dashboard:
+    """``dashboard_client.DashboardClient`` stand-in that connects."""
+
+    def __init__(self, host, port=29999):
+        pass
+
+    def connect(self, timeout_ms=2000):
+        pass
+
+    def disconnect(self):
+        pass
 
 
 def test_connect_failure_names_the_host(refusing_arm):
@@ -117,7 +131,7 @@ def test_connect_failure_names_the_host(refusing_arm):
         connect("ur-rtde://10.0.0.2?frequency=125")
 
 
-def test_refused_watchdog_closes_the_session(monkeypatch):
+def test_refused_watchdog_closes_the_connection(monkeypatch):
     calls = []
 
     class Control:
@@ -136,6 +150,7 @@ def test_refused_watchdog_closes_the_session(monkeypatch):
     monkeypatch.setitem(sys.modules, "rtde_control", types.SimpleNamespace(RTDEControlInterface=Control))
     receive = types.SimpleNamespace(RTDEReceiveInterface=lambda host, frequency: object())
     monkeypatch.setitem(sys.modules, "rtde_receive", receive)
+    monkeypatch.setitem(sys.modules, "dashboard_client", types.SimpleNamespace(DashboardClient=_Dashboard))
     with pytest.raises(RobotConnectionError, match=r"10\.0\.0\.3 .* refused the RTDE watchdog of 10 Hz"):
         connect("ur-rtde://10.0.0.3")
     assert calls == ["stopScript", "disconnect"]

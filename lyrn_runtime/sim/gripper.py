@@ -159,3 +159,75 @@ class FingerDrive:
         return (
             sum(self.p.getJointState(self.body, j, physicsClientId=self.client)[0] for j in self.joints) / 2
         )
+
+    def speed(self) -> float:
+        """Largest finger joint speed, m/s."""
+        c = self.client
+        return max(abs(self.p.getJointState(self.body, j, physicsClientId=c)[1]) for j in self.joints)
+
+
+class SimGripper:
+    """The ``lyrn_runtime.gripper.Gripper`` of the simulated fingers (``SimScene.gripper``).
+
+    ``open()`` / ``close()`` block by default: they advance the simulation until the fingers rest (25
+    control periods without motion) or ``timeout`` s pass, keeping the simulated watchdog quiet as a blocking
+    controller call does. ``object_detected()`` mirrors the Robotiq ``OBJ`` report: after ``open()`` the
+    fingers stopped more than ``DETECT_MARGIN`` short of the full stroke, after ``close()`` more than that
+    away from closed. ``robot``: the ``SimRobot`` whose periods advance the simulation (None: raw physics
+    steps)."""
+
+    DETECT_MARGIN = 0.002  # m per finger
+    MOVING_SPEED = 1e-3  # m/s: a finger faster than this is moving (the 25-period rest test, 2 um/period)
+
+    def __init__(self, scene, robot=None):
+        self.scene, self.robot = scene, robot
+        self._target: float | None = None
+        self._t_command = -1.0  # simulated time of the last command
+
+    def _wait(self, timeout: float) -> None:
+        if self.robot is None:
+            self.scene.step(int(round(timeout / self.scene.config.time_step)))
+            return
+        still, t_end = 0, self.scene.time + timeout
+        while self.scene.time < t_end and still < 25:
+            self.robot.last_kick = self.scene.time
+            prev = self.scene.gripper.opening()
+            self.robot.advance(1)
+            still = still + 1 if abs(self.scene.gripper.opening() - prev) < 2e-6 else 0
+
+    def activate(self) -> None:
+        """Nothing to do: the simulated fingers need no activation."""
+
+    def open(self, blocking: bool = True, timeout: float = 1.0) -> bool:
+        """Spread the fingers (against a mug's inner wall when they are in the cavity)."""
+        self.scene.gripper.open()
+        self._target, self._t_command = STROKE, self.scene.time
+        if blocking:
+            self._wait(timeout)
+        return True
+
+    def close(self, blocking: bool = True, timeout: float = 1.0) -> bool:
+        self.scene.gripper.close()
+        self._target, self._t_command = 0.0, self.scene.time
+        if blocking:
+            self._wait(timeout)
+        return True
+
+    def is_moving(self) -> bool:
+        """A finger faster than ``MOVING_SPEED``, or a command away from the fingers' position that no
+        physics step has followed yet (the Robotiq's request not yet echoed)."""
+        if self._target is not None and self.scene.time <= self._t_command:
+            return abs(self.scene.gripper.opening() - self._target) > self.DETECT_MARGIN
+        return self.scene.gripper.speed() > self.MOVING_SPEED
+
+    def object_detected(self) -> bool:
+        if self._target is None or self.is_moving():
+            return False
+        return abs(self.scene.gripper.opening() - self._target) > self.DETECT_MARGIN
+
+    def opening(self) -> float:
+        """Finger travel from closed, m per finger."""
+        return self.scene.gripper.opening()
+
+    def disconnect(self) -> None:
+        """Nothing to release (the scene owns the fingers)."""

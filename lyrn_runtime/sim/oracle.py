@@ -16,7 +16,8 @@ import numpy as np
 
 from lyrn_runtime.kinematics import Q_HOME, T_FLANGE_TCP, forward_kinematics
 from lyrn_runtime.lyapunov import clf_control
-from lyrn_runtime.sim.rtde import SimGripper, SimRTDEControl, SimRTDEReceive, connect_sim
+from lyrn_runtime.sim.gripper import SimGripper
+from lyrn_runtime.sim.rtde import SimRTDEControl, SimRTDEReceive, connect_sim
 from lyrn_runtime.sim.scene import SimScene
 
 
@@ -109,7 +110,8 @@ def grasp_trial(scene: SimScene, seed: int, cfg: GraspConfig | None = None) -> G
     rng = np.random.default_rng([seed, 7])
     scene.reset(seed)
     random_start(scene, rng, cfg.start_noise)
-    ctrl, recv, grip = connect_sim(scene, cfg.frequency)
+    conn = connect_sim(scene, cfg.frequency)
+    ctrl, recv, grip = conn.control, conn.receive, conn.gripper
     ctrl.setWatchdog(10.0)
     tcp0 = forward_kinematics(scene.get_q(), T_FLANGE_TCP)[:3, 3]
     goals = scene.mug_goals()
@@ -131,7 +133,7 @@ def grasp_trial(scene: SimScene, seed: int, cfg: GraspConfig | None = None) -> G
     min_h = float("nan")
     success = False
     if ok:
-        _settle(ctrl, recv, 0.05)
+        _settle(ctrl, cfg.frequency, 0.05)
         grip.open()
         T_lift = scene.mug_goals()[i]
         T_lift[2, 3] += cfg.lift
@@ -144,22 +146,22 @@ def grasp_trial(scene: SimScene, seed: int, cfg: GraspConfig | None = None) -> G
             ctrl.waitPeriod(t0)
             heights.append(scene.mug_poses()[i][2, 3] - scene.calib.table_height)
         min_h = float(min(heights))
-        success = min_h >= cfg.min_height and not ctrl.isProtectiveStopped()
+        success = min_h >= cfg.min_height and not recv.isProtectiveStopped()
     return GraspResult(
         seed,
         bool(success),
         bool(ok),
         float(t_conv),
-        ctrl.robot.n_protective_stops,
-        ctrl.robot.stop_reason,
+        conn.sim.n_protective_stops,
+        conn.sim.stop_reason,
         min_h,
         pos_err,
     )
 
 
-def _settle(ctrl: SimRTDEControl, recv: SimRTDEReceive, duration: float) -> None:
+def _settle(ctrl: SimRTDEControl, frequency: float, duration: float) -> None:
     ctrl.speedStop(20.0)
-    for _ in range(int(round(duration * ctrl.robot.cfg.frequency))):
+    for _ in range(int(round(duration * frequency))):
         t0 = ctrl.initPeriod()
         ctrl.kickWatchdog()
         ctrl.waitPeriod(t0)

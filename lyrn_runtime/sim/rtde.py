@@ -1,27 +1,35 @@
-"""ur_rtde-style control, receive and gripper objects driving the simulated UR5 (``SimScene``).
+"""ur_rtde twins driving the simulated UR5 (``SimScene``), and the simulator-only controller behind them.
 
-Same method names and return conventions as ``rtde_control.RTDEControlInterface`` /
-``rtde_receive.RTDEReceiveInterface``, so the runtime loop can take either. Differences, by design:
+``SimRTDEControl`` / ``SimRTDEReceive`` / ``SimDashboardClient`` have the method names and return conventions
+of ``rtde_control.RTDEControlInterface`` / ``rtde_receive.RTDEReceiveInterface`` /
+``dashboard_client.DashboardClient``, each method on the interface that has it on the real arm, so code run
+on the simulator runs on the arm. ``SimRobot`` is the simulated controller they share; what only a simulator
+can do (``reset()``, an injected protective stop, the stop counters) is on it, not on the twins.
+``connect_sim`` returns all of them and the gripper as a ``SimConnection``. Behaviour, by design:
 - time is simulated: ``initPeriod()`` returns the simulated time and ``waitPeriod(t_start)`` advances the
   physics by one control period (``1/frequency``: 500 Hz default, 125 Hz for a CB3) instead of sleeping;
 - ``speedJ`` ramps each joint towards the commanded velocity at ``acceleration`` rad/s^2 (bounded by
   ``QDD_MAX``) and clamps it to ``QD_MAX`` (3.15 rad/s); it returns False while the arm is stopped;
-- protective stop: a contact of the arm or gripper with the table or with itself stops the arm at
-  once; ``speedJ``/``moveJ`` return False until ``unlockProtectiveStop()`` (a dashboard call on the
-  real robot) or ``reset()``;
+- protective stop: a contact of the arm or gripper with the table or with itself stops the arm at once and
+  ends the control script (``receive.isProtectiveStopped()``, ``getSafetyMode()`` 3); ``speedJ``/``moveJ``
+  return False until the dashboard's ``unlockProtectiveStop()``, which the controller refuses within
+  ``RTDEConfig.unlock_delay`` (5 s) of the stop (a ``RuntimeError``, as ur_rtde raises), and then
+  ``control.reuploadScript()``;
 - watchdog: after ``setWatchdog(min_frequency)``, a gap longer than ``1/min_frequency`` between
-  ``kickWatchdog()`` calls stops the arm, and ``speedJ`` returns False until ``reuploadScript()``
-  (the real control script is stopped by its watchdog the same way).
+  ``kickWatchdog()`` calls stops the arm and the control script: ``speedJ`` returns False until
+  ``reuploadScript()``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 
 from lyrn_runtime.kinematics import QD_MAX, QDD_MAX, T_FLANGE_TCP, forward_kinematics
 from lyrn_runtime.se3 import pose_to_rtde
+from lyrn_runtime.sim.gripper import SimGripper
 from lyrn_runtime.sim.scene import SimScene
 from lyrn_runtime.sim.ur5 import JOINT_EFFORT
 
@@ -31,6 +39,7 @@ class RTDEConfig:
     frequency: float = 500.0  # Hz, control period of waitPeriod
     stop_deceleration: float = 10.0  # rad/s^2 used by watchdog stops
     contact_depth: float = 1e-4  # m: a contact with a normal force, or deeper than this, is a protective stop
+    unlock_delay: float = 5.0  # s a protective stop lasts before the dashboard may unlock it (UR controller)
 
     def __post_init__(self):
         if self.frequency not in (125.0, 500.0) and not (1.0 <= self.frequency <= 1000.0):
@@ -39,10 +48,37 @@ class RTDEConfig:
             )
         if not (0.0 < self.stop_deceleration <= 40.0):
             raise ValueError(f"stop_deceleration must be in (0, 40] rad/s^2, got {self.stop_deceleration}")
+        if not (0.0 <= self.unlock_delay <= 60.0):
+            raise ValueError(f"unlock_delay must be in [0, 60] s, got {self.unlock_delay}")
+
+
+class RobotMode(IntEnum):
+    """``RTDEReceiveInterface.getRobotMode()`` values (UR RTDE ``robot_mode``)."""
+
+    NO_CONTROLLER = -1
+    DISCONNECTED = 0
+    CONFIRM_SAFETY = 1
+    BOOTING = 2
+    POWER_OFF = 3
+    POWER_ON = 4
+    IDLE = 5
+    BACKDRIVE = 6
+    RUNNING = 7
+
+
+class SafetyMode(IntEnum):
+    """``RTDEReceiveInterface.getSafetyMode()`` values (UR RTDE ``safety_mode``) the simulator reports."""
+
+    NORMAL = 1
+    REDUCED = 2
+    PROTECTIVE_STOP = 3
 
 
 class SimRobot:
-    """The simulated controller shared by the control, receive and gripper objects."""
+    """The simulated controller shared by the twins and the gripper; simulator-only, no ur_rtde counterpart.
+
+    ``period`` (s), ``n_protective_stops`` (stops raised by contacts), ``stop_reason``; ``reset()`` clears
+    every stop (a fresh controller); ``trigger_protective_stop(reason)`` stops the arm as a contact would."""
 
     def __init__(self, scene: SimScene, config: RTDEConfig | None = None):
         self.scene, self.cfg = scene, config or RTDEConfig()
@@ -56,6 +92,8 @@ class SimRobot:
         self.qd_target = np.zeros(6)
         self.accel = float(QDD_MAX[0])
         self.protective_stop = False
+        self.t_protective_stop = -np.inf  # simulated time of the last protective stop
+        self.program_running = True  # the control script (ended by a protective stop or the watchdog)
         self.stop_reason = ""
         self.watchdog_period: float | None = None
         self.last_kick = self.scene.time
@@ -63,10 +101,23 @@ class SimRobot:
         self.n_protective_stops = 0
         self._drive()
 
+    def trigger_protective_stop(self, reason: str) -> None:
+        """Stop the arm at once and end the control script, as a contact does (not counted in
+        ``n_protective_stops``)."""
+        if not self.protective_stop:
+            self._protective_stop(reason)
+
+    def _protective_stop(self, reason: str) -> None:
+        self.protective_stop, self.stop_reason = True, reason
+        self.t_protective_stop = self.scene.time
+        self.program_running = False
+        self.qd_cmd[:] = 0.0
+        self.qd_target[:] = 0.0
+
     # --- motion ------------------------------------------------------------------------------------
     @property
     def stopped(self) -> bool:
-        return self.protective_stop or self.watchdog_tripped
+        return self.protective_stop or not self.program_running
 
     def _drive(self) -> None:
         s = self.scene
@@ -85,6 +136,7 @@ class SimRobot:
             if self.watchdog_period is not None and not self.watchdog_tripped:
                 if self.scene.time - self.last_kick > self.watchdog_period + 1e-9:
                     self.watchdog_tripped, self.stop_reason = True, "watchdog"
+                    self.program_running = False
                     self.qd_target = np.zeros(6)
                     self.accel = self.cfg.stop_deceleration
             dv = self.accel * self.period
@@ -95,10 +147,8 @@ class SimRobot:
                 self._drive()
                 self.scene.step(1)
                 if not self.protective_stop and self._unsafe_contact():
-                    self.protective_stop, self.stop_reason = True, self._last_contact
+                    self._protective_stop(self._last_contact)
                     self.n_protective_stops += 1
-                    self.qd_cmd[:] = 0.0
-                    self.qd_target[:] = 0.0
 
     def _unsafe_contact(self) -> bool:
         s, depth = self.scene, -self.cfg.contact_depth
@@ -127,7 +177,7 @@ class SimRTDEControl:
     """``RTDEControlInterface`` of the simulated UR5 (see the module docstring for semantics)."""
 
     def __init__(self, scene: SimScene, frequency: float = 500.0, robot: SimRobot | None = None):
-        self.robot = robot or SimRobot(scene, RTDEConfig(frequency=frequency))
+        self._sim = robot or SimRobot(scene, RTDEConfig(frequency=frequency))
         self.scene = scene
 
     # motion
@@ -136,18 +186,18 @@ class SimRTDEControl:
 
         Returns at once, like ur_rtde (``time`` is accepted for compatibility; time advances in
         ``waitPeriod``)."""
-        return self.robot.set_velocity(qd, acceleration)
+        return self._sim.set_velocity(qd, acceleration)
 
     def speedStop(self, a: float = 10.0) -> bool:
         """Decelerate all joints to rest at ``a`` rad/s^2 (the motion completes in later periods)."""
-        self.robot.qd_target = np.zeros(6)
-        self.robot.accel = float(np.clip(a, 1e-3, QDD_MAX[0]))
+        self._sim.qd_target = np.zeros(6)
+        self._sim.accel = float(np.clip(a, 1e-3, QDD_MAX[0]))
         return True
 
     def moveJ(self, q, speed: float = 1.05, acceleration: float = 1.4, asynchronous: bool = False) -> bool:
         """Blocking joint move to ``q`` (6,) rad at up to ``speed`` rad/s; False if stopped or not reached."""
         q = np.asarray(q, float).reshape(6)
-        r = self.robot
+        r = self._sim
         t_end = self.scene.time + 30.0
         while self.scene.time < t_end:
             if r.stopped:
@@ -171,43 +221,35 @@ class SimRTDEControl:
 
     def waitPeriod(self, t_start: float) -> None:
         """Advance the simulation to the end of the period that began at ``t_start``."""
-        n = max(0, int(round((t_start + self.robot.period - self.scene.time) / self.robot.period)))
-        self.robot.advance(n)
+        n = max(0, int(round((t_start + self._sim.period - self.scene.time) / self._sim.period)))
+        self._sim.advance(n)
 
     # safety
     def setWatchdog(self, min_frequency: float = 10.0) -> bool:
-        if not (0.0 < min_frequency <= self.robot.cfg.frequency):
+        if not (0.0 < min_frequency <= self._sim.cfg.frequency):
             raise ValueError(
-                f"min_frequency must be in (0, {self.robot.cfg.frequency}] Hz, got {min_frequency}"
+                f"min_frequency must be in (0, {self._sim.cfg.frequency}] Hz, got {min_frequency}"
             )
-        self.robot.watchdog_period = 1.0 / min_frequency
-        self.robot.last_kick = self.scene.time
+        self._sim.watchdog_period = 1.0 / min_frequency
+        self._sim.last_kick = self.scene.time
         return True
 
     def kickWatchdog(self) -> bool:
-        self.robot.last_kick = self.scene.time
+        self._sim.last_kick = self.scene.time
         return True
 
     def reuploadScript(self) -> bool:
-        """Restart the control script after a watchdog stop (clears the watchdog)."""
-        self.robot.watchdog_tripped = False
-        self.robot.watchdog_period = None
+        """Restart the control script after a watchdog stop or an unlocked protective stop (clears the
+        watchdog); False while the protective stop holds."""
+        if self._sim.protective_stop:
+            return False
+        self._sim.watchdog_tripped = False
+        self._sim.watchdog_period = None
+        self._sim.program_running = True
         return True
-
-    def unlockProtectiveStop(self) -> bool:
-        """Clear a protective stop (the dashboard's ``unlockProtectiveStop`` on the real robot)."""
-        self.robot.protective_stop = False
-        return True
-
-    def reset(self) -> None:
-        """Clear every stop and the watchdog (a fresh connection)."""
-        self.robot.reset()
-
-    def isProtectiveStopped(self) -> bool:
-        return self.robot.protective_stop
 
     def isProgramRunning(self) -> bool:
-        return not self.robot.watchdog_tripped
+        return self._sim.program_running
 
     def isConnected(self) -> bool:
         return True
@@ -220,10 +262,10 @@ class SimRTDEControl:
 
 
 class SimRTDEReceive:
-    """``RTDEReceiveInterface`` of the simulated UR5 (state read from PyBullet)."""
+    """``RTDEReceiveInterface`` of the simulated UR5 (state read from PyBullet); ``robot`` None: no stops."""
 
     def __init__(self, scene: SimScene, robot: SimRobot | None = None, tcp: np.ndarray = T_FLANGE_TCP):
-        self.scene, self.robot, self.tcp = scene, robot, np.asarray(tcp, float)
+        self.scene, self._sim, self.tcp = scene, robot, np.asarray(tcp, float)
 
     def getActualQ(self) -> list[float]:
         return self.scene.get_q().tolist()
@@ -239,7 +281,18 @@ class SimRTDEReceive:
         return float(self.scene.time)
 
     def isProtectiveStopped(self) -> bool:
-        return bool(self.robot and self.robot.protective_stop)
+        return bool(self._sim and self._sim.protective_stop)
+
+    def isEmergencyStopped(self) -> bool:
+        """Always False: the simulator has no emergency-stop button."""
+        return False
+
+    def getRobotMode(self) -> int:
+        """``RobotMode.RUNNING``: the simulated arm is always powered with its brakes released."""
+        return int(RobotMode.RUNNING)
+
+    def getSafetyMode(self) -> int:
+        return int(SafetyMode.PROTECTIVE_STOP if self.isProtectiveStopped() else SafetyMode.NORMAL)
 
     def isConnected(self) -> bool:
         return True
@@ -248,42 +301,84 @@ class SimRTDEReceive:
         pass
 
 
-class SimGripper:
-    """Two-finger gripper with ``open()`` / ``close()``; blocking calls advance the simulation."""
+class SimDashboardClient:
+    """``DashboardClient`` of the simulated UR5: the dashboard server's calls that matter to a reaching loop.
 
-    def __init__(self, scene: SimScene, robot: SimRobot | None = None):
-        self.scene, self.robot = scene, robot
+    Like ur_rtde's, the client must ``connect()`` before a command. ``unlockProtectiveStop()`` raises
+    ``RuntimeError`` when the stop is younger than ``RTDEConfig.unlock_delay``; the arm then still needs
+    ``RTDEControlInterface.reuploadScript()``. Power and brakes are always on in the simulator, and it shows
+    no popups, so ``powerOn``, ``brakeRelease``, ``closePopup`` and ``closeSafetyPopup`` change nothing."""
 
-    def _wait(self, timeout: float) -> None:
-        if self.robot is None:
-            self.scene.step(int(round(timeout / self.scene.config.time_step)))
-            return
-        still, t_end = 0, self.scene.time + timeout
-        while self.scene.time < t_end and still < 25:
-            self.robot.last_kick = self.scene.time
-            prev = self.scene.gripper.opening()
-            self.robot.advance(1)
-            still = still + 1 if abs(self.scene.gripper.opening() - prev) < 2e-6 else 0
+    def __init__(self, robot: SimRobot, hostname: str = "sim", port: int = 29999):
+        self._sim, self.hostname, self.port = robot, hostname, port
+        self._connected = False
 
-    def open(self, blocking: bool = True, timeout: float = 1.0) -> None:
-        """Spread the fingers (against a mug's inner wall when they are in the cavity)."""
-        self.scene.gripper.open()
-        if blocking:
-            self._wait(timeout)
+    def connect(self, timeout_ms: int = 2000) -> None:
+        self._connected = True
 
-    def close(self, blocking: bool = True, timeout: float = 1.0) -> None:
-        self.scene.gripper.close()
-        if blocking:
-            self._wait(timeout)
+    def isConnected(self) -> bool:
+        return self._connected
 
-    def opening(self) -> float:
-        """Finger travel from closed, m per finger."""
-        return self.scene.gripper.opening()
+    def disconnect(self) -> None:
+        self._connected = False
+
+    def _require(self) -> None:
+        if not self._connected:
+            raise RuntimeError("Dashboard client is not connected: call connect() first")
+
+    def unlockProtectiveStop(self) -> None:
+        self._require()
+        r = self._sim
+        if r.protective_stop and r.scene.time - r.t_protective_stop < r.cfg.unlock_delay:
+            raise RuntimeError(
+                "Unlock protective stop failure: Cannot unlock protective stop until "
+                f"{r.cfg.unlock_delay:g}s after occurrence. Always inspect cause of protective stop before "
+                "unlocking"
+            )
+        r.protective_stop = False
+
+    def closeSafetyPopup(self) -> None:
+        self._require()
+
+    def closePopup(self) -> None:
+        self._require()
+
+    def powerOn(self) -> None:
+        self._require()
+
+    def brakeRelease(self) -> None:
+        self._require()
+
+    def robotmode(self) -> str:
+        self._require()
+        return f"Robotmode: {RobotMode.RUNNING.name}"
+
+    def safetymode(self) -> str:
+        self._require()
+        return f"Safetymode: {SafetyMode.PROTECTIVE_STOP.name if self._sim.protective_stop else 'NORMAL'}"
+
+    def safetystatus(self) -> str:
+        self._require()
+        return f"Safetystatus: {SafetyMode.PROTECTIVE_STOP.name if self._sim.protective_stop else 'NORMAL'}"
 
 
-def connect_sim(
-    scene: SimScene, frequency: float = 500.0
-) -> tuple[SimRTDEControl, SimRTDEReceive, SimGripper]:
-    """A control/receive/gripper triple sharing one simulated controller."""
+@dataclass
+class SimConnection:
+    """What ``connect_sim`` opens on one simulated controller: the ur_rtde twins ``control``, ``receive`` and
+    ``dashboard`` (connected), the ``gripper``, and ``sim``, the simulator-only ``SimRobot`` (control period,
+    ``reset()``, stop counters and reasons, injected stops) that code meant for the real arm must not use."""
+
+    control: SimRTDEControl
+    receive: SimRTDEReceive
+    dashboard: SimDashboardClient
+    gripper: SimGripper
+    sim: SimRobot
+
+
+def connect_sim(scene: SimScene, frequency: float = 500.0) -> SimConnection:
+    """The twins and the gripper of one new simulated controller at ``frequency`` Hz."""
     robot = SimRobot(scene, RTDEConfig(frequency=frequency))
-    return SimRTDEControl(scene, robot=robot), SimRTDEReceive(scene, robot), SimGripper(scene, robot)
+    dashboard = SimDashboardClient(robot)
+    dashboard.connect()
+    control, receive = SimRTDEControl(scene, robot=robot), SimRTDEReceive(scene, robot)
+    return SimConnection(control, receive, dashboard, SimGripper(scene, robot), robot)

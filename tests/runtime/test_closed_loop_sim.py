@@ -27,6 +27,7 @@ def test_oracle_grasps_a_mug(scene, tmp_path):
     d = run_sim(oracle=True, seed=1, mugs=2, max_time=8.0, scene=scene)
     assert d["status"] == "converged", summary_line(d)
     assert d["grasped"] and d["success"], d["judge"]
+    assert d["object_detected"]  # the fingers stopped on the mug's inner wall, short of their stroke
     assert d["judge"]["pos_error_m"] < 0.02 and d["judge"]["mug_height_m"] > 0.05
     assert d["frames"] > 10 and d["periods"] > 9 * d["frames"]
 

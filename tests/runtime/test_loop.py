@@ -73,10 +73,28 @@ class ScriptPolicy:
 
 
 class FakeGripper:
+    """A ``lyrn_runtime.gripper.Gripper`` whose fingers rest at once and hold an object once opened."""
+
     opened = False
+
+    def activate(self):
+        pass
 
     def open(self):
         self.opened = True
+        return True
+
+    def close(self):
+        return True
+
+    def is_moving(self):
+        return False
+
+    def object_detected(self):
+        return self.opened
+
+    def disconnect(self):
+        pass
 
 
 def _run(statuses, **kw):

@@ -11,7 +11,8 @@ from lyrn_runtime.sim.rtde import connect_sim  # noqa: E402
 def _fresh(scene, q=Q_HOME):
     scene.reset(2, n_mugs=1, n_clutter=0)
     scene.set_q(q)
-    return connect_sim(scene)
+    conn = connect_sim(scene)
+    return conn.control, conn.receive, conn
 
 
 def test_speedj_clamps_and_moves(scene):
@@ -48,7 +49,7 @@ def test_watchdog_stops_the_arm(scene):
 
 
 def test_protective_stop_on_table_contact(scene):
-    ctrl, recv, _ = _fresh(scene)
+    ctrl, recv, conn = _fresh(scene)
     stopped = False
     for _ in range(1500):  # shoulder lift down until the arm hits the table
         t0 = ctrl.initPeriod()
@@ -56,17 +57,59 @@ def test_protective_stop_on_table_contact(scene):
             stopped = True
             break
         ctrl.waitPeriod(t0)
-    assert stopped and ctrl.isProtectiveStopped() and recv.isProtectiveStopped()
+    assert stopped and recv.isProtectiveStopped() and not ctrl.isProgramRunning()
+    assert recv.getSafetyMode() == 3 and conn.dashboard.safetymode() == "Safetymode: PROTECTIVE_STOP"
     for _ in range(25):
         ctrl.waitPeriod(ctrl.initPeriod())
     assert np.abs(recv.getActualQd()).max() < 0.05
     assert not ctrl.speedJ([0, -0.5, 0, 0, 0, 0], 5.0)
-    ctrl.unlockProtectiveStop()
+    with pytest.raises(RuntimeError, match="Cannot unlock protective stop until 5s after occurrence"):
+        conn.dashboard.unlockProtectiveStop()
+    conn.sim.t_protective_stop -= conn.sim.cfg.unlock_delay  # as if 5 s had passed
+    conn.dashboard.unlockProtectiveStop()
+    assert not recv.isProtectiveStopped() and recv.getSafetyMode() == 1
+    assert not ctrl.speedJ([0, -0.5, 0, 0, 0, 0], 5.0)  # the control script ended with the stop
+    assert ctrl.reuploadScript() and ctrl.isProgramRunning()
     assert ctrl.speedJ([0, -0.5, 0, 0, 0, 0], 5.0)
 
 
+def test_the_twins_have_only_ur_rtde_methods(scene):
+    """Each public method of a twin is one its ur_rtde class has (names from ur_rtde's Python bindings), so
+    code run on the simulator does not call what the real arm lacks; simulator-only calls are on ``sim``."""
+    control = {"speedJ", "speedStop", "moveJ", "initPeriod", "waitPeriod", "setWatchdog", "kickWatchdog",
+               "reuploadScript", "isProgramRunning", "isConnected", "stopScript", "disconnect"}
+    receive = {"getActualQ", "getActualQd", "getActualTCPPose", "getTimestamp", "isProtectiveStopped",
+               "isEmergencyStopped", "getRobotMode", "getSafetyMode", "isConnected", "disconnect"}
+    dashboard = {"connect", "isConnected", "disconnect", "unlockProtectiveStop", "closeSafetyPopup",
+                 "closePopup", "powerOn", "brakeRelease", "robotmode", "safetymode", "safetystatus"}
+    _, _, conn = _fresh(scene)
+
+    def methods(obj):
+        return {n for n in dir(obj) if not n.startswith("_") and callable(getattr(obj, n))}
+
+    assert methods(conn.control) <= control
+    assert methods(conn.receive) <= receive
+    assert methods(conn.dashboard) <= dashboard
+    assert hasattr(conn.sim, "reset") and not hasattr(conn.control, "reset")
+    assert not hasattr(conn.control, "unlockProtectiveStop")
+    assert not hasattr(conn.control, "isProtectiveStopped")
+
+
+def test_dashboard_needs_connect_and_reset_clears_stops(scene):
+    _, recv, conn = _fresh(scene)
+    conn.dashboard.disconnect()
+    with pytest.raises(RuntimeError, match="not connected"):
+        conn.dashboard.unlockProtectiveStop()
+    conn.dashboard.connect()
+    conn.sim.trigger_protective_stop("test")
+    assert recv.isProtectiveStopped() and not conn.control.speedJ([0.1] * 6, 1.0)
+    assert conn.sim.n_protective_stops == 0 and conn.sim.stop_reason == "test"
+    conn.sim.reset()
+    assert not recv.isProtectiveStopped() and conn.control.speedJ([0.1] * 6, 1.0)
+
+
 def test_protective_stop_on_self_contact(scene):
-    ctrl, recv, _ = _fresh(scene)
+    ctrl, recv, conn = _fresh(scene)
     stopped = False
     for _ in range(1500):  # fold the forearm back over the shoulder until the wrist hits it
         t0 = ctrl.initPeriod()
@@ -74,7 +117,7 @@ def test_protective_stop_on_self_contact(scene):
             stopped = True
             break
         ctrl.waitPeriod(t0)
-    assert stopped and "self" in ctrl.robot.stop_reason
+    assert stopped and "self" in conn.sim.stop_reason
 
 
 def test_movej_reaches_target(scene):
@@ -82,3 +125,18 @@ def test_movej_reaches_target(scene):
     target = Q_HOME + np.array([0.2, -0.1, 0.1, 0.1, -0.2, 0.3])
     assert ctrl.moveJ(target, 1.0, 2.0)
     np.testing.assert_allclose(recv.getActualQ(), target, atol=2e-3)
+
+
+def test_sim_gripper_is_a_gripper(scene):
+    from lyrn_runtime.gripper import Gripper
+    from lyrn_runtime.sim.gripper import STROKE
+
+    _, _, conn = _fresh(scene)
+    g = conn.gripper
+    assert isinstance(g, Gripper)
+    g.activate()
+    assert not g.object_detected()  # no command yet
+    assert g.open() is True and not g.is_moving()  # blocking: returns with the fingers at rest
+    assert abs(g.opening() - STROKE) < g.DETECT_MARGIN and not g.object_detected()  # nothing in free air
+    assert g.close() is True and g.opening() < g.DETECT_MARGIN and not g.object_detected()
+    assert g.open(blocking=False) and g.is_moving()
