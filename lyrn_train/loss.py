@@ -3,7 +3,8 @@
 Batch tensors (``lyrn_train.dataset``): ``ioc`` (B, S, S) target IoC, ``V_cell`` (B, S, S) and
 ``u_cell`` (B, S, S, 6) the cLf value and control of each cell's ``owner`` instance, ``JtQJ`` (B, 6, 6),
 ``q`` (B, 6). Object cells are ``ioc > 0``; all sums run over the whole batch and are divided by the
-batch's object-cell (or no-object-cell) count.
+batch's object-cell (or no-object-cell) count. A data-parallel rank holds part of a global batch and
+divides by the global batch's counts (``counts``), so the ranks' losses add up to the global batch's.
 
 - ``L_reg = 1/N_obj sum_obj (lambda_V |V - V^| + lambda_u/6 sum_j |u_j - u^_j| + lambda_obj |C - C^|)
   + lambda_noobj / N_noobj sum_noobj |C - C^|``.
@@ -79,14 +80,24 @@ class TrainStep(nn.Module):
     """The training-time forward: both Siamese branches in one ``forward`` so DistributedDataParallel
     sees every parameter use. Returns ``{"ioc", "V", "u"[, "V_perturbed"]}``; ``V_perturbed`` (B, S, S, 6)
     is computed where ``cells`` is true (pass the loss's object cells, ``batch["ioc"] > 0``), all cells
-    when ``cells`` is None."""
+    when ``cells`` is None.
 
-    def __init__(self, model):
+    ``autocast_dtype`` (e.g. ``torch.bfloat16``): the image path (backbone, FPN, the embedding) runs under
+    autocast in that type; the head, both Siamese branches and the loss stay float32, because the
+    finite difference ``V^(q + d e_i) - V^(q)`` at d = 3 mrad is below bfloat16's resolution of V.
+    Both branches share the embedding, so its rounding does not enter the difference."""
+
+    def __init__(self, model, autocast_dtype: torch.dtype | None = None):
         super().__init__()
         self.model = model
+        self.autocast_dtype = autocast_dtype
 
     def forward(self, image, q, delta: float | None = None, cells: torch.Tensor | None = None) -> dict:
-        emb = self.model.embed(self.model.features(image))  # (B, H, S, S)
+        if self.autocast_dtype is None:
+            emb = self.model.embed(self.model.features(image))  # (B, H, S, S)
+        else:
+            with torch.autocast(image.device.type, dtype=self.autocast_dtype):
+                emb = self.model.embed(self.model.features(image)).float()
         ioc, V, u = self.model.head_embedded(emb, q)
         out = {"ioc": ioc, "V": V, "u": u}
         if delta is not None:
@@ -100,11 +111,18 @@ def differential_residuals(u_hat, V_hat, V_perturbed, JtQJ, delta: float) -> tor
     return Ju + (V_perturbed - V_hat[..., None]) / delta
 
 
-def reg_terms(out: dict, batch: dict) -> dict:
-    """Unweighted per-term means of eq. 4 (tensors)."""
+def cell_counts(batch: dict) -> torch.Tensor:
+    """(2,) float: the batch's object-cell and no-object-cell counts."""
+    obj = (batch["ioc"] > 0).float()
+    return torch.stack([obj.sum(), (1.0 - obj).sum()])
+
+
+def reg_terms(out: dict, batch: dict, counts: torch.Tensor | None = None) -> dict:
+    """Unweighted per-term means of eq. 4 (tensors); ``counts`` (2,) divide the sums (default: this
+    batch's ``cell_counts``)."""
     obj = (batch["ioc"] > 0).to(out["V"].dtype)  # (B, S, S)
     noobj = 1.0 - obj
-    n_obj, n_noobj = obj.sum().clamp(min=1.0), noobj.sum().clamp(min=1.0)
+    n_obj, n_noobj = (cell_counts(batch) if counts is None else counts).to(obj.dtype).clamp(min=1.0)
     c_err = (batch["ioc"] - out["ioc"]).abs()
     return {
         "V": (obj * (batch["V_cell"] - out["V"]).abs()).sum() / n_obj,
@@ -114,18 +132,25 @@ def reg_terms(out: dict, batch: dict) -> dict:
     }
 
 
-def diff_term(out: dict, batch: dict, delta: float) -> torch.Tensor:
+def diff_term(out: dict, batch: dict, delta: float, counts: torch.Tensor | None = None) -> torch.Tensor:
     """Mean |eq. 6 residual| over object cells and the 6 joints (without lambda_diff)."""
     obj = (batch["ioc"] > 0).to(out["V"].dtype)
+    n_obj = (obj.sum() if counts is None else counts[0].to(obj.dtype)).clamp(min=1.0)
     r = differential_residuals(out["u"], out["V"], out["V_perturbed"], batch["JtQJ"], delta)
-    return (obj[..., None] * r.abs()).sum() / (6.0 * obj.sum().clamp(min=1.0))
+    return (obj[..., None] * r.abs()).sum() / (6.0 * n_obj)
 
 
-def lyrn_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig(), delta: float | None = None):
+def lyrn_loss(
+    out: dict,
+    batch: dict,
+    cfg: LossConfig = LossConfig(),
+    delta: float | None = None,
+    counts: torch.Tensor | None = None,
+):
     """(total, terms): ``terms`` holds the unweighted ``V, u, obj, noobj, diff`` means and the weighted
     ``reg`` and ``total`` (all detached). ``out`` comes from ``TrainStep``; ``V_perturbed`` (and
-    ``delta``) are needed only when ``cfg.lambda_diff > 0``."""
-    t = reg_terms(out, batch)
+    ``delta``) are needed only when ``cfg.lambda_diff > 0``. ``counts``: see ``reg_terms``."""
+    t = reg_terms(out, batch, counts)
     reg = (
         cfg.lambda_V * t["V"]
         + cfg.lambda_u * t["u"]
@@ -138,7 +163,7 @@ def lyrn_loss(out: dict, batch: dict, cfg: LossConfig = LossConfig(), delta: flo
             raise ValueError(
                 "lambda_diff > 0 needs the Siamese outputs: call TrainStep(model)(image, q, delta)"
             )
-        t["diff"] = diff_term(out, batch, delta)
+        t["diff"] = diff_term(out, batch, delta, counts)
         total = reg + cfg.lambda_diff * t["diff"]
     t["reg"], t["total"] = reg, total
     return total, {k: v.detach() for k, v in t.items()}

@@ -11,8 +11,11 @@ Exact resume: all randomness of epoch e (sample order, augmentation) comes from
 best score and reproduces the uninterrupted run (same threads, same device). The lr and the perturbation
 are functions of the epoch only.
 
-Multi-GPU: launched with ``torchrun`` (``WORLD_SIZE`` set), each rank trains on its slice of every
-epoch's order under DistributedDataParallel (NCCL on CUDA, gloo on CPU); rank 0 evaluates, logs and saves.
+Data parallel: launched with ``torchrun`` (``WORLD_SIZE`` set), W ranks train under
+DistributedDataParallel (NCCL on CUDA, gloo on CPU) on every W-th sample of each global batch of
+``batch_size`` samples, as one process would on the whole batch (``lyrn_train.distributed``); rank 0
+evaluates, logs and saves. ``precision`` "auto" runs the image path in bfloat16 on a CUDA device that has
+it (the head and L_diff stay float32, ``loss.TrainStep``) and everything in float32 on the CPU.
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ import torch
 
 from lyrn_runtime.errors import LyrnError
 from lyrn_train.dataset import Augment, LyrnDataset
+from lyrn_train.distributed import Dist
 from lyrn_train.evaluate import offline_metrics
-from lyrn_train.loss import LossConfig, TrainStep, delta_schedule, lyrn_loss
+from lyrn_train.loss import LossConfig, TrainStep, cell_counts, delta_schedule, lyrn_loss
 from lyrn_train.network import LyrnNet, load_pretrained_backbone, preset_from_dict, save_checkpoint
 from lyrn_train.presets import get_preset
 
@@ -41,6 +45,7 @@ from lyrn_train.presets import get_preset
 #: loader refuses a newer format than it knows
 CHECKPOINT_FORMAT = 1
 RESUME_KEYS = ("model", "optimizer", "epoch", "step", "best_score", "config")
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 @dataclass
@@ -57,6 +62,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2  # torch CPU threads
     device: str = "cpu"  # "cpu" or "cuda" / "cuda:N"
+    precision: str = "auto"  # of the image path: one of PRECISIONS (auto: bf16 on a CUDA device that has it)
     augment: bool = True
     max_minutes: float | None = None  # stop after the epoch that crosses this wall time
     max_samples_per_epoch: int | None = None
@@ -94,6 +100,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.batch_size must be >= 2 (batch norm), got {self.batch_size}")
         if not self.device.startswith(("cpu", "cuda")):
             raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         self.loss_config()  # validates lambda_diff
 
     def loss_config(self) -> LossConfig:
@@ -101,6 +109,14 @@ class TrainConfig:
 
     def lr_at(self, epoch: int) -> float:
         return self.lr * self.lr_gamma ** (epoch // self.lr_step_epochs)
+
+    def autocast_dtype(self, device: torch.device) -> torch.dtype | None:
+        """The image path's autocast type on ``device`` (None: float32)."""
+        if self.precision == "bf16":
+            return torch.bfloat16
+        if self.precision == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported():
+            return torch.bfloat16
+        return None
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -190,49 +206,6 @@ def load_model(path: str | os.PathLike, map_location="cpu") -> tuple[LyrnNet, di
     return load_weights(LyrnNet(preset), ck, path).eval(), ck
 
 
-class _Dist:
-    """Rank / world size and the wrapped training step (DDP when launched by torchrun)."""
-
-    def __init__(self, cfg: TrainConfig):
-        self.world = int(os.environ.get("WORLD_SIZE", "1"))
-        self.rank = int(os.environ.get("RANK", "0"))
-        self.device = torch.device(cfg.device)
-        if self.world > 1:
-            import torch.distributed as dist
-
-            if self.device.type == "cuda":
-                self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-                torch.cuda.set_device(self.device)
-            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    def wrap(self, step: TrainStep):
-        if self.world == 1:
-            return step
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        return DDP(step, device_ids=[self.device.index] if self.device.type == "cuda" else None)
-
-    def agree(self, flag: bool) -> bool:
-        """Rank 0's decision, on every rank."""
-        if self.world == 1:
-            return flag
-        import torch.distributed as dist
-
-        t = torch.tensor([int(flag)], device=self.device)
-        dist.broadcast(t, 0)
-        return bool(t.item())
-
-    def close(self) -> None:
-        if self.world > 1:
-            import torch.distributed as dist
-
-            dist.destroy_process_group()
-
-
 def build_model(cfg: TrainConfig) -> LyrnNet:
     torch.manual_seed(cfg.seed)
     model = LyrnNet(get_preset(cfg.preset))
@@ -306,33 +279,44 @@ def _rewrite_log(path: Path, last_epoch: int) -> None:
 
 
 # ----------------------------------------------------------------------------- one epoch
-def epoch_order(cfg: TrainConfig, n: int, epoch: int, rank: int = 0, world: int = 1):
-    """(order of sample indices for this rank, the epoch's Generator)."""
+def epoch_batches(cfg: TrainConfig, n: int, epoch: int, world: int = 1):
+    """(the epoch's global batches, each sorted sample indices, the epoch's Generator). Batch norm needs
+    two samples and every rank one, so a batch shorter than ``max(2, world)`` is left out."""
     rng = np.random.default_rng([cfg.seed, epoch])
     order = rng.permutation(n)
     if cfg.max_samples_per_epoch:
         order = order[: cfg.max_samples_per_epoch]
-    return order[rank::world], rng
+    batches = [np.sort(order[i : i + cfg.batch_size]) for i in range(0, len(order), cfg.batch_size)]
+    return [b for b in batches if len(b) >= max(2, world)], rng
 
 
-def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dist: _Dist, show: bool):
-    """One pass; returns (mean loss terms, optimiser steps done, samples seen)."""
-    order, rng = epoch_order(cfg, len(ds), epoch, dist.rank, dist.world)
+def _step(step_fn, opt, batch: dict, loss_cfg: LossConfig, delta: float, dist: Dist) -> dict:
+    """One optimiser step on this rank's part of a global batch; the global batch's loss terms."""
+    out = step_fn(batch["image"], batch["q"], delta if loss_cfg.lambda_diff > 0 else None, batch["ioc"] > 0)
+    counts = None if dist.world == 1 else dist.all_sum(cell_counts(batch))
+    total, terms = lyrn_loss(out, batch, loss_cfg, delta, counts)
+    opt.zero_grad(set_to_none=True)
+    (total if dist.world == 1 else total * dist.world).backward()  # DDP averages the ranks' gradients
+    opt.step()
+    if dist.world == 1:
+        return terms
+    summed = dist.all_sum(torch.stack(list(terms.values())))
+    return dict(zip(terms, summed, strict=True))
+
+
+def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dist: Dist, show: bool):
+    """One pass; returns (mean loss terms, optimiser steps done, samples seen by all ranks)."""
+    batches, rng = epoch_batches(cfg, len(ds), epoch, dist.world)
     loss_cfg, delta = cfg.loss_config(), delta_schedule(epoch)
     aug = Augment() if cfg.augment else None
-    batches = [order[i : i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
-    batches = [b for b in batches if len(b) >= 2]  # batch norm needs two samples
     sums, status = {}, [""]
     bar = click.progressbar(batches, label=f"epoch {epoch}", item_show_func=lambda _: status[0])
     with bar if show else contextlib.nullcontext(batches) as it:
         for idx in it:
-            batch = ds.batch(np.sort(idx), augment=aug, rng=rng, device=dist.device)
-            siamese = delta if loss_cfg.lambda_diff > 0 else None
-            out = step_fn(batch["image"], batch["q"], siamese, batch["ioc"] > 0)
-            total, terms = lyrn_loss(out, batch, loss_cfg, delta)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            opt.step()
+            rows = dist.rank_rows(len(idx))
+            draw = None if aug is None else aug.draw(rng, len(idx), ds.input_size).take(rows)
+            batch = ds.batch(idx[rows], augment=aug, device=dist.device, draw=draw)
+            terms = _step(step_fn, opt, batch, loss_cfg, delta, dist)
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
             status[0] = " ".join(f"{k} {float(v):.4f}" for k, v in terms.items())
@@ -357,7 +341,12 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
     """Train (or resume) to ``cfg.epochs`` or the time limit; returns this invocation's log rows."""
     t_start = time.monotonic()
     torch.set_num_threads(cfg.threads)
-    dist = _Dist(cfg)
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise click.ClickException(
+            f"--device {cfg.device}: torch {torch.__version__} sees no CUDA device (built for CUDA "
+            f"{torch.version.cuda}); train on the CPU with --device cpu"
+        )
+    dist = Dist(cfg.device)
     out = Path(cfg.out)
     model = build_model(cfg).to(dist.device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -373,7 +362,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
     val_ds = LyrnDataset(cfg.data, "val", preset=model.preset, max_samples=cfg.val_max_samples)
     if cfg.init and str(cfg.init).endswith(".onnx") and not resume:
         _recalibrate_from_data(model, train_ds, cfg, dist.device)
-    step_fn = dist.wrap(TrainStep(model))
+    step_fn = dist.wrap(TrainStep(model, cfg.autocast_dtype(dist.device)))
     rows = []
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.monotonic()
@@ -403,10 +392,11 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
                 "train": terms,
                 "val": metrics,
                 "best": best_now,
-                "samples": n_samples * dist.world,
+                "samples": n_samples,
+                "ranks": dist.world,
                 "seconds_train": t_train,
                 "seconds": time.monotonic() - t0,
-                "samples_per_s": n_samples * dist.world / max(t_train, 1e-9),
+                "samples_per_s": n_samples / max(t_train, 1e-9),
             }
             with open(out / "log.jsonl", "a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -508,6 +498,14 @@ def _default(name: str):
 )
 @click.option("--device", default=None, help=f"'cpu' or 'cuda[:N]' [default: {_default('device')}].")
 @click.option(
+    "--precision",
+    type=click.Choice(PRECISIONS),
+    default=None,
+    help="Arithmetic of the image path (backbone, FPN): auto = bfloat16 autocast on a CUDA device that has "
+    "it, float32 on the CPU; the head and L_diff are float32 always "
+    f"[default: {_default('precision')}].",
+)
+@click.option(
     "--pretrained",
     type=click.Path(exists=True, dir_okay=False),
     default=None,
@@ -575,7 +573,8 @@ def train_cmd(out, resume, overwrite, no_augment, **opts):
         for p in held:
             p.unlink(missing_ok=True)  # every rank of a distributed run gets here
     rows = train(cfg, resume=resume)
-    click.echo(checkpoint_report(Path(out), rows))
+    if int(os.environ.get("RANK", "0")) == 0:
+        click.echo(checkpoint_report(Path(out), rows))
 
 
 RUN_FILES = ("log.jsonl", "last.pt", "best.pt")
