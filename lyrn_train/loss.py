@@ -83,9 +83,10 @@ class TrainStep(nn.Module):
     when ``cells`` is None.
 
     ``autocast_dtype`` (e.g. ``torch.bfloat16``): the image path (backbone, FPN, the embedding) runs under
-    autocast in that type; the head, both Siamese branches and the loss stay float32, because the
-    finite difference ``V^(q + d e_i) - V^(q)`` at d = 3 mrad is below bfloat16's resolution of V.
-    Both branches share the embedding, so its rounding does not enter the difference."""
+    autocast in that type; the head, both Siamese branches and the loss stay float32. Both branches share
+    the embedding, so its rounding cancels in ``V^(q + d e_i) - V^(q)``; a bfloat16 head does not: on the
+    shipped edge model at d = 3 mrad the finite difference is off by 60 % of its size with the whole
+    forward in bfloat16 and by 0.9 % with the image path only (``benchmarks/precision_check.py``)."""
 
     def __init__(self, model, autocast_dtype: torch.dtype | None = None):
         super().__init__()
