@@ -4,14 +4,15 @@ A setting is ``field=value[,field=value]`` over the fields of ``policy.OrtOption
 (``spinning=false``, ``feed=binding``, ``threads=1``, ``pin_threads=true,spinning=false``); ``standard``
 stands for every single-field change from the defaults. Each setting gets its own ``Policy`` of the same
 model; all step the same frames in interleaved blocks (``interleave.interleaved``), so each setting's
-p50 / p99 over the default's is a ratio measured under the same load. The 1-minute load average is
-reported with them: absolute times on a loaded machine are not the machine's figures, the ratios are
-the finding.
+p50 / p99 over the default's is a ratio measured under the same load, next to the share of its steps
+that the scheduler preempted. The 1-minute load average is reported with them: absolute times on a
+loaded machine are not the machine's figures, the ratios are the finding.
 """
 
 from __future__ import annotations
 
 import os
+import resource
 import time
 from dataclasses import asdict, fields, replace
 
@@ -98,9 +99,11 @@ def run_compare(model, specs, imgs: list, qs: np.ndarray, threads: int, frames: 
 
     def stepper(policy):
         def step(i: int) -> dict:
+            c0 = resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw
             t = time.perf_counter()
             cmd = policy.step(imgs[i % len(imgs)], qs[i % len(qs)])
-            return {"end_to_end": time.perf_counter() - t, "inference": cmd.timings.get("inference", 0.0)}
+            return {"end_to_end": time.perf_counter() - t, "inference": cmd.timings.get("inference", 0.0),
+                    "preempted": float(resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw > c0)}
         return step
 
     per_block = max(1, frames // cfg.blocks)
@@ -108,7 +111,8 @@ def run_compare(model, specs, imgs: list, qs: np.ndarray, threads: int, frames: 
     rows = {}
     for n, (t, o) in settings.items():
         row = {"threads": t, "options": {k: getattr(v, "value", v) for k, v in asdict(o).items()},
-               **{k: pct_ms(times[n][k]) for k in KEYS}}
+               **{k: pct_ms(times[n][k]) for k in KEYS},
+               "preempted_steps": float(np.mean(np.concatenate(times[n]["preempted"])))}
         if n != BASELINE:
             row["ratio"] = {k: ratio(times[BASELINE][k], times[n][k], cfg) for k in KEYS}
         rows[n] = row
@@ -126,16 +130,18 @@ def format_compare(res: dict) -> str:
     lines = [
         f"interleaved comparison: {res['blocks']} blocks x {res['frames_per_block']} steps per setting, "
         f"{pace}; load (1 min) {ld['min']:.2f}-{ld['max']:.2f} on {res['cpus']} CPUs",
-        f"{'setting':34s} {'step p50':>8s} {'step p99':>8s} {'inf p50':>8s} {'inf p99':>8s}"
+        f"{'setting':34s} {'step p50':>8s} {'step p99':>8s} {'inf p50':>8s} {'inf p99':>8s} {'preempt':>7s}"
         f"   {'p50 ratio [' + lvl + ']':>20s}   {'p99 ratio [' + lvl + ']':>20s}",
     ]
     for n, r in res["settings"].items():
         e, i = r["end_to_end"], r["inference"]
-        cells = f"{n:34s} {e['p50']:8.3f} {e['p99']:8.3f} {i['p50']:8.3f} {i['p99']:8.3f}"
+        cells = (f"{n:34s} {e['p50']:8.3f} {e['p99']:8.3f} {i['p50']:8.3f} {i['p99']:8.3f} "
+                 f"{100 * r['preempted_steps']:6.0f}%")
         if "ratio" in r:
             x = r["ratio"]["end_to_end"]
             cells += "".join(f"   {x[q]['ratio']:5.2f} [{x[q]['lo']:5.2f}, {x[q]['hi']:5.2f}]  "
                              for q in ("p50", "p99"))
         lines.append(cells.rstrip())
-    lines.append("ratios < 1: faster than the default; absolute times depend on the load shown")
+    lines.append("ratios < 1: faster than the default; preempt: steps with an involuntary context switch; "
+                 "absolute times depend on the load shown")
     return "\n".join(lines)

@@ -52,6 +52,7 @@ def test_run_compare_rows_and_table(conv_model):
     assert res["frames_per_block"] == 2 and res["blocks"] == 2
     d, b = res["settings"]["default"], res["settings"]["feed=binding"]
     assert "ratio" not in d and d["end_to_end"]["n"] == 4 and b["options"]["feed"] == "binding"
+    assert 0.0 <= d["preempted_steps"] <= 1.0
     r = b["ratio"]["end_to_end"]["p99"]
     assert r["lo"] <= r["ratio"] <= r["hi"] and set(b["ratio"]) == {"end_to_end", "inference"}
     table = bench_compare.format_compare(res)
