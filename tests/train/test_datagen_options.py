@@ -393,3 +393,25 @@ def test_lyrn_datagen_profile_robust_is_seeded_and_self_describing(tmp_path):
     assert m["config"]["profile"] == "default" and np.all(c["n_instances"] == 0)
     assert m["config"]["scene"]["camera_perturb_pos"] == pytest.approx(0.01)
     assert np.all(c["camera_error"][:, 0] <= 1.5 + 1.0) and "lookalike_box" not in c  # + the jitter
+
+
+def test_the_lookalikes_shift_keeps_its_scenes():
+    """The shift and the training data share ``place_lookalikes``; the shift's scenes stay fixed: its
+    look-alikes (kind, handle, size, position to 1 um) for four seeds, against their golden hash."""
+    import hashlib
+
+    from lyrn_train.shifts import get_shift
+
+    s = get_shift("lookalikes").scene_factory()
+    try:
+        rows = []
+        for seed in range(4):
+            s.reset(seed, n_mugs=1 + seed % 4)
+            for h in s.lookalikes:
+                o, T = s.objects[h], s.object_pose(h)
+                rows.append([o.kind, o.handle, [round(v, 6) for v in o.size],
+                             [round(float(v), 6) for v in T[:2, 3]]])
+    finally:
+        s.close()
+    assert len(rows) == 9
+    assert hashlib.sha1(json.dumps(rows).encode()).hexdigest() == "f40fc8b5f6bdcde94ed4c64e6e7dcf5dc99cf166"
