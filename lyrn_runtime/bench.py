@@ -20,6 +20,7 @@ random-weight network of a preset and times it through ``run_bench``.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import time
@@ -153,10 +154,11 @@ def time_steps(policy, imgs: list, qs: np.ndarray, frames: int) -> tuple[dict, l
     return stages, kept, switches
 
 
-def tail_summary(stages: dict, switches: list[int]) -> dict:
+def tail_summary(stages: dict, switches: list[int], gc_collections: list[int]) -> dict:
     """Where the slowest 1 % of steps lose their time: each stage's mean excess (ms) over its median in
     those steps, the share of all steps and of those steps that were preempted (an involuntary context
-    switch), and the end-to-end percentiles of the steps that never were (None under 50 such steps)."""
+    switch), the end-to-end percentiles of the steps that never were (None under 50 such steps), and the
+    Python garbage collections per generation during the steps."""
     e2e = np.asarray(stages["end_to_end"])
     slow = e2e >= np.percentile(e2e, 99)
     sw = np.asarray(switches) > 0
@@ -166,6 +168,7 @@ def tail_summary(stages: dict, switches: list[int]) -> dict:
         "preempted_steps": float(sw.mean()),
         "preempted_slowest_1pct": float(sw[slow].mean()),
         "end_to_end_unpreempted": _pct(list(e2e[~sw])) if np.count_nonzero(~sw) >= 50 else None,
+        "gc_collections": list(gc_collections),
     }
 
 
@@ -226,8 +229,10 @@ def run_bench(
     policy = Policy.load(model, threads=threads)
     m = policy.meta
     imgs, qs, source = bench_frames(m, frame_scale, seed)
+    gc0 = [g["collections"] for g in gc.get_stats()]
     stages, kept, switches = time_steps(policy, imgs, qs, frames)
-    tail = tail_summary(stages, switches)
+    collections = [g["collections"] - c for g, c in zip(gc.get_stats(), gc0, strict=True)]
+    tail = tail_summary(stages, switches, collections)
     stages["undistort"] = time_undistort(imgs, frames)
     W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
     return {
@@ -314,7 +319,7 @@ def format_table(res: dict) -> str:
 
 
 def format_tail(t: dict) -> str:
-    """Two lines: the slowest 1 % of steps' excess per stage, and how many steps were preempted."""
+    """Two lines: the slowest 1 % of steps' excess per stage; preemption and garbage collections."""
     ex = t["slowest_1pct_excess_ms"]
     parts = ", ".join(f"{k} {v:+.2f}" for k, v in ex.items() if k != "end_to_end" and abs(v) >= 0.005)
     clean = t["end_to_end_unpreempted"]
@@ -322,7 +327,8 @@ def format_tail(t: dict) -> str:
              if clean else "")
     return (f"tail: the slowest 1% of steps take {ex['end_to_end']:+.2f} ms over the median ({parts})\n"
             f"preempted (an involuntary context switch): {100 * t['preempted_steps']:.0f}% of steps, "
-            f"{100 * t['preempted_slowest_1pct']:.0f}% of the slowest 1%{clean}")
+            f"{100 * t['preempted_slowest_1pct']:.0f}% of the slowest 1%{clean}; "
+            f"Python garbage collections per generation {t['gc_collections']}")
 
 
 def bench_options(f: Callable) -> Callable:

@@ -89,9 +89,9 @@ def test_tail_summary_finds_the_stage_of_the_slow_steps():
     stages["inference"][:2] = [12e-3, 12e-3]  # two slow steps, both in inference
     stages["end_to_end"] = [a + b for a, b in zip(stages["preprocess"], stages["inference"], strict=True)]
     switches = [1, 1] + [0] * (n - 2)
-    t = bench.tail_summary(stages, switches)
+    t = bench.tail_summary(stages, switches, [3, 0, 0])
     ex = t["slowest_1pct_excess_ms"]
     assert ex["inference"] == pytest.approx(10.0) and ex["preprocess"] == pytest.approx(0.0)
     assert t["preempted_steps"] == pytest.approx(0.01) and t["preempted_slowest_1pct"] == 1.0
     assert t["end_to_end_unpreempted"]["p99"] == pytest.approx(3.0)
-    assert "inference +10.00" in bench.format_tail(t)
+    assert "inference +10.00" in bench.format_tail(t) and "generation [3, 0, 0]" in bench.format_tail(t)
