@@ -1,0 +1,118 @@
+"""lyrn pipeline: recipes parse into the model card's command lines, the tiny recipe runs end to end, a
+rerun skips what is made, an interrupted stage resumes, and an edited stage is refused in its old folder."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+pytest.importorskip("pybullet")
+
+from lyrn_runtime.cli import main  # noqa: E402
+from lyrn_train.pipeline import (  # noqa: E402
+    RecipeError,
+    RunSettings,
+    parse_recipe,
+    plan,
+    run_pipeline,
+)
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+
+
+def _commands(recipe, out="runs/x", **settings):
+    rows = plan(parse_recipe(RECIPES / recipe), out, RunSettings(**settings))
+    return {r["stage"]: r["command"] for r in rows}
+
+
+def test_edge_recipe_is_the_model_cards_command_list():
+    c = _commands("edge.toml", "runs/edge")
+    assert c["data"] == ("lyrn datagen --preset edge --scenes 4000 --samples-per-scene 5 --seed 0 "
+                         "--workers 2 --out runs/edge/data")
+    assert c["edge-r0"] == ("lyrn train --preset edge --data runs/edge/data --epochs 10 --lr-step 7 "
+                            "--lambda-diff 0.1 --seed 0 --threads 2 --out runs/edge/edge-r0")
+    assert [s for s in c if s.startswith("dagger-")] == ["dagger-1", "dagger-2", "dagger-3", "dagger-4"]
+    assert "--max-time 12 --mugs 1 4 --move-prob 1.0 --seed 3" in c["dagger-4"]
+    assert ("--epochs 3 --lr 0.0003 --lr-step 2 --lambda-diff 0.1 --seed 0 --data runs/edge/data "
+            "--data runs/edge/dagger-1 --data runs/edge/dagger-2 --data runs/edge/dagger-3 "
+            "--data runs/edge/dagger-4 --init runs/edge/edge-dagger3/best.pt") in c["edge-dagger4"]
+    assert c["lyrn-edge"].startswith("lyrn export --int8 --calib-data runs/edge/data")
+    assert c["oracle-table3"].startswith("lyrn evaluate closed-loop --oracle --protocol table3 --workers 2")
+    assert list(c)[-5:] == ["table1", "table3", "dynamic", "oracle-table3", "bench"]
+    assert not parse_recipe(RECIPES / "edge.toml").requires_gpu
+
+
+def test_paper_recipe_needs_a_gpu_and_the_executor_reaches_every_parallel_stage(tmp_path):
+    paper = parse_recipe(RECIPES / "paper.toml")
+    assert paper.requires_gpu and paper.defaults["device"] == "cuda"
+    import torch
+
+    if not torch.cuda.is_available():
+        with pytest.raises(RecipeError, match="needs a GPU"):
+            run_pipeline(paper, tmp_path)
+        assert not any(tmp_path.iterdir())
+    c = _commands("paper.toml", executor="ray", address="auto", workers=64, device="cpu")
+    for stage in ("data", "dagger-1", "table3"):
+        assert "--workers 64 --executor ray --address auto" in c[stage], stage
+    assert "--device cpu" in c["paper-r0"] and "--executor" not in c["paper-r0"]
+
+
+def _recipe(tmp_path, body, head='[recipe]\nname = "t"\n'):
+    p = tmp_path / "r.toml"
+    p.write_text(head + body)
+    return p
+
+
+@pytest.mark.parametrize("body, message", [
+    ('[[stage]]\nname = "a"\nrun = "datagen"\nscenez = 3\n', "no option 'scenez'"),
+    ('[[stage]]\nname = "a"\nrun = "datagen"\nout = "x"\n', "where the pipeline writes"),
+    ('[[stage]]\nname = "a"\nrun = "dance"\n', "the pipeline runs"),
+    ('[[stage]]\nname = "a"\nrun = "train"\ndata = ["@b"]\n', "'@b' names no earlier stage"),
+    ('[[stage]]\nname = "a"\nrun = "datagen"\n[[stage]]\nname = "a"\nrun = "datagen"\n', "comes earlier"),
+    ('[[stage]]\nname = "a"\nrun = "train"\nuse = "ft"\n', "use = 'ft'"),
+    ('[defaults]\nepochs = 3\n[[stage]]\nname = "a"\nrun = "datagen"\n', "execution settings"),
+    ('[stages]\n', "unknown table"),
+])
+def test_recipe_errors_name_the_stage_and_the_key(tmp_path, body, message):
+    with pytest.raises(RecipeError, match=message):
+        parse_recipe(_recipe(tmp_path, body))
+
+
+def _run(recipe, out, *extra):
+    r = CliRunner().invoke(main, ["pipeline", str(recipe), "--out", str(out), *extra])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    return json.loads((Path(out) / "pipeline.json").read_text())
+
+
+def test_tiny_recipe_runs_skips_resumes_and_refuses_an_edited_stage(tmp_path):
+    recipe = tmp_path / "tiny.toml"
+    shutil.copy(RECIPES / "tiny.toml", recipe)
+    out = tmp_path / "run"
+    first = _run(recipe, out)
+    assert first["complete"] and [s["status"] for s in first["stages"]] == ["ran"] * 8
+    for s in first["stages"]:
+        rec = json.loads((out / s["stage"] / "stage.json").read_text())
+        assert rec["complete"] and rec["digest"] == s["digest"] and rec["command"].startswith("lyrn ")
+    assert (out / "r1-onnx" / "model.onnx").is_file() and (out / "faults" / "result.md").is_file()
+    assert first["stages"][0]["result"]["samples"] == 20
+
+    again = _run(recipe, out)
+    assert [s["status"] for s in again["stages"]] == ["skipped"] * 8
+    assert [s["digest"] for s in again["stages"]] == [s["digest"] for s in first["stages"]]
+
+    # an interrupted fine-tune resumes from its last.pt; the stages after it are still current
+    rec_path = out / "r1" / "stage.json"
+    rec = json.loads(rec_path.read_text())
+    rec_path.write_text(json.dumps({**rec, "complete": False}))
+    resumed = _run(recipe, out)
+    assert [s["status"] for s in resumed["stages"]].count("ran") == 1
+    assert json.loads(rec_path.read_text())["argv"][:2] == ["train", "--resume"]
+
+    # an edited stage does not overwrite the folder of its old config
+    recipe.write_text(recipe.read_text().replace("max-time = 0.5", "max-time = 0.6"))
+    r = CliRunner().invoke(main, ["pipeline", str(recipe), "--out", str(out)])
+    assert r.exit_code == 1 and "holds another config of stage 'faults'" in r.output
+    part = _run(recipe, tmp_path / "part", "--until", "data")
+    assert [s["status"] for s in part["stages"]] == ["ran"] and not part["complete"]
