@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml lyrn_runtime/_ap.c
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned to the CPU wheel, so no extra resolves it to a CUDA build
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[sim,calibrate,train,dev]'
+	$(BIN)/python -m pip install -q -e '.[sim,calibrate,train,dev,cluster]'
 	touch $(STAMP)
 
 venv: $(STAMP)
