@@ -79,7 +79,7 @@ class ControlState:
                 v_mean, qd_mean = np.mean(self.dwell, axis=0)
                 if v_mean < cfg.v_settle and qd_mean < cfg.qd_dwell:
                     reason = (f"dwelt: mean V {v_mean:.2g} < {cfg.v_settle:g} and mean max|qd| "
-                              f"{qd_mean:.2g} < {cfg.qd_dwell:g} rad/s over {cfg.k_dwell} frames")
+                              f"{qd_mean:.3f} < {cfg.qd_dwell:g} rad/s over {cfg.k_dwell} frames")
                     return self._converged(u_hat, clf, reason, **kw)
         self.qd_prev = qd
         return Command(qd=qd, clf=clf, status=Status.TRACKING, u_hat=u_hat, **kw)

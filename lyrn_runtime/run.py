@@ -212,6 +212,7 @@ def run_robot(
     from lyrn_runtime.camera import OpenCVCamera
     from lyrn_runtime.policy import Policy
     from lyrn_runtime.robot import connect, parse_url
+    from lyrn_runtime.undistort import Undistorter
 
     kind = GripperKind(gripper)
     url = parse_url(robot)  # RobotURLError (one line in the CLI) before anything connects
@@ -219,7 +220,10 @@ def run_robot(
     policy = Policy.load(model, threads=threads, control=None)
     check_crop(policy.meta, calib)
     with ExitStack() as stack:
-        cam = OpenCVCamera(camera)
+        # frames at the calibrated size, undistorted by a remap built once (lyrn_runtime/undistort.py):
+        # the network was trained on the pinhole view the calibration's K describes
+        w, h = calib.image_size
+        cam = OpenCVCamera(camera, width=w, height=h, undistort=Undistorter.from_calibration(calib))
         stack.callback(cam.close)
         grip = None
         if kind is GripperKind.ROBOTIQ:

@@ -104,8 +104,11 @@ def arm(monkeypatch):
 class Camera:
     """A new frame (its pixels counting) on every read, stamped with ``time.monotonic()``."""
 
+    opened: list = []  # (args, kwargs) of every construction
+
     def __init__(self, *a, **k):
         self.n = 0
+        Camera.opened.append((a, k))
 
     def read(self):
         self.n += 1
@@ -269,3 +272,16 @@ def test_a_dashboard_that_does_not_answer_closes_rtde(arm, monkeypatch):
         connect("ur-rtde://10.0.0.9")
     assert arm.calls[-3:] == ["stopScript", "control.disconnect", "receive.disconnect"]
     assert not any(isinstance(c, tuple) and c[0] == "setWatchdog" for c in arm.calls)
+
+
+def test_real_frames_are_opened_at_the_calibrated_size_and_undistorted(rig, arm):
+    from lyrn_runtime.calibration_file import load
+    from lyrn_runtime.undistort import Undistorter
+
+    Camera.opened.clear()
+    r = _invoke([*rig, "--gripper", "none"])
+    assert r.exit_code == 0, r.output
+    (_, kw), = Camera.opened
+    calib = load(DEFAULT_PATH)
+    assert (kw["width"], kw["height"]) == tuple(calib.image_size)
+    assert isinstance(kw["undistort"], Undistorter)
