@@ -92,7 +92,8 @@ def evaluate_closed_loop(
     sink = None if progress else open("/dev/null", "w")
     label = protocol.name if protocol.shift is None else f"{protocol.name}, shift {protocol.shift}"
     with click.progressbar(length=len(trs), label=f"closed loop ({label})", file=sink, show_pos=True) as bar:
-        with run_unordered(executor, _init, args, _run_one, [asdict(t) for t in trs]) as it:
+        files = () if model is None else (model,)
+        with run_unordered(executor, _init, args, _run_one, [asdict(t) for t in trs], files) as it:
             quiet_tty = progress and not sys.stdout.isatty()
             for r in it:
                 results.append(r)

@@ -82,6 +82,9 @@ class DaggerConfig(ShardedConfig):
     move_distance: tuple = (0.10, 0.20)  # m
     move_time: tuple = (0.4, 1.6)  # s after the start
 
+    def input_files(self) -> tuple:
+        return (self.model,)
+
     def to_dict(self) -> dict:
         d = super().to_dict()
         if self.move_prob == 0.0:  # without moves the move fields stay out of the digest (stable digests)

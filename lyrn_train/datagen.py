@@ -103,6 +103,10 @@ class ShardedConfig:
     def k_max(self) -> int:
         return self.mugs[1]
 
+    def input_files(self) -> tuple:
+        """Files the samplers read (an executor ships them to workers that lack them)."""
+        return ()
+
     @property
     def n_shards(self) -> int:
         return -(-self.scenes // self.scenes_per_shard)
@@ -532,7 +536,8 @@ def generate(
         item_show_func=lambda r: r,
     ) as bar:
         bar.update(sum(len(shard_scenes(cfg, i)) for i in done))
-        with run_unordered(executor, _worker_init, (sampler_cls, cfg), _worker_shard, todo) as results:
+        init, files = (sampler_cls, cfg), cfg.input_files()
+        with run_unordered(executor, _worker_init, init, _worker_shard, todo, files) as results:
             for i, n, data in results:
                 atomic_write_bytes(out / shard_name(i), data)
                 done[i] = n

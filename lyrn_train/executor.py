@@ -10,17 +10,21 @@ index, so the executor and the number of workers never change a result, only whe
 - ``ray``: one Ray actor per worker (1 CPU each); ``address`` names the cluster (``"auto"`` for a
   local ``ray start --head``, ``"ray://HOST:10001"`` for a remote head), else ``RAY_ADDRESS`` or a
   Ray instance started here. An instance that is already initialised in this process is used as it is.
-  Each node needs this lyrn installed (``pip install 'lyrn[cluster]'``); results travel back through
-  the object store, so no shared file system is needed.
+  Each node needs this lyrn installed (``pip install 'lyrn[cluster]'``). No shared file system is
+  needed: the input files a job names (``files``, e.g. the ONNX model a DAgger or evaluation worker
+  loads) travel through the object store and are written where a worker node lacks them (at the same
+  path, relative to the worker's directory when relative), and results travel back the same way.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import multiprocessing as mp
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import click
 
@@ -55,13 +59,16 @@ class Executor(ABC):
         return self.cfg.workers
 
     @abstractmethod
-    def imap_unordered(self, init: Callable, init_args: tuple, fn: Callable, items: Iterable) -> Iterator:
-        """``fn(item)`` for every item, each worker set up by ``init(*init_args)``, in completion order.
-        Closing the iterator (``contextlib.closing``) stops the workers."""
+    def imap_unordered(
+        self, init: Callable, init_args: tuple, fn: Callable, items: Iterable, files: tuple = ()
+    ) -> Iterator:
+        """``fn(item)`` for every item, each worker set up by ``init(*init_args)``, in completion order;
+        ``files``: paths the workers read (they exist here). Closing the iterator
+        (``contextlib.closing``) stops the workers."""
 
 
 class PoolExecutor(Executor):
-    def imap_unordered(self, init, init_args, fn, items):
+    def imap_unordered(self, init, init_args, fn, items, files=()):
         items = list(items)
         if self.workers <= 1:
             init(*init_args)
@@ -69,22 +76,38 @@ class PoolExecutor(Executor):
                 yield fn(item)
             return
         pool = mp.get_context("fork").Pool(self.workers, initializer=init, initargs=init_args)
+        finished = False
         try:
             yield from pool.imap_unordered(fn, items)
+            finished = True
         finally:
-            pool.terminate()
+            pool.close() if finished else pool.terminate()  # workers exit on their own once done
             pool.join()
 
 
 class _RayWorker:
-    """A Ray actor's body: the job's worker state, then ``fn`` per item."""
+    """A Ray actor's body: the job's input files, its worker state, then ``fn`` per item."""
 
-    def __init__(self, init, init_args, fn):
+    def __init__(self, init, init_args, fn, files: dict):
+        import ray
+
+        for path, ref in files.items():
+            _materialize(Path(path), ray.get(ref))
         init(*init_args)
         self.fn = fn
 
     def run(self, item):
         return self.fn(item)
+
+
+def _materialize(path: Path, data: bytes) -> None:
+    """Make ``path`` hold ``data`` (left alone when it does already)."""
+    if path.is_file() and hashlib.sha256(path.read_bytes()).digest() == hashlib.sha256(data).digest():
+        return
+    from lyrn_runtime.atomic import atomic_write_bytes
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, data)
 
 
 def import_ray():
@@ -99,14 +122,15 @@ def import_ray():
 
 
 class RayExecutor(Executor):
-    def imap_unordered(self, init, init_args, fn, items):
+    def imap_unordered(self, init, init_args, fn, items, files=()):
         ray = import_ray()
         from ray.util import ActorPool
 
         if not ray.is_initialized():
             ray.init(address=self.cfg.address, include_dashboard=False, log_to_driver=False)
+        blobs = {str(p): ray.put(Path(p).read_bytes()) for p in files}
         worker = ray.remote(num_cpus=1)(_RayWorker)
-        actors = [worker.remote(init, init_args, fn) for _ in range(self.workers)]
+        actors = [worker.remote(init, init_args, fn, blobs) for _ in range(self.workers)]
         try:
             yield from ActorPool(actors).map_unordered(lambda a, item: a.run.remote(item), list(items))
         finally:
@@ -121,10 +145,10 @@ def make_executor(cfg: ExecutorConfig | None = None, workers: int | None = None)
     return RayExecutor(cfg) if cfg.kind == "ray" else PoolExecutor(cfg)
 
 
-def run_unordered(executor: Executor, init, init_args, fn, items) -> contextlib.closing:
+def run_unordered(executor: Executor, init, init_args, fn, items, files: tuple = ()) -> contextlib.closing:
     """``contextlib.closing(executor.imap_unordered(...))``: a ``with`` block that stops the workers on
     any exit."""
-    return contextlib.closing(executor.imap_unordered(init, init_args, fn, items))
+    return contextlib.closing(executor.imap_unordered(init, init_args, fn, items, files))
 
 
 def executor_options(f):

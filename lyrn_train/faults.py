@@ -176,7 +176,7 @@ def run_campaign(model: str, cfg: CampaignConfig, workers: int = 1, progress: bo
     results: list[dict] = []
     sink = None if progress else open("/dev/null", "w")
     with click.progressbar(length=len(plan), label="fault campaign", file=sink, show_pos=True) as bar:
-        with run_unordered(executor, _init, (model, cfg.max_time), _run_one, args) as it:
+        with run_unordered(executor, _init, (model, cfg.max_time), _run_one, args, (model,)) as it:
             for r in it:
                 results.append(r)
                 bar.update(1)

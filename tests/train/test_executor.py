@@ -126,3 +126,21 @@ def test_ray_fault_campaign_gives_the_pools_per_trajectory_results(ray_local, ti
     pool = run_campaign(str(tiny_onnx), cfg, progress=False, executor=make_executor(workers=2))
     ray = run_campaign(str(tiny_onnx), cfg, progress=False, executor=ray_local)
     assert _outcomes(pool) == _outcomes(ray)
+
+
+def _read(path):
+    _SEEN.append(open(path, "rb").read())
+
+
+def test_ray_workers_get_the_input_files_they_lack(ray_local, tmp_path, monkeypatch):
+    import ray
+
+    from lyrn_train.executor import _RayWorker
+
+    monkeypatch.chdir(tmp_path)  # a worker node's directory, without the driver's files
+    _SEEN.clear()
+    w = _RayWorker(_read, ("runs/m.onnx",), _square, {"runs/m.onnx": ray.put(b"model bytes")})
+    assert _SEEN == [b"model bytes"] and w.run(3) == 9
+    (tmp_path / "runs" / "m.onnx").write_bytes(b"stale")
+    _RayWorker(_read, ("runs/m.onnx",), _square, {"runs/m.onnx": ray.put(b"model bytes")})
+    assert _SEEN[-1] == b"model bytes"
