@@ -22,7 +22,7 @@ from lyrn_train.train import TrainConfig, load_model, read_checkpoint, train
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available(), reason="torch without distributed")
 
 ARGS = dict(preset="tiny", epochs=2, batch_size=8, lr_step_epochs=1, seed=3, threads=1)
-#: Measured, 2 gloo ranks against 1 process (this CPU): one step's loss terms agree to 1.5e-6 relative and
+#: Measured, 2 gloo ranks against 1 process (this CPU): one step's loss terms agree to 2e-6 relative and
 #: its gradient to 1.8e-4 (relative norm). The gradient differs by more than rounding because the L1 terms'
 #: signs flip on residuals within rounding of zero; Adam then moves such near-zero-gradient weights by
 #: +-lr, so the curves drift apart slowly: epoch means 6e-4 relative after 4 steps, 2.5e-3 after 12.
