@@ -1,6 +1,9 @@
-"""Interleaved timing: several settings timed in one run, in alternating blocks (A B C, B C A, C A B, ...),
-so that a change of machine load during the run reaches every setting alike and the ratios between
-settings survive it where absolute times do not. Ratios come with a paired bootstrap over blocks."""
+"""Interleaved timing: several settings timed in one run, in alternating blocks, so that a change of machine
+load during the run reaches every setting alike and the ratios between settings survive it where absolute
+times do not. The order of the settings in successive rounds follows a Williams design (each setting
+first, last and right after each other setting equally often), so no setting always inherits the state
+the same predecessor leaves (its parked or spinning threads, the caches). Ratios come with a paired
+bootstrap over blocks."""
 
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ import numpy as np
 class InterleaveConfig:
     """How ``interleaved`` alternates the settings and how ``ratio`` bounds their ratios."""
 
-    blocks: int = 20  # blocks per setting; block b runs the settings in an order rotated by b
+    blocks: int = 20  # blocks per setting; round b runs each setting once, in williams_orders' row b
     warmup: int = 5  # untimed calls at the start of each block (parked threads wake, caches refill)
     settle: float = 0.02  # s of sleep before each block, so the previous setting's spinning threads park
     period: float = 0.0  # s from one call's start to the next within a block; 0 = back to back
@@ -36,6 +39,20 @@ class InterleaveConfig:
             raise ValueError(f"level must be in [0.5, 1), got {self.level}")
 
 
+def williams_orders(n: int) -> list[list[int]]:
+    """Orders of ``n`` settings, one per round (``n`` rounds, ``2n`` when ``n`` is odd), in which every
+    setting holds each position, and follows every other setting, equally often."""
+    first, lo, hi = [0], 1, n - 1
+    while len(first) < n:
+        first.append(lo)
+        lo += 1
+        if len(first) < n:
+            first.append(hi)
+            hi -= 1
+    rows = [[(x + i) % n for x in first] for i in range(n)]
+    return rows + ([row[::-1] for row in rows] if n % 2 else [])
+
+
 def interleaved(fns: Mapping[str, Callable[[int], Mapping[str, float]]], per_block: int,
                 cfg: InterleaveConfig = InterleaveConfig()) -> tuple[dict, dict]:
     """Call each ``fns[name](i)`` (i = 0, 1, ...: the call's index in that setting; it returns named
@@ -43,11 +60,12 @@ def interleaved(fns: Mapping[str, Callable[[int], Mapping[str, float]]], per_blo
     ``(times, load)``: ``times[name][key]`` is a list of one (per_block,) array per block, and ``load``
     the 1-minute load average at the start, the end and its min / max over the blocks."""
     names = list(fns)
+    orders = williams_orders(len(names))
     times: dict[str, dict[str, list[np.ndarray]]] = {n: {} for n in names}
     calls = dict.fromkeys(names, 0)
     loads = [os.getloadavg()[0]]
     for b in range(cfg.blocks):
-        for n in names[b % len(names):] + names[: b % len(names)]:
+        for n in (names[k] for k in orders[b % len(orders)]):
             time.sleep(cfg.settle)
             rows = []
             t_next = time.monotonic()

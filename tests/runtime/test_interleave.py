@@ -1,16 +1,28 @@
-"""Interleaved timing: the rotation of the settings, pacing, pooled percentiles and paired ratios."""
+"""Interleaved timing: the Williams order of the settings, pacing, pooled percentiles and paired ratios."""
 
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
 
+from lyrn_runtime import interleave
 from lyrn_runtime.interleave import InterleaveConfig, interleaved, pct_ms, ratio
 
 FAST = InterleaveConfig(blocks=3, warmup=1, settle=0.0, bootstrap=20)
 
 
-def test_blocks_rotate_the_settings_and_skip_the_warmup():
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 8, 9])
+def test_williams_orders_balance_positions_and_predecessors(n):
+    rows = interleave.williams_orders(n)
+    assert len(rows) == (2 * n if n % 2 else n) and all(sorted(r) == list(range(n)) for r in rows)
+    for pos in range(n):  # each setting in each position equally often
+        assert len({sum(r[pos] == s for r in rows) for s in range(n)}) == 1
+    pairs = Counter((r[i], r[i + 1]) for r in rows for i in range(n - 1))
+    assert n == 1 or (len(pairs) == n * (n - 1) and len(set(pairs.values())) == 1)
+
+
+def test_blocks_follow_the_williams_orders_and_skip_the_warmup():
     order = []
 
     def fn(name):
@@ -21,7 +33,8 @@ def test_blocks_rotate_the_settings_and_skip_the_warmup():
 
     times, load = interleaved({"a": fn("a"), "b": fn("b"), "c": fn("c")}, per_block=2, cfg=FAST)
     firsts = [order[k][0] for k in range(0, len(order), 3)]  # each block: 1 warm-up + 2 timed calls
-    assert firsts == ["a", "b", "c", "b", "c", "a", "c", "a", "b"]
+    names = "abc"
+    assert firsts == [names[k] for row in interleave.williams_orders(3)[:3] for k in row]
     assert [len(b) for b in times["a"]["t"]] == [2, 2, 2]
     np.testing.assert_allclose(times["a"]["t"][0], [2e-3, 3e-3])  # call 0 was the warm-up
     assert load["min"] <= load["max"] and set(load) == {"start", "end", "min", "max"}
