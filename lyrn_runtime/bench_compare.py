@@ -22,6 +22,9 @@ from lyrn_runtime.interleave import InterleaveConfig, interleaved, pct_ms, ratio
 
 BASELINE = "default"
 STANDARD = "standard"
+#: the value ``standard`` tries for each integer field at its default (a short spin window, a backoff, a
+#: dynamic block base)
+PROBES = {"spin_us": (-1, 200), "spin_backoff": (1, 8), "block_base": (0, 4)}
 #: the per-step durations compared (``Command.timings`` keys, and the whole step)
 KEYS = ("end_to_end", "inference")
 
@@ -71,8 +74,9 @@ def standard_settings(threads: int) -> list[str]:
             out.append(f"{f.name}={str(not v).lower()}")
         elif isinstance(v, Feed):
             out += [f"{f.name}={x.value}" for x in Feed if x != v]
-        elif f.name == "block_base":
-            out.append(f"block_base={4 if v == 0 else 0}")
+        elif f.name in PROBES:
+            default, probe = PROBES[f.name]
+            out.append(f"{f.name}={probe if v == default else default}")
     return out + (["threads=1"] if threads > 1 else [])
 
 

@@ -78,6 +78,9 @@ class OrtOptions:
     ``lyrn bench --compare`` measures each against these defaults in one interleaved run."""
 
     spinning: bool = True  # intra-op workers spin between operators instead of sleeping
+    spin_us: int = -1  # us a worker spins before it sleeps; -1 = onnxruntime's spin count
+    spin_backoff: int = 1  # max pause doubling between a spinning worker's polls (a power of two)
+    stop_spinning: bool = False  # workers stop spinning as soon as a run ends (force_spinning_stop)
     mem_pattern: bool = True  # reuse the first run's memory plan (SessionOptions.enable_mem_pattern)
     pin_threads: bool = False  # pin the intra-op workers to the 2nd, 3rd, ... allowed CPU (thread_affinities)
     block_base: int = 0  # onnxruntime's dynamic_block_base (work split into shrinking blocks); 0 = off
@@ -87,6 +90,11 @@ class OrtOptions:
     def __post_init__(self):
         if not 0 <= int(self.block_base) <= 64:
             raise ValueError(f"block_base must be in [0, 64], got {self.block_base}")
+        if not -1 <= int(self.spin_us) <= 10**6:
+            raise ValueError(f"spin_us must be -1 or in [0, 1e6] us, got {self.spin_us}")
+        b = int(self.spin_backoff)
+        if not 1 <= b <= 1024 or b & (b - 1):
+            raise ValueError(f"spin_backoff must be a power of two in [1, 1024], got {self.spin_backoff}")
         object.__setattr__(self, "feed", Feed(self.feed))
 
 
@@ -117,6 +125,12 @@ def make_session_options(threads: int, options: OrtOptions | None = None):
     so.enable_cpu_mem_arena = True
     so.log_severity_level = 3
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if o.spinning else "0")
+    if o.spin_us >= 0:
+        so.add_session_config_entry("session.intra_op.spin_duration_us", str(int(o.spin_us)))
+    if o.spin_backoff > 1:
+        so.add_session_config_entry("session.intra_op.spin_backoff_max", str(int(o.spin_backoff)))
+    if o.stop_spinning:
+        so.add_session_config_entry("session.force_spinning_stop", "1")
     if o.parallel:
         so.add_session_config_entry("session.inter_op.allow_spinning", "1" if o.spinning else "0")
     if o.pin_threads and threads > 1:

@@ -16,6 +16,13 @@ def test_options_map_to_onnxruntime_entries():
     assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert so.get_session_config_entry("session.dynamic_block_base") == "4"
     assert not so.enable_mem_pattern and so.inter_op_num_threads == 2
+    so = make_session_options(2, OrtOptions(spin_us=200, spin_backoff=8, stop_spinning=True))
+    assert so.get_session_config_entry("session.intra_op.spin_duration_us") == "200"
+    assert so.get_session_config_entry("session.intra_op.spin_backoff_max") == "8"
+    assert so.get_session_config_entry("session.force_spinning_stop") == "1"
+    for bad, msg in ((dict(spin_us=-2), "spin_us"), (dict(spin_backoff=3), "power of two")):
+        with pytest.raises(ValueError, match=msg):
+            OrtOptions(**bad)
     with pytest.raises(ValueError, match="threads"):
         make_session_options(0)
     with pytest.raises(ValueError, match="block_base"):
