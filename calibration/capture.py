@@ -27,7 +27,7 @@ from calibration.sim_rig import (
     perturb_pose,
     sim_control,
 )
-from calibration.solve import FLANGE, TABLE
+from calibration.views import FLANGE, TABLE
 
 
 def capture_robot(

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from calibration.board import BoardConfig, BoardDetector
-from calibration.solve import FLANGE, TABLE, View
+from calibration.views import FLANGE, TABLE, View
 from lyrn_runtime.atomic import atomic_write_text
 
 

@@ -15,7 +15,7 @@ from calibration.board import BoardConfig, corners_3d, outline_3d, render_board
 from calibration.capture_dir import CaptureWriter
 from calibration.io import Calibration
 from calibration.planning import PlanConfig, plan_views, table_board_poses
-from calibration.solve import FLANGE, TABLE
+from calibration.views import FLANGE, TABLE
 from lyrn_runtime.kinematics import forward_kinematics
 from lyrn_runtime.se3 import rotvec_to_matrix
 
