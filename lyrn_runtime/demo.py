@@ -47,7 +47,7 @@ def describe_video(path: Path) -> str:
     """``"960x532 px, VP9 (vp09), 131 frames at 25 fps"`` of an mp4 written here."""
     import cv2
 
-    from lyrn_runtime.overlay import video_codec
+    from lyrn_runtime.video import video_codec
 
     cap = cv2.VideoCapture(str(path))
     w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))

@@ -12,15 +12,13 @@ Each frame shows, at a glance (``VideoOverlay.compose``):
   as what they are, drawn in red) and max_i |qd_i| of the command (rad/s, linear axis).
 Frames are composed when written, so the time axis is the whole run's from the first frame on.
 
-Video: H.264 (``avc1``) when OpenCV's FFmpeg has an encoder for it, else VP9 in MP4 (plays in current
-browsers), else MPEG-4 part 2 (``mp4v``, which most browsers do not play) with a note on stderr.
+Video: the first codec of ``video.CODECS`` this OpenCV writes (H.264, else VP9, else ``mp4v`` with a
+note on stderr).
 """
 
 from __future__ import annotations
 
-import functools
 import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +27,7 @@ import click
 import numpy as np
 
 from lyrn_runtime.command import Status, recovery_phase
+from lyrn_runtime.video import CODECS, video_codec
 
 PALETTE = [
     (60, 180, 75),
@@ -51,9 +50,6 @@ STATUS_COLOUR = {
 #: The symmetric-log V axis is linear within +-V_LINEAR (dimensionless cLf value): the network's V near a
 #: converged reach is noise of a few 1e-4 around 0, drawn as a small band around the zero line.
 V_LINEAR = 1e-4
-#: Codecs tried in order: (fourcc, name, browsers play it).
-CODECS = (("avc1", "H.264", True), ("H264", "H.264", True), ("vp09", "VP9", True), ("mp4v", "MPEG-4 part 2",
-                                                                                       False))
 FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
 
 
@@ -61,39 +57,6 @@ def symlog(v: np.ndarray | float, lin: float = V_LINEAR) -> np.ndarray:
     """``sign(v) log10(1 + |v| / lin)``: monotone, odd, linear near 0, logarithmic far from it."""
     v = np.asarray(v, float)
     return np.sign(v) * np.log10(1.0 + np.abs(v) / lin)
-
-
-@functools.lru_cache(maxsize=1)
-def video_codec() -> tuple[str, str, bool]:
-    """The first of ``CODECS`` that this OpenCV can write into an .mp4 (probed once, FFmpeg's log muted)."""
-    import cv2
-
-    with tempfile.TemporaryDirectory() as d:
-        for fourcc, name, web in CODECS:
-            path = str(Path(d) / f"probe-{fourcc}.mp4")
-            with _muted_stderr():
-                vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), 25.0, (64, 48))
-                ok = vw.isOpened()
-                if ok:
-                    vw.write(np.zeros((48, 64, 3), np.uint8))
-                vw.release()
-            if ok and os.path.getsize(path) > 0:
-                return fourcc, name, web
-    raise click.ClickException("OpenCV cannot write an .mp4 with any of " + ", ".join(c[0] for c in CODECS))
-
-
-class _muted_stderr:
-    """Redirect file descriptor 2 to /dev/null (FFmpeg logs failed encoder probes there)."""
-
-    def __enter__(self):
-        self.saved = os.dup(2)
-        null = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(null, 2)
-        os.close(null)
-
-    def __exit__(self, *exc):
-        os.dup2(self.saved, 2)
-        os.close(self.saved)
 
 
 @dataclass
@@ -414,3 +377,6 @@ def _label(img: np.ndarray, text: str) -> None:
 
     cv2.rectangle(img, (0, 0), (len(text) * 9 + 12, 22), (25, 25, 25), -1)
     cv2.putText(img, text, (6, 16), FONT, 0.5, (235, 235, 235), 1, cv2.LINE_AA)
+
+
+__all__ = ["CODECS", "PALETTE", "STATUS_COLOUR", "V_LINEAR", "VideoOverlay", "symlog", "video_codec"]
