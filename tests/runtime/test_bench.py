@@ -95,3 +95,11 @@ def test_tail_summary_finds_the_stage_of_the_slow_steps():
     assert t["preempted_steps"] == pytest.approx(0.01) and t["preempted_slowest_1pct"] == 1.0
     assert t["end_to_end_unpreempted"]["p99"] == pytest.approx(3.0)
     assert "inference +10.00" in bench.format_tail(t) and "generation [3, 0, 0]" in bench.format_tail(t)
+
+
+def test_the_floor_says_it_needs_onnx(two_cluster_model, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx raises ImportError
+    res = bench.run_bench(two_cluster_model, frames=10, threads=1, frame_scale=0.1, cells=(4,), clustering={})
+    assert "needs the onnx package" in res["floor"]["skipped"] and "pip install" in bench.format_table(res)
