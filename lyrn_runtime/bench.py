@@ -9,6 +9,8 @@ cells, so ``postprocess`` and ``control`` are also timed on synthetic output gri
 of kept cells in 3 clusters (``postprocess@N``). Times in ms (p50, p99). JSON keys mirror the table;
 with several ``--model`` the JSON is ``{"runs": [one such object per model, in order]}``.
 
+``tail``: each stage's share of the slowest 1 % of steps, how many steps the scheduler preempted (an
+involuntary context switch) and the percentiles of those it never did, and Python's garbage collections.
 ``floor`` (``lyrn_runtime.floor``, needs the onnx package): the network's FLOPs and parameters, its
 GEMM twin and a large GEMM timed interleaved with inference (a fifth of ``--frames`` runs each), the
 efficiency and onnxruntime's per-operator profile. ``compare`` (``--compare``,
@@ -23,6 +25,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import resource
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -135,8 +138,6 @@ def time_steps(policy, imgs: list, qs: np.ndarray, frames: int) -> tuple[dict, l
     """Per-stage times (s) of ``frames`` policy steps after a 20-step warm-up, the kept cells, and the
     involuntary context switches of this process's threads during each step (the scheduler preempting
     them for another process)."""
-    import resource
-
     for i in range(20):
         policy.step(imgs[i % len(imgs)], qs[i % len(qs)])
     stages: dict[str, list[float]] = {k: [] for k in (*STAGES, "end_to_end")}
