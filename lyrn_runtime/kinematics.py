@@ -72,16 +72,6 @@ def forward_kinematics(q: np.ndarray, tcp: np.ndarray | None = None) -> np.ndarr
     return T if tcp is None else T @ np.asarray(tcp, dtype=float)
 
 
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """Adjoint of T (6x6) for twists ordered ``(omega, v)``: ``xi_a = Ad(T_a_b) xi_b``."""
-    R, p = T[:3, :3], T[:3, 3]
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = R
-    Ad[3:, 3:] = R
-    Ad[3:, :3] = skew(p) @ R
-    return Ad
-
-
 def skew(w: np.ndarray) -> np.ndarray:
     """``[w]_x`` (3x3) so that ``skew(w) @ v = cross(w, v)``."""
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])

@@ -41,7 +41,6 @@ class Symmetry:
 
 
 MUG_SYMMETRY = Symmetry(continuous_z=True)
-NO_SYMMETRY = Symmetry(continuous_z=False)
 
 
 def _rz(a: float) -> np.ndarray:

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from lyrn_runtime import kinematics as kin
-from lyrn_runtime.se3 import rotvec_to_matrix
 
 PURPOSE_TRAIN = 0
 PURPOSE_EVAL = 1
@@ -118,8 +117,3 @@ def sample_start_q(rng: np.random.Generator, cfg: StartPoseConfig, collides=None
             continue
         return res.q
     return None
-
-
-def perturb_rotation(rng: np.random.Generator, R: np.ndarray, bound: float) -> np.ndarray:
-    """R rotated by a random rotation vector with components in [-bound, bound] rad."""
-    return rotvec_to_matrix(rng.uniform(-bound, bound, 3)) @ R
