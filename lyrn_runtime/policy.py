@@ -170,6 +170,7 @@ class Policy:
             raise ValueError(f"ioc_threshold must be in [0, 1), got {self.ioc_threshold}")
         self.crop_resize = meta.crop_resize
         self._state = ControlState(self.control)
+        self._x = self._q = self._binding = None  # pre-allocated feeds, set by _check_session
         if session is not None:
             self._check_session(session)
 
