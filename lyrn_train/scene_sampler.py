@@ -1,0 +1,181 @@
+"""One scene's labelled samples (paper IV-B): ``SceneSampler`` with one simulator instance per worker.
+
+Per scene (seeded by ``scene_seed(seed, index)``): 1-3 identical mugs plus clutter from the simulator's
+scene sampler. Per sample: a reachable, collision-free start pose from ``sampling.sample_start_q``; one
+instance picked at random; the cLf controller run kinematically (``q += dt * gain * u``, u clamped to
+the joint speed limit) for a duration uniform in ``[0, T_max]``; at the end, the image (through the
+shared ``preprocess``) and, for every instance, ``V``, ``u`` (``clf_control``, damped and bounded),
+``T_base_goal``; ``J^T Q J`` at q; and the grid's ``ioc`` / ``owner`` maps.
+
+The scene and image options (``datagen_config``) draw from seed streams of their own (the ``_*_TAG``
+constants below), so the main stream (mugs, clutter, colours, start poses, rollouts) and with it every
+sample of a config that leaves them off stays as it is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lyrn_runtime import kinematics as kin
+from lyrn_runtime.lyapunov import clf_control, jtqj
+from lyrn_runtime.objects import mug_goal
+from lyrn_runtime.preprocess import CropResize, preprocess
+from lyrn_runtime.sim.camera import network_render_scale
+from lyrn_runtime.sim.distractors import lookalike_corners, place_lookalikes
+from lyrn_runtime.sim.scene_config import SceneConfig
+from lyrn_train.datagen_config import DatagenConfig, RolloutConfig
+from lyrn_train.degrade import apply_occluder, apply_sensor
+from lyrn_train.labels import ioc_and_owner, mug_box_input, points_box_input
+from lyrn_train.presets import get_preset
+from lyrn_train.sampling import PURPOSE_TRAIN, sample_start_q, scene_seed
+
+_OPTIONS_TAG = 61  # a scene's options (empty or not, look-alikes or not): default_rng([scene seed, tag])
+_LOOKALIKE_TAG = 62  # a training scene's look-alikes (the lookalikes shift draws from its own tag)
+_IMAGE_TAG = 63  # a sample's image degradations: default_rng([scene seed, tag, sample index in the scene])
+MAX_LOOKALIKES = 6  # rows of the lookalike_box record (LookalikeConfig.count's bound)
+
+
+def rollout(q0: np.ndarray, T_base_goal: np.ndarray, duration: float, cfg: RolloutConfig) -> np.ndarray:
+    """Joint angles after running the cLf controller kinematically for ``duration`` seconds."""
+    q = np.array(q0, float)
+    for _ in range(int(round(duration / cfg.dt))):
+        _, u = clf_control(q, T_base_goal)
+        qd = np.clip(cfg.gain * u, -kin.QD_MAX, kin.QD_MAX)
+        q = q + cfg.dt * qd
+    return q
+
+
+def instance_labels(q: np.ndarray, goals: list[np.ndarray], k_max: int) -> dict:
+    """V (K,), u (K, 6), T_base_goal (K, 4, 4) for every instance at q, NaN-padded to ``k_max``."""
+    V = np.full(k_max, np.nan, np.float32)
+    u = np.full((k_max, 6), np.nan, np.float32)
+    G = np.full((k_max, 4, 4), np.nan, np.float32)
+    for k, T_goal in enumerate(goals):
+        V[k], u[k] = clf_control(q, T_goal)
+        G[k] = T_goal
+    return {"V": V, "u": u, "T_base_goal": G}
+
+
+class SceneSampler:
+    """Generates the samples of one scene with a simulator instance (one per worker process)."""
+
+    def __init__(self, cfg: DatagenConfig, scene=None):
+        from lyrn_runtime.sim.scene import SimScene  # pybullet only where the simulator is used
+
+        self.cfg = cfg
+        self.preset = get_preset(cfg.preset)
+        self.scene = scene if scene is not None else SimScene(config=cfg.scene)
+        calib = self.scene.camera.calib
+        self.cr = CropResize(calib.crop, calib.image_size, self.preset.input_size)
+        # crop-only frames (lyrn_runtime/sim/camera.py): the same labels, the network image within
+        # resampling of the full frame's, in about half the render time; False renders full frames
+        self.crop_only = True
+        self.render_scale = network_render_scale(self.preset.input_size, calib.crop[2])  # full frames
+
+    def _collides(self, q) -> bool:
+        self.scene.set_q(q)
+        return bool(self.scene.in_collision())
+
+    def scene_samples(self, index: int) -> list[dict]:
+        cfg = self.cfg
+        seed = scene_seed(cfg.seed, index, PURPOSE_TRAIN)
+        rng = np.random.default_rng(seed)
+        sc = self._setup_scene(seed, int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1)))
+        n_mugs, goals = sc["n_mugs"], sc["goals"]
+        out = []
+        for _ in range(cfg.samples_per_scene):
+            for _try in range(cfg.max_sample_tries):
+                q0 = sample_start_q(rng, cfg.start, self._collides, self.scene.calib.table_height)
+                if q0 is None:
+                    continue
+                k = int(rng.integers(n_mugs)) if n_mugs else -1
+                q = rollout(q0, goals[max(k, 0)], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout)
+                if self._collides(q):
+                    continue
+                image = preprocess(self.scene.camera.network_frame(self.cr, self.crop_only), self.cr)
+                image_rng = np.random.default_rng([seed, _IMAGE_TAG, len(out)])
+                image, degraded = self._degrade(image, sc["boxes"], image_rng)
+                s = instance_labels(q, goals[:n_mugs], cfg.k_max)
+                s.update(
+                    image=image,
+                    q=q.astype(np.float32),
+                    n_instances=np.int8(n_mugs),
+                    ioc=sc["ioc"],
+                    owner=sc["owner"],
+                    JtQJ=jtqj(q).astype(np.float32),
+                    followed=np.int8(k),
+                    scene_id=np.int64(index),
+                    split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
+                    **sc["record"],
+                    **degraded,
+                )
+                out.append(s)
+                break
+        return out
+
+    def _setup_scene(self, seed: int, n_mugs: int) -> dict:
+        """Reset the simulator to scene ``seed`` with ``n_mugs`` mugs (or none: ``empty_fraction``) and the
+        scene's look-alikes; returns ``n_mugs``, ``goals`` (the mugs', or one phantom goal for a scene
+        without a mug), the ``ioc`` / ``owner`` maps and ``record``, the optional per-sample keys. The
+        options draw from the scene's own stream, so the main stream (mugs, clutter, colours, start poses,
+        rollouts) is the same as without them."""
+        cfg, p, scene = self.cfg, self.preset, self.scene
+        options = np.random.default_rng([seed, _OPTIONS_TAG])
+        empty = bool(options.random() < cfg.empty_fraction) if cfg.empty_fraction > 0 else False
+        lookalikes = bool(options.random() < cfg.lookalike_prob) if cfg.lookalike_prob > 0 else False
+        scene.reset(seed, n_mugs=0 if empty else n_mugs)
+        handles = []
+        if lookalikes:
+            handles = place_lookalikes(scene, cfg.lookalikes, np.random.default_rng([seed, _LOOKALIKE_TAG]))
+        calib = scene.camera.calib  # the calibration: the crop and the intrinsics
+        T_render = calib.T_base_cam if scene.camera.T_base_cam is None else scene.camera.T_base_cam
+        T_view = T_render if cfg.ioc_view == "render" else calib.T_base_cam
+        poses = scene.mug_poses()
+        boxes = np.array([mug_box_input(calib.K, T_view, T, self.cr) for T in poses])
+        ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
+        record = {}
+        if cfg.lookalike_prob > 0:
+            la = np.full((MAX_LOOKALIKES, 4), np.nan, np.float32)
+            for i, h in enumerate(handles):
+                la[i] = points_box_input(calib.K, T_view, lookalike_corners(scene, h), self.cr)
+            record["lookalike_box"] = la
+        if _moves_camera(cfg.scene):
+            record["camera_error"] = np.array(pose_error(calib.T_base_cam, T_render), np.float32)
+        goals = scene.mug_goals() if poses else [self._phantom_goal(options)]
+        return {"n_mugs": len(poses), "goals": goals, "ioc": ioc, "owner": owner, "record": record,
+                "boxes": [b / p.input_size for b in boxes]}
+
+    def _degrade(self, image: np.ndarray, mug_boxes: list, rng: np.random.Generator) -> tuple:
+        """(image, record): the sample's occluder and sensor effects (``DatagenConfig.occluders`` /
+        ``sensor``) and their records (``OPTIONAL_KEYS``); the image unchanged and no record when both are
+        off."""
+        cfg, record = self.cfg, {}
+        if cfg.occluders.prob > 0:
+            image, box = apply_occluder(image, cfg.occluders, mug_boxes, rng)
+            record["occluder"] = np.array(box if box is not None else [np.nan] * 4, np.float32)
+        if cfg.sensor.on:
+            image, applied = apply_sensor(image, cfg.sensor, rng)
+            record["sensor"] = np.array(applied, np.float32)
+        return image, record
+
+    def _phantom_goal(self, rng: np.random.Generator) -> np.ndarray:
+        """``T_base_goal`` of a mug pose drawn uniformly in the workspace (yaw included): where the rollouts
+        of a scene without a mug head, so that its arm poses are those of a reach."""
+        sc = self.scene.config
+        xy, yaw = (rng.uniform(*sc.workspace_x), rng.uniform(*sc.workspace_y)), rng.uniform(-np.pi, np.pi)
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T[:3, 3] = [xy[0], xy[1], self.scene.calib.table_height]
+        return mug_goal(T)
+
+
+def _moves_camera(sc: SceneConfig) -> bool:
+    """Whether the scene config moves the rendering camera by more than the default jitter."""
+    return any((sc.camera_perturb_pos, sc.camera_perturb_rot, sc.camera_offset_pos, sc.camera_offset_rot))
+
+
+def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(rotation deg, translation m) between two poses."""
+    Ta, Tb = np.asarray(T_a, float), np.asarray(T_b, float)
+    c = np.clip((np.trace(Ta[:3, :3].T @ Tb[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c))), float(np.linalg.norm(Tb[:3, 3] - Ta[:3, 3]))
