@@ -1,0 +1,85 @@
+"""The config of a training run (``lyrn train``): ``TrainConfig``, every default of a run in one block,
+validated on construction, with the lr schedule and the image path's autocast type; ``PRECISIONS``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from lyrn_train.loss import LossConfig
+from lyrn_train.presets import get_preset
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "edge"
+    data: str | tuple = ""  # dataset folder, or several (concatenated, e.g. offline + ``lyrn dagger`` data)
+    out: str = ""  # output folder
+    epochs: int = 30
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_step_epochs: int = 15  # lr *= lr_gamma every this many epochs
+    lr_gamma: float = 0.1
+    lambda_diff: float = LossConfig.lambda_diff  # 0: vanilla regression baseline
+    seed: int = 0
+    threads: int = 2  # torch CPU threads
+    device: str = "cpu"  # "cpu" or "cuda" / "cuda:N"
+    precision: str = "auto"  # of the image path: one of PRECISIONS (auto: bf16 on a CUDA device that has it)
+    augment: bool = True
+    max_minutes: float | None = None  # stop after the epoch that crosses this wall time
+    max_samples_per_epoch: int | None = None
+    val_max_samples: int | None = None  # evaluate on the first N validation samples only
+    pretrained: str | None = None  # local torchvision resnet18 state dict
+    init: str | None = None  # checkpoint (or exported .onnx) whose weights start this run; a fresh optimiser
+    # An .onnx init has its batch norms folded into the convolutions (lyrn_train/onnx_import.py); their
+    # statistics are re-estimated on this many training samples (no augmentation) before the first step.
+    bn_recalibration_samples: int = 512
+
+    def __post_init__(self):
+        get_preset(self.preset)
+        if isinstance(self.data, (list, tuple)):
+            self.data = str(self.data[0]) if len(self.data) == 1 else tuple(str(d) for d in self.data)
+        if self.init is not None and self.pretrained is not None:
+            raise ValueError("TrainConfig: give init (a lyrn checkpoint) or pretrained (a backbone), "
+                             "not both")
+        positive = {
+            "epochs": self.epochs,
+            "batch_size": self.batch_size,
+            "lr": self.lr,
+            "lr_step_epochs": self.lr_step_epochs,
+            "lr_gamma": self.lr_gamma,
+            "threads": self.threads,
+            "bn_recalibration_samples": self.bn_recalibration_samples,
+        }
+        for name, v in positive.items():
+            if not v > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {v}")
+        for name in ("max_minutes", "max_samples_per_epoch", "val_max_samples"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0 or None, got {v}")
+        if self.batch_size < 2:
+            raise ValueError(f"TrainConfig.batch_size must be >= 2 (batch norm), got {self.batch_size}")
+        if not self.device.startswith(("cpu", "cuda")):
+            raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+        self.loss_config()  # validates lambda_diff
+
+    def loss_config(self) -> LossConfig:
+        return LossConfig(lambda_diff=self.lambda_diff)
+
+    def lr_at(self, epoch: int) -> float:
+        return self.lr * self.lr_gamma ** (epoch // self.lr_step_epochs)
+
+    def autocast_dtype(self, device: torch.device) -> torch.dtype | None:
+        """The image path's autocast type on ``device`` (None: float32)."""
+        if self.precision == "bf16":
+            return torch.bfloat16
+        if self.precision == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported():
+            return torch.bfloat16
+        return None
+
