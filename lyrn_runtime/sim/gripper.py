@@ -178,6 +178,7 @@ class SimGripper:
 
     DETECT_MARGIN = 0.002  # m per finger
     MOVING_SPEED = 1e-3  # m/s: a finger faster than this is moving (the 25-period rest test, 2 um/period)
+    CONTACT_DISTANCE = 5e-5  # m: a finger closer than this to another body touches it (as judge.py)
 
     def __init__(self, scene, robot=None):
         self.scene, self.robot = scene, robot
@@ -214,11 +215,23 @@ class SimGripper:
         return True
 
     def is_moving(self) -> bool:
-        """A finger faster than ``MOVING_SPEED``, or a command away from the fingers' position that no
-        physics step has followed yet (the Robotiq's request not yet echoed)."""
+        """A finger faster than ``MOVING_SPEED`` that touches nothing, or a command away from the fingers'
+        position that no physics step has followed yet (the Robotiq's request not yet echoed). A finger
+        pressing on an object counts as stopped, as the Robotiq's OBJ 1/2 report does: spread against a
+        mug's wall the fingers can creep at 2-3 mm/s while the mug yields (table3 trajectory 194), which
+        is a grasp, not a motion to wait for."""
         if self._target is not None and self.scene.time <= self._t_command:
             return abs(self.scene.gripper.opening() - self._target) > self.DETECT_MARGIN
-        return self.scene.gripper.speed() > self.MOVING_SPEED
+        return self.scene.gripper.speed() > self.MOVING_SPEED and not self._touching()
+
+    def _touching(self) -> bool:
+        """A finger link has a contact point within ``CONTACT_DISTANCE`` of another body."""
+        sc = self.scene
+        for link in sc.finger_joints:
+            for pt in sc.p.getContactPoints(bodyA=sc.robot_id, linkIndexA=link, physicsClientId=sc.client):
+                if pt[2] != sc.robot_id and pt[8] <= self.CONTACT_DISTANCE:
+                    return True
+        return False
 
     def object_detected(self) -> bool:
         if self._target is None or self.is_moving():

@@ -140,3 +140,26 @@ def test_sim_gripper_is_a_gripper(scene):
     assert abs(g.opening() - STROKE) < g.DETECT_MARGIN and not g.object_detected()  # nothing in free air
     assert g.close() is True and g.opening() < g.DETECT_MARGIN and not g.object_detected()
     assert g.open(blocking=False) and g.is_moving()
+
+
+def test_a_finger_pressing_on_an_object_is_not_moving():
+    """The Robotiq reports OBJ 1/2 (stopped by contact) for fingers pressed on an object even while
+    they creep; only a finger that touches nothing and moves faster than MOVING_SPEED is moving."""
+    from types import SimpleNamespace
+
+    from lyrn_runtime.sim.gripper import SimGripper
+
+    contacts = []
+    p = SimpleNamespace(getContactPoints=lambda **kw: list(contacts))
+    drive = SimpleNamespace(speed=lambda: 3e-3, opening=lambda: 0.02)
+    scene = SimpleNamespace(p=p, client=0, robot_id=1, finger_joints=(7, 8), gripper=drive, time=1.0)
+    g = SimGripper(scene)
+    assert g.is_moving()  # creeping in free space
+    far = (0, 1, 5, 7, -1, None, None, None, 1e-3)  # bodyB 5, 1 mm away
+    contacts.append(far)
+    assert g.is_moving()
+    self_contact = (0, 1, 1, 7, 3, None, None, None, -1e-5)  # the robot's own link
+    contacts.append(self_contact)
+    assert g.is_moving()
+    contacts.append((0, 1, 5, 7, -1, None, None, None, -1e-5))  # pressing on body 5
+    assert not g.is_moving()
