@@ -62,7 +62,7 @@ class ControlConfig:
     # Means over a window ignore the blips. With progress_frames = 50 and k_dwell = 75, chosen on dev
     # (77 -> 79 of 80, timeouts 3 -> 0, none lost) and dev-dynamic (31 -> 35 of 40, timeouts 7 -> 3, none
     # lost). k_dwell = 0 turns it off.
-    k_dwell: int = 0  # frames (0: off)
+    k_dwell: int = 75  # frames (0: off)
     qd_dwell: float = 0.02  # rad/s
     # Target hysteresis. The paper re-selects the min-V cluster every frame; with several mugs at similar
     # V (far from the goal two mugs' V differ by a median 11 %, and MRE V is ~0.4) the arm dithers
@@ -108,7 +108,8 @@ class ControlConfig:
     # last progress_frames frames, the arm followed less than stall_follow of a commanded displacement of at
     # least progress_commanded rad while V_hat did not fall by progress_drop of its value and stayed above
     # v_settle: a finger on the rim, whose small commands (~0.045 rad/s) the blocked test above ignores.
-    # progress_frames = 0 turns it off.
+    # On by default with the dwell rule above: table3 (400) 96.2 -> 97.5 %, timeouts 15 -> 8; dynamic
+    # 77.5 -> 87.5 %. progress_frames = 0 turns it off.
     # No motion without evidence: the followed cluster counts as a target only when it holds at least
     # evidence_cells cells with IoC >= evidence_ioc, and motion starts only after confirm_frames consecutive
     # frames with such a target (from rest or after losing it). Measured on the shipped model: the followed
@@ -119,7 +120,7 @@ class ControlConfig:
     evidence_cells: int = 0  # cells
     evidence_ioc: float = 0.9
     confirm_frames: int = 1  # frames
-    progress_frames: int = 0  # frames (0: off)
+    progress_frames: int = 50  # frames (0: off)
     progress_commanded: float = 0.015  # rad
     progress_drop: float = 0.1  # dimensionless fraction of V_hat
 

@@ -158,7 +158,7 @@ def test_dwell_converges_through_blips_that_restart_the_settled_count():
     blip = grid_with_targets([([(1, 1)], 0.0005, np.full(6, 0.03))])
     frames = ([quiet] * 4 + [blip]) * 20  # mean max|qd| 0.01 rad/s
     base = dict(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0), v_settle=1e-3, qd_settle=0.01, k_settle=5)
-    off = Policy(make_meta(grid=GRID), control=ControlConfig(**base))
+    off = Policy(make_meta(grid=GRID), control=ControlConfig(**base, k_dwell=0))
     assert all(off.postprocess(*f).status == "tracking" for f in frames)
     on = Policy(make_meta(grid=GRID), control=ControlConfig(**base, k_dwell=20, qd_dwell=0.02))
     statuses = [on.postprocess(*f).status for f in frames[:20]]

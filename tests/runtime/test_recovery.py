@@ -45,8 +45,8 @@ def test_quiet_on_a_slow_final_approach_a_dither_and_a_settled_arm():
     assert not any(gaps)
 
 
-def test_off_by_default_and_the_blocked_test_unchanged():
-    assert ControlConfig().progress_frames == 0
+def test_on_by_default_and_the_blocked_test_unchanged():
+    assert ControlConfig().progress_frames == 50
     w = MotionWindow(ControlConfig())
     fired = _run(w, 40, np.full(6, 0.5), follow=0.0, V=lambda k: 0.05)
     assert fired.index("blocked") == 25
@@ -79,7 +79,7 @@ def test_the_policy_lifts_off_a_rim_stall():
         cmd = pol._stall_guard(pol.postprocess(ioc, V, u, dt=DT), q, qd_sent, DT)
         phases.append(cmd.phase)
     assert phases.index(LIFTING) == 50  # the 51st frame: 50 commanded displacements in the window
-    off = Policy(make_meta(grid=GRID), control=ControlConfig())
+    off = Policy(make_meta(grid=GRID), control=ControlConfig(progress_frames=0))
     for _ in range(60):
         qd_sent = off._state.qd_prev.copy()
         assert off._stall_guard(off.postprocess(ioc, V, u, dt=DT), q, qd_sent, DT).phase is None

@@ -105,7 +105,7 @@ def test_a_bad_step_leaves_no_state(bad):
 
 
 def test_negative_dt_cannot_exceed_the_speed_limit():
-    pol, _ = fake_policy(stall_frames=0)
+    pol, _ = fake_policy(stall_frames=0, progress_frames=0)  # no lift takes over the reason
     cmds = [pol.step(FRAME, Q, -0.02) for _ in range(100)]
     check_contract(cmds, pol.control)
     assert max(float(np.max(np.abs(c.qd))) for c in cmds) <= QD_MAX[0]
