@@ -57,8 +57,9 @@ class ControlConfig:
     k_settle: int = 25
     # Dwell: also ``converged`` when, over the last k_dwell frames, the mean V_hat is below v_settle and
     # the mean of the command's max |qd_i| is below qd_dwell (rad/s). Near the goal a learned V_hat and u
-    # blip (one frame in ~50 reaches 0.02 rad/s), and each blip restarts the settled-arm count above, so a
-    # reach that has arrived waits out the clock 1-2 cm from the goal (``benchmarks/dynamic_trace.py``).
+    # blip (about once a second a command reaches 0.02 rad/s), and each blip restarts the settled-arm
+    # count above, so a reach that has arrived waits out the clock 1-2 cm from the goal (table3 67, 87 and
+    # 97 traced with ``benchmarks/dynamic_trace.py``).
     # Means over a window ignore the blips. With progress_frames = 50 and k_dwell = 75, chosen on dev
     # (77 -> 79 of 80, timeouts 3 -> 0, none lost) and dev-dynamic (31 -> 35 of 40, timeouts 7 -> 3, none
     # lost). k_dwell = 0 turns it off.
