@@ -109,7 +109,7 @@ class ControlConfig:
     # last progress_frames frames, the arm followed less than stall_follow of a commanded displacement of at
     # least progress_commanded rad while V_hat did not fall by progress_drop of its value and stayed above
     # v_settle: a finger on the rim, whose small commands (~0.045 rad/s) the blocked test above ignores.
-    # On by default with the dwell rule above: table3 (400) 96.2 -> 97.5 %, timeouts 15 -> 8; dynamic
+    # On by default with the dwell rule above: table3 (400) 96.2 -> 97.8 %, timeouts 15 -> 8; dynamic
     # 77.5 -> 87.5 %. progress_frames = 0 turns it off.
     # No motion without evidence: the followed cluster counts as a target only when it holds at least
     # evidence_cells cells with IoC >= evidence_ioc, and motion starts only after confirm_frames consecutive
