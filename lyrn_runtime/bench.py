@@ -225,9 +225,10 @@ def run_bench(
     ``bench_clustering`` result to attach (computed when None, so several models can share one).
     ``floor``: add the floor; ``compare``: settings to compare (``bench_compare``), one step every
     ``compare_period`` s (default ``InterleaveConfig.period``)."""
-    from lyrn_runtime.policy import Policy
+    from lyrn_runtime.calibration_file import load as load_calibration
+    from lyrn_runtime.pose_model import load_policy
 
-    policy = Policy.load(model, threads=threads)
+    policy = load_policy(model, calib=load_calibration(), threads=threads)  # LyRN, or PBVS on the sim camera
     m = policy.meta
     imgs, qs, source = bench_frames(m, frame_scale, seed)
     gc0 = [g["collections"] for g in gc.get_stats()]

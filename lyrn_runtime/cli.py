@@ -24,6 +24,7 @@ _COMMANDS = {
     "datagen": ("lyrn_train.datagen:datagen_cmd", "Generate a labelled dataset in the simulator."),
     "evaluate": ("lyrn_runtime.cli:evaluate", "Offline (Table I) and closed-loop (Table III) evaluation."),
     "export": ("lyrn_train.export:export_cmd", "Export a checkpoint's single-branch network to ONNX."),
+    "pose": ("lyrn_train.pose_cli:pose_cmd", "The pose-estimation baseline (PBVS): train, export."),
     "pipeline": ("lyrn_train.pipeline:pipeline_cmd", "Re-create a model from a recipe (resumable stages)."),
     "quantize": ("lyrn_train.quantize:quantize_cmd", "int8 variant of an exported model, against fp32."),
     "models": ("lyrn_runtime.models:models_cmd", "The shipped models: name, version, size, digest, path."),
@@ -35,6 +36,7 @@ _COMMANDS = {
 _EVALUATE = {
     "offline": ("lyrn_train.evaluate:offline_cmd", "Table I metrics of a checkpoint on a dataset."),
     "closed-loop": ("lyrn_train.closed_loop:closed_loop_cmd", "Table III protocol in the simulator."),
+    "pose": ("lyrn_train.pose_evaluate:pose_eval_cmd", "ADD-S and Table II figures of the pose baseline."),
     "compare": ("lyrn_train.compare:compare_cmd", "Paired comparison of two closed-loop results (McNemar)."),
     "frames": ("lyrn_train.frame_check:frames_cmd", "Share of no_target steps on frames without a mug."),
     "faults": (

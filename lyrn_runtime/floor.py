@@ -308,17 +308,20 @@ def run_floor(policy, model_bytes: bytes, rgb: np.ndarray, q: np.ndarray, thread
     }
     if cfg.profile_runs > 0:
         res["profile"] = op_profile(_profiled_factory(model_bytes, threads, policy.ort_options),
-                                    _feeds(rgb, q), cfg.profile_runs)
+                                    _feeds(rgb, q, [i.name for i in policy.session.get_inputs()]),
+                                    cfg.profile_runs)
         conv_ms = res["profile"]["groups"].get("conv", {}).get("ms", 0.0)
         conv_flops = sum(v for k, v in cost["flops_by_op"].items() if "Conv" in k)
         res["profile"]["conv_gflops"] = conv_flops / (conv_ms * 1e-3) / 1e9 if conv_ms > 0 else None
     return res
 
 
-def _feeds(rgb: np.ndarray, q: np.ndarray) -> dict:
+def _feeds(rgb: np.ndarray, q: np.ndarray, inputs=("image", "q")) -> dict:
+    """The model's ``inputs`` (a LyRN network: image and q; the pose baseline: image only)."""
     from lyrn_runtime.preprocess import to_network_input
 
-    return {"image": to_network_input(rgb), "q": np.asarray(q, np.float32).reshape(1, 6)}
+    feeds = {"image": to_network_input(rgb), "q": np.asarray(q, np.float32).reshape(1, 6)}
+    return {k: feeds[k] for k in inputs}
 
 
 def _profiled_factory(model_bytes: bytes, threads: int, options):

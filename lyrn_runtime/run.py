@@ -80,7 +80,8 @@ def run_sim(
 ) -> dict:
     """One simulated episode; returns the JSON-able summary. ``scene``: reuse a ``SimScene``."""
     from lyrn_runtime.calibration_file import load as load_calibration
-    from lyrn_runtime.policy import OraclePolicy, Policy
+    from lyrn_runtime.policy import OraclePolicy
+    from lyrn_runtime.pose_model import load_policy
     from lyrn_runtime.preprocess import CropResize
     from lyrn_runtime.sim.oracle import random_start
     from lyrn_runtime.sim.rtde import connect_sim
@@ -99,7 +100,7 @@ def run_sim(
             policy = OraclePolicy(scene.mug_goals, control=control or ControlConfig(**ORACLE_CONTROL))
             crop, grid, input_size = calib.crop, 1, 128
         else:
-            policy = Policy.load(model, threads=threads, control=control)
+            policy = load_policy(model, calib=calib, threads=threads, control=control)  # LyRN or PBVS
             crop, grid, input_size = policy.meta.crop, policy.meta.grid, policy.meta.input_size
         # without a video or a set scale only the crop is rendered, at the network input (sim/camera.py);
         # otherwise the full frame, just large enough (TinyRenderer cost grows with the pixel count)
@@ -210,14 +211,14 @@ def run_robot(
     kicks from its first period."""
     from lyrn_runtime.calibration_file import load as load_calibration
     from lyrn_runtime.camera import OpenCVCamera
-    from lyrn_runtime.policy import Policy
+    from lyrn_runtime.pose_model import load_policy
     from lyrn_runtime.robot import connect, parse_url
     from lyrn_runtime.undistort import Undistorter
 
     kind = GripperKind(gripper)
     url = parse_url(robot)  # RobotURLError (one line in the CLI) before anything connects
     calib = load_calibration(calibration)
-    policy = Policy.load(model, threads=threads, control=None)
+    policy = load_policy(model, calib=calib, threads=threads, control=None)  # LyRN or PBVS
     check_crop(policy.meta, calib)
     with ExitStack() as stack:
         # frames at the calibrated size, undistorted by a remap built once (lyrn_runtime/undistort.py):

@@ -97,11 +97,22 @@ from lyrn_train.scene_sampler import MAX_LOOKALIKES, SceneSampler, instance_labe
     default=None,
     help="Rendering camera moved per scene by up to this, cm (default: the profile's).",
 )
+@click.option(
+    "--mugs",
+    default=None,
+    help="Mugs per scene, N or LO-HI (1-4; default: 1-3). The pose baseline's data uses 1.",
+)
+@click.option(
+    "--pose-labels/--no-pose-labels",
+    default=False,
+    show_default=True,
+    help="Also write each mug's pose and its 9 control points (the pose baseline's labels).",
+)
 @executor_options
 @click.pass_context
 def datagen_cmd(
     ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out, profile, empty_fraction,
-    lookalike_prob, camera_perturb_deg, camera_perturb_cm, executor, address
+    lookalike_prob, camera_perturb_deg, camera_perturb_cm, mugs, pose_labels, executor, address
 ):
     """Generate a labelled dataset in the simulator (resumes an interrupted run in the same --out)."""
     if ctx.invoked_subcommand is not None:
@@ -114,7 +125,8 @@ def datagen_cmd(
             f"--scenes {scenes} gives no validation scene (scene i is validation when i % {n_val} == "
             f"{n_val - 1}; 'lyrn train' needs one): give --scenes >= {n_val}"
         )
-    options = {"empty_fraction": empty_fraction, "lookalike_prob": lookalike_prob}
+    options = {"empty_fraction": empty_fraction, "lookalike_prob": lookalike_prob,
+               "mugs": _mug_range(mugs) if mugs else None, "pose_labels": pose_labels or None}
     cfg = DatagenConfig.from_profile(
         profile,
         preset=preset,
@@ -139,6 +151,15 @@ def datagen_cmd(
         f"({g['samples_generated'] / max(g['seconds'], 1e-9):.1f} samples/s with {workers} workers), "
         f"{size / 1e6:.1f} MB ({size / 1e6 / max(m['counts']['samples'], 1) * 1000:.1f} MB per 1000 samples)"
     )
+
+
+def _mug_range(text: str) -> tuple[int, int]:
+    """``"2"`` -> (2, 2), ``"1-3"`` -> (1, 3)."""
+    try:
+        lo, _, hi = text.partition("-")
+        return (int(lo), int(hi or lo))
+    except ValueError:
+        raise click.BadParameter(f"expected N or LO-HI, got {text!r}", param_hint="--mugs") from None
 
 
 @datagen_cmd.command("inspect")

@@ -125,9 +125,12 @@ class DatagenConfig(ShardedConfig):
     occluders: OccluderConfig = field(default_factory=OccluderConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     profile: str = "default"  # the PROFILES entry the options came from (a label: the fields are the data)
+    # the pose baseline's labels (lyrn_runtime.pose_points): each instance's T_base_mug and its 9 control
+    # points in input pixels through the rendering camera (shard keys ``T_base_mug``, ``keypoints``)
+    pose_labels: bool = False
 
     DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view", "occluders",
-                       "sensor", "profile")
+                       "sensor", "profile", "pose_labels")
 
     def __post_init__(self):
         get_preset(self.preset)

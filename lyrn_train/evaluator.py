@@ -130,7 +130,7 @@ class Evaluator:
     def __init__(self, model: str | None, oracle: bool, protocol: ProtocolConfig, threads: int = 1,
                  u_source: str = "network", control: dict | None = None,
                  scene_factory: Callable[[], object] | None = None):
-        from lyrn_runtime.policy import OraclePolicy, Policy
+        from lyrn_runtime.policy import OraclePolicy
         from lyrn_runtime.run import ORACLE_CONTROL
         from lyrn_runtime.sim.scene import SimScene
 
@@ -149,9 +149,10 @@ class Evaluator:
             edge = get_preset("edge")  # the oracle sees no image; its cells are labelled at the edge grid
             self.grid, self.input_size = edge.grid, edge.input_size
         else:
-            self.policy = Policy.load(
-                model, threads=threads, u_source=u_source, control=ControlConfig(**(control or {}))
-            )
+            from lyrn_runtime.pose_model import load_policy  # a LyRN Policy, or PBVS for a pose model
+
+            self.policy = load_policy(model, calib=self.scene.camera.calib, threads=threads,
+                                      u_source=u_source, control=ControlConfig(**(control or {})))
             self.grid, self.input_size = self.policy.meta.grid, self.policy.meta.input_size
         calib = self.scene.camera.calib
         self.crop_resize = (

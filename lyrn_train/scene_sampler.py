@@ -19,6 +19,7 @@ import numpy as np
 from lyrn_runtime import kinematics as kin
 from lyrn_runtime.lyapunov import clf_control, jtqj
 from lyrn_runtime.objects import mug_goal
+from lyrn_runtime.pose_points import N_POINTS, control_points_input
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.camera import network_render_scale
 from lyrn_runtime.sim.distractors import lookalike_corners, place_lookalikes
@@ -139,6 +140,8 @@ class SceneSampler:
             for i, h in enumerate(handles):
                 la[i] = points_box_input(calib.K, T_view, lookalike_corners(scene, h), self.cr)
             record["lookalike_box"] = la
+        if cfg.pose_labels:
+            record.update(pose_labels(calib.K, T_render, poses, self.cr, cfg.k_max))
         if _moves_camera(cfg.scene):
             record["camera_error"] = np.array(pose_error(calib.T_base_cam, T_render), np.float32)
         goals = scene.mug_goals() if poses else [self._phantom_goal(options)]
@@ -167,6 +170,18 @@ class SceneSampler:
         T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
         T[:3, 3] = [xy[0], xy[1], self.scene.calib.table_height]
         return mug_goal(T)
+
+
+def pose_labels(K, T_base_cam, poses: list, cr: CropResize, k_max: int) -> dict:
+    """``T_base_mug`` (K, 4, 4) and ``keypoints`` (K, 9, 2) input px (the control points through the
+    camera the frame is rendered from), NaN-padded to ``k_max``, and that camera's ``T_base_cam`` (4, 4)
+    (the calibration's plus the scene's jitter: the pose network's accuracy is scored in its frame)."""
+    T = np.full((k_max, 4, 4), np.nan, np.float32)
+    kp = np.full((k_max, N_POINTS, 2), np.nan, np.float32)
+    for k, T_base_mug in enumerate(poses):
+        T[k] = T_base_mug
+        kp[k] = control_points_input(K, T_base_cam, T_base_mug, cr)
+    return {"T_base_mug": T, "keypoints": kp, "T_base_cam": np.asarray(T_base_cam, np.float32)}
 
 
 def _moves_camera(sc: SceneConfig) -> bool:
