@@ -57,6 +57,9 @@ PRODUCTS = {
     "evaluate faults": Product("json_path", "result.json", "result.json"),
     "evaluate frames": Product("json_path", "result.json", "result.json"),
     "bench": Product("json_path", "result.json", "result.json"),
+    "pose train": Product("out", None, "best.pt"),
+    "pose export": Product("out", "model.onnx", "model.onnx"),
+    "evaluate pose": Product("json_path", "result.json", "result.json"),
 }
 
 

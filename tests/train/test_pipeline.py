@@ -44,6 +44,17 @@ def test_edge_recipe_is_the_model_cards_command_list():
     assert not parse_recipe(RECIPES / "edge.toml").requires_gpu
 
 
+def test_pbvs_recipe_is_the_pose_cards_command_list():
+    c = _commands("pbvs.toml", "runs/pbvs")
+    assert c["pose-data"] == ("lyrn datagen --scenes 5800 --samples-per-scene 5 --mugs 1 --pose-labels "
+                              "--seed 3000 --workers 2 --out runs/pbvs/pose-data")
+    assert c["pose"] == ("lyrn pose train --epochs 4 --init exports/lyrn-edge.onnx --threads 2 "
+                         "--out runs/pbvs/pose runs/pbvs/pose-data")
+    assert c["pose-onnx"].endswith("--output runs/pbvs/pose-onnx/model.onnx runs/pbvs/pose/best.pt")
+    assert "--model runs/pbvs/pose-onnx/model.onnx --data runs/pbvs/pose-test" in c["pose-eval"]
+    assert [s for s in c if s.endswith("-40")] == ["empty-40", "lookalikes-40", "camera-error-40"]
+
+
 def test_paper_recipe_needs_a_gpu_and_the_executor_reaches_every_parallel_stage(tmp_path):
     paper = parse_recipe(RECIPES / "paper.toml")
     assert paper.requires_gpu and paper.defaults["device"] == "cuda"
