@@ -35,6 +35,7 @@ import numpy as np
 from lyrn_runtime import cluster
 from lyrn_runtime.bench_report import format_table, format_tail, report  # noqa: F401  (re-exported)
 from lyrn_runtime.cluster import affinity_propagation, affinity_propagation_result
+from lyrn_runtime.pose_model import KIND_KEY, POSE_KIND
 
 
 def _pct(ts: list[float]) -> dict:
@@ -248,7 +249,9 @@ def run_bench(
         "grid": m.grid,
         "stages_ms": {
             **{k: _pct(v) for k, v in stages.items()},
-            **time_synthetic(policy, cells, max(frames // 2, 50), seed),
+            # the LyRN post-processing on synthetic grids; a pose model has no cells to cluster
+            **(time_synthetic(policy, cells, max(frames // 2, 50), seed) if m.extra.get(KIND_KEY) != POSE_KIND
+               else {}),
         },
         "tail": tail,
         "clustering": bench_clustering() if clustering is None else clustering,

@@ -74,7 +74,6 @@ class PbvsPolicy(Policy):
         control: ControlConfig | None = None,
         providers=("CPUExecutionProvider",),
         ort_options: OrtOptions | None = None,
-        **_ignored,
     ) -> PbvsPolicy:
         """Open a pose model (``lyrn pose export``); ``PolicyLoadError`` names a missing, corrupt, modified
         or non-pose file or a calibration that does not fit it."""
@@ -117,7 +116,10 @@ class PbvsPolicy(Policy):
     def estimate(self, image_rgb: np.ndarray) -> list[tuple[Detection, np.ndarray]]:
         """(detection, ``T_base_mug`` (4, 4)) of every mug found in the network image whose PnP pose stands
         on the table (``PbvsConfig``), highest score first."""
-        conf, kp = self.infer(image_rgb)
+        return self.poses(*self.infer(image_rgb))
+
+    def poses(self, conf: np.ndarray, kp: np.ndarray) -> list[tuple[Detection, np.ndarray]]:
+        """``estimate`` from the network's outputs: detections, PnP, the upright-on-the-table test."""
         out = []
         for d in detect(conf, kp, self.conf_threshold):
             T = pose_from_points(d.keypoints, self.calib.K, self.calib.T_base_cam, self.crop_resize, self.mug)
@@ -146,10 +148,14 @@ class PbvsPolicy(Policy):
             return self._state.stop(f"frame rejected by preprocessing: {e}")
         t1 = time.perf_counter()
         try:
-            poses = self.estimate(rgb)
+            conf, kp = self.infer(rgb)
         except Exception as e:  # never raise inside the loop
-            return self._state.stop(f"pose estimation failed: {type(e).__name__}: {e}")
+            return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
         t2 = time.perf_counter()
+        try:
+            poses = self.poses(conf, kp)
+        except Exception as e:
+            return self._state.stop(f"pose estimation failed: {type(e).__name__}: {e}")
         if not poses:
             cmd = self._state.advance(None, None, dt, why_none="no mug pose estimated")
         else:
@@ -173,5 +179,7 @@ class PbvsPolicy(Policy):
         t3 = time.perf_counter()
         if self.control.stall_frames > 0 or self.control.progress_frames > 0:
             cmd = self._stall_guard(cmd, q_ok, qd_sent, dt)
-        cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, recovery=time.perf_counter() - t3)
+        # postprocess: detections, PnP and the cLf of every pose (LyRN's: selection and clustering)
+        cmd.timings.update(preprocess=t1 - t0, inference=t2 - t1, postprocess=t3 - t2,
+                           recovery=time.perf_counter() - t3)
         return cmd

@@ -53,9 +53,12 @@ class PoseNet(nn.Module):
         off = self.kp_branch(h).permute(0, 2, 3, 1).reshape(B, S, S, N_POINTS, 2)
         return logits, off
 
-    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits, off = self.raw(image)
+    def decode(self, logits: torch.Tensor, off: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``raw``'s outputs -> (conf (B, S, S) in (0, 1), keypoints (B, S, S, 9, 2) input px)."""
         return torch.sigmoid(logits), self.centres + off * self.cell_size
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.decode(*self.raw(image))
 
 
 def init_from_lyrn(model: PoseNet, lyrn_state: dict) -> int:

@@ -48,7 +48,7 @@ def test_pbvs_recipe_is_the_pose_cards_command_list():
     c = _commands("pbvs.toml", "runs/pbvs")
     assert c["pose-data"] == ("lyrn datagen --scenes 5800 --samples-per-scene 5 --mugs 1 --pose-labels "
                               "--seed 3000 --workers 2 --out runs/pbvs/pose-data")
-    assert c["pose"] == ("lyrn pose train --epochs 4 --init exports/lyrn-edge.onnx --threads 2 "
+    assert c["pose"] == ("lyrn pose train --epochs 3 --init exports/lyrn-edge.onnx --threads 2 "
                          "--out runs/pbvs/pose runs/pbvs/pose-data")
     assert c["pose-onnx"].endswith("--output runs/pbvs/pose-onnx/model.onnx runs/pbvs/pose/best.pt")
     assert "--model runs/pbvs/pose-onnx/model.onnx --data runs/pbvs/pose-test" in c["pose-eval"]

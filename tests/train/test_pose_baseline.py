@@ -190,7 +190,7 @@ def test_pbvs_follows_the_min_v_pose_through_the_control_state(pose_run, monkeyp
     near, far = np.eye(4), np.eye(4)
     near[:3, 3], far[:3, 3] = [0.0, -0.45, 0.0], [0.15, -0.6, 0.0]
     dets = [(Detection(0.9, (1, 1), np.zeros((9, 2))), far), (Detection(0.8, (5, 5), np.zeros((9, 2))), near)]
-    monkeypatch.setattr(pol, "estimate", lambda rgb: dets)
+    monkeypatch.setattr(pol, "poses", lambda conf, kp: dets)
     cmd = pol.step(np.full((768, 1280, 3), 90, np.uint8), q)
     Vs = [clf_control(q, mug_goal(T), tcp=pol.T_flange_tcp)[0] for _, T in dets]
     assert cmd.chosen == int(np.argmin(Vs)) and cmd.clf == pytest.approx(min(Vs))
