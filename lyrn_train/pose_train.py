@@ -255,12 +255,12 @@ def train(cfg: PoseTrainConfig, out: str | Path, resume: bool = False, progress=
 
 def load_pose_checkpoint(path: str | Path) -> tuple[PoseNet, dict]:
     """(the network in eval mode, the checkpoint) of a ``best.pt`` / ``last.pt`` written by ``train``."""
-    from lyrn_train.checkpoints import CheckpointError
+    from lyrn_train.checkpoints import CheckpointError, _first_line
 
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"cannot read pose checkpoint {path}: {type(e).__name__}: {e}") from None
+        raise CheckpointError(f"cannot read pose checkpoint {path}: {_first_line(e)}") from None
     if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
         raise CheckpointError(f"{path} is not a pose checkpoint (written by 'lyrn pose train')")
     model = PoseNet(get_preset(ck["config"]["preset"]))

@@ -234,11 +234,50 @@ def test_lyrn_run_sim_and_bench_take_a_pose_model(pose_run, tmp_path):
     from lyrn_runtime.cli import main
 
     out = tmp_path / "run.json"
-    r = CliRunner().invoke(main, ["run", "--sim", "--model", str(pose_run["onnx"]), "--max-time", "0.5",
-                                  "--threads", "1", "--json", str(out)])
+    r = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--sim",
+            "--model",
+            str(pose_run["onnx"]),
+            "--max-time",
+            "0.5",
+            "--threads",
+            "1",
+            "--json",
+            str(out),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert json.loads(out.read_text())["status"] in ("timeout", "converged", "no_target")
-    r = CliRunner().invoke(main, ["bench", "--model", str(pose_run["onnx"]), "--frames", "20", "--threads", "1",
-                                  "--no-floor"])
+    r = CliRunner().invoke(
+        main, ["bench", "--model", str(pose_run["onnx"]), "--frames", "20", "--threads", "1", "--no-floor"]
+    )
     assert r.exit_code == 0, r.output
     assert "end_to_end" in r.output
+
+
+def test_errors_name_the_problem(pose_run, tmp_path):
+    from lyrn_runtime.cli import main
+    from lyrn_train.export import random_model_onnx
+
+    lyrn = tmp_path / "lyrn.onnx"
+    random_model_onnx("tiny", out=lyrn)
+    runner = CliRunner()
+    r = runner.invoke(
+        main, ["evaluate", "pose", "--model", str(lyrn), "--no-table2", "--data", str(pose_run["data"])]
+    )
+    assert r.exit_code != 0 and "not a pose model" in r.output
+    r = runner.invoke(main, ["pose", "export", str(lyrn), "-o", str(tmp_path / "x.onnx")])
+    assert r.exit_code != 0 and "cannot read pose checkpoint" in r.output and "Traceback" not in r.output
+    plain = tmp_path / "plain"
+    r = runner.invoke(
+        main,
+        ["datagen", "--preset", "tiny", "--scenes", "10", "--samples-per-scene", "1", "--out", str(plain)],
+    )
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(main, ["pose", "train", str(plain), "--out", str(tmp_path / "run"), "--preset", "tiny"])
+    assert r.exit_code != 0 and "no pose labels" in r.output
+    r = runner.invoke(main, ["datagen", "--mugs", "x-2", "--scenes", "10", "--out", str(tmp_path / "d")])
+    assert r.exit_code != 0 and "--mugs" in r.output
