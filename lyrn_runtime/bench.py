@@ -227,9 +227,11 @@ def run_bench(
     ``floor``: add the floor; ``compare``: settings to compare (``bench_compare``), one step every
     ``compare_period`` s (default ``InterleaveConfig.period``)."""
     from lyrn_runtime.calibration_file import load as load_calibration
-    from lyrn_runtime.pose_model import load_policy
+    from lyrn_runtime.pose_model import load_policy, model_kind
 
-    policy = load_policy(model, calib=load_calibration(), threads=threads)  # LyRN, or PBVS on the sim camera
+    # LyRN, or PBVS with the shipped simulated camera's calibration (PnP needs one)
+    calib = load_calibration() if model_kind(model) == POSE_KIND else None
+    policy = load_policy(model, calib=calib, threads=threads)
     m = policy.meta
     imgs, qs, source = bench_frames(m, frame_scale, seed)
     gc0 = [g["collections"] for g in gc.get_stats()]

@@ -16,6 +16,7 @@ import numpy as np
 
 from lyrn_runtime.command import Command, check_q
 from lyrn_runtime.control import ControlConfig
+from lyrn_runtime.lyapunov import DEFAULT_CLF, ClfConfig, clf_control
 from lyrn_runtime.model_meta import ModelMeta, PolicyLoadError, verify_digest
 from lyrn_runtime.objects import MugGeometry, mug_goal
 from lyrn_runtime.ort_options import OrtOptions, make_session_options
@@ -32,6 +33,28 @@ class PbvsConfig:
 
     max_height_error: float = 0.05  # m, |mug origin z - table height|
     max_tilt_deg: float = 30.0  # the mug axis against the base z axis
+
+
+def _pose_meta(meta: ModelMeta) -> tuple[float, MugGeometry, ClfConfig]:
+    """(detection threshold, mug geometry, cLf settings) from a pose model's metadata; ``PolicyLoadError``
+    names an invalid entry."""
+    x = meta.extra
+    try:
+        threshold = float(x.get("lyrn.pose.conf_threshold", CONF_THRESHOLD))
+        if not (np.isfinite(threshold) and 0.0 <= threshold < 1.0):
+            raise ValueError(f"must be in [0, 1), got {threshold}")
+    except ValueError as e:
+        raise PolicyLoadError(f"lyrn.pose.conf_threshold: {e}") from None
+    try:
+        mug = json.loads(x.get("lyrn.pose.mug", "{}"))
+        mug = MugGeometry(**{k: tuple(v) if isinstance(v, list) else v for k, v in mug.items()})
+    except (ValueError, TypeError, AttributeError) as e:
+        raise PolicyLoadError(f"lyrn.pose.mug is not a mug geometry: {e}") from None
+    try:
+        clf = ClfConfig(**json.loads(x["lyrn.clf"])) if "lyrn.clf" in x else DEFAULT_CLF
+    except (ValueError, TypeError) as e:
+        raise PolicyLoadError(f"lyrn.clf is not a cLf config: {e}") from None
+    return threshold, mug, clf
 
 
 class PbvsPolicy(Policy):
@@ -58,9 +81,7 @@ class PbvsPolicy(Policy):
                 f"from the model's {tuple(meta.crop)} / {tuple(meta.full_size)}"
             )
         self.calib, self.pbvs = calib, pbvs
-        self.conf_threshold = float(meta.extra.get("lyrn.pose.conf_threshold", CONF_THRESHOLD))
-        mug = json.loads(meta.extra.get("lyrn.pose.mug", "{}"))
-        self.mug = MugGeometry(**{k: tuple(v) if isinstance(v, list) else v for k, v in mug.items()})
+        self.conf_threshold, self.mug, self.clf = _pose_meta(meta)
         self.session = session
         if session is not None:
             self._check_session(session)
@@ -127,6 +148,13 @@ class PbvsPolicy(Policy):
                 out.append((d, T))
         return out
 
+    def postprocess(self, *args, **kwargs):
+        """LyRN's post-processing of (ioc, V, u) grids: a pose model has none (``poses`` is its own)."""
+        raise TypeError("PbvsPolicy has no IoC/V/u grids to post-process; use poses(conf, keypoints)")
+
+    def _infer_perturbed(self, *args, **kwargs):
+        raise TypeError("PbvsPolicy computes u from the cLf of its poses: u_source is 'network' only")
+
     def _plausible(self, T: np.ndarray) -> bool:
         tilt = np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0)))
         dz = abs(T[2, 3] - self.calib.table_height)
@@ -135,8 +163,6 @@ class PbvsPolicy(Policy):
         )
 
     def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
-        from lyrn_runtime.lyapunov import clf_control
-
         q_ok, why = check_q(q)
         if why is None:
             why = check_frame(image_bgr)
@@ -152,6 +178,10 @@ class PbvsPolicy(Policy):
         except Exception as e:  # never raise inside the loop
             return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
         t2 = time.perf_counter()
+        S = self.meta.grid
+        if conf.shape != (S, S) or kp.shape != (S, S, 9, 2) or not (np.all(np.isfinite(conf))
+                                                                    and np.all(np.isfinite(kp))):
+            return self._state.stop(f"network output is not finite or not {S}x{S} cells (conf {conf.shape})")
         try:
             poses = self.poses(conf, kp)
         except Exception as e:
@@ -159,7 +189,8 @@ class PbvsPolicy(Policy):
         if not poses:
             cmd = self._state.advance(None, None, dt, why_none="no mug pose estimated")
         else:
-            real = [clf_control(q_ok, mug_goal(T, self.mug), tcp=self.T_flange_tcp) for _, T in poses]
+            real = [clf_control(q_ok, mug_goal(T, self.mug), tcp=self.T_flange_tcp, cfg=self.clf)
+                    for _, T in poses]
             Vs = np.array([v for v, _ in real])
             k = int(np.argmin(Vs))
             # each pose's peak cell as its one-cell "cluster": what the overlays and the evaluation's

@@ -141,8 +141,10 @@ class Policy:
         ins = {i.name: i for i in sess.get_inputs()}
         outs = [o.name for o in sess.get_outputs()]
         if set(ins) != {"image", "q"} or not {"ioc", "V", "u"} <= set(outs):
+            pose = "keypoints" in outs
+            hint = " (a pose model: open it with lyrn_runtime.pose_model.load_policy)" if pose else ""
             raise PolicyLoadError(
-                f"model inputs {sorted(ins)} / outputs {outs} are not lyrn's (image, q) -> (ioc, V, u)"
+                f"model inputs {sorted(ins)} / outputs {outs} are not lyrn's (image, q) -> (ioc, V, u){hint}"
             )
         self._out_names = ["ioc", "V", "u"]
         S_in, S = self.meta.input_size, self.meta.grid

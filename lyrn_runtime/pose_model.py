@@ -28,9 +28,11 @@ def load_policy(path: str | Path, calib=None, **kw):
     ``calib``, the camera's ``Calibration``) for the pose baseline. ``kw`` go to the loader (``threads``,
     ``control``; ``u_source`` only for a LyRN network)."""
     if model_kind(path) == POSE_KIND:
+        from lyrn_runtime.model_meta import PolicyLoadError
         from lyrn_runtime.pbvs_policy import PbvsPolicy
 
-        kw.pop("u_source", None)
+        if kw.pop("u_source", "network") != "network":
+            raise PolicyLoadError(f"{path} is a pose model: PBVS takes u from the cLf (u_source 'network')")
         return PbvsPolicy.load(path, calib=calib, **kw)
     from lyrn_runtime.policy import Policy
 

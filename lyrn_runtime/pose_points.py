@@ -98,7 +98,7 @@ def pose_from_points(
     if not ok or not np.all(np.isfinite(tvec)):
         return None
     rvec, tvec = cv2.solvePnPRefineLM(X, uv, Kin, None, rvec, tvec)
-    if tvec[2, 0] <= 0:
+    if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))) or tvec[2, 0] <= 0:
         return None
     T_cam_mug = np.eye(4)
     T_cam_mug[:3, :3] = cv2.Rodrigues(rvec)[0]

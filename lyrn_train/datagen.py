@@ -157,9 +157,12 @@ def _mug_range(text: str) -> tuple[int, int]:
     """``"2"`` -> (2, 2), ``"1-3"`` -> (1, 3)."""
     try:
         lo, _, hi = text.partition("-")
-        return (int(lo), int(hi or lo))
+        lo, hi = int(lo), int(hi or lo)
     except ValueError:
         raise click.BadParameter(f"expected N or LO-HI, got {text!r}", param_hint="--mugs") from None
+    if not 1 <= lo <= hi <= 4:
+        raise click.BadParameter(f"mugs per scene must be 1-4 with LO <= HI, got {text!r}", param_hint="--mugs")
+    return lo, hi
 
 
 @datagen_cmd.command("inspect")

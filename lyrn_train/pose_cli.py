@@ -84,7 +84,8 @@ def export_cmd(ckpt, out, model_version):
     from lyrn_train.pose_train import load_pose_checkpoint
 
     model, ck = load_pose_checkpoint(ckpt)
-    config = {**ck["config"], "dataset": ck.get("dataset") or {}, "epoch": ck.get("epoch")}
+    config = {**ck["config"], "dataset": ck.get("dataset") or {}, "epoch": ck.get("epoch"),
+              "version": ck.get("version", "0")}
     try:
         rep = export_pose(model, out, config, model_version=model_version)
     except ValueError as e:

@@ -21,17 +21,15 @@ import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.pose_decode import detect
+from lyrn_runtime.pose_metrics import TRANSLATION_THRESHOLD_M
 from lyrn_runtime.pose_points import pose_from_points
 
-ADD_S_MM = 12.0  # the paper's threshold: 10 % of its mug's diameter
-TABLE2_M = 0.03  # the paper's Table II: within 3 cm of 2D translation
 
 
-def add_s_accuracy(
-    policy, data: str | Path, threshold_m: float = ADD_S_MM / 1000, limit: int | None = None, progress=None
-) -> dict:
-    """ADD-S figures of ``policy`` (a ``PbvsPolicy``) on the samples of ``data`` (both splits)."""
-    from lyrn_runtime.pose_metrics import add_s, mug_model_points
+def add_s_accuracy(policy, data: str | Path, limit: int | None = None, progress=None) -> dict:
+    """ADD-S figures of ``policy`` (a ``PbvsPolicy``) on the samples of ``data`` (both splits): accuracy
+    at the paper's 12 mm and at 10 % of this mug's body diameter (``pose_metrics.diameter_threshold_m``)."""
+    from lyrn_runtime.pose_metrics import PAPER_THRESHOLD_M, add_s, diameter_threshold_m, mug_model_points
 
     arrays = _test_arrays(data, limit)
     points = mug_model_points(policy.mug)
@@ -51,8 +49,10 @@ def add_s_accuracy(
     return {
         "samples": len(e),
         "detected": int(found),
-        "threshold_mm": threshold_m * 1000,
-        "accuracy_percent": float(100.0 * np.mean(e < threshold_m)),
+        "threshold_mm": PAPER_THRESHOLD_M * 1000,
+        "accuracy_percent": float(100.0 * np.mean(e < PAPER_THRESHOLD_M)),
+        "diameter_threshold_mm": diameter_threshold_m(policy.mug) * 1000,
+        "accuracy_at_diameter_percent": float(100.0 * np.mean(e < diameter_threshold_m(policy.mug))),
         "add_s_mm_median": float(np.median(fin) * 1000) if fin.size else None,
         "add_s_mm_mean": float(np.mean(fin) * 1000) if fin.size else None,
     }
@@ -63,6 +63,9 @@ def _test_arrays(data, limit: int | None) -> dict:
     from lyrn_train.dataset_format import _read, read_manifest
 
     m = read_manifest(data)
+    if int(m.get("K_max", 1)) != 1:
+        raise click.ClickException(f"{data} has up to {m['K_max']} mugs per image: the ADD-S test set is the "
+                                   "paper's, one mug per image ('lyrn datagen --mugs 1 --pose-labels')")
     parts = {k: [] for k in ("image", "T_base_mug", "T_base_cam")}
     for sh in m["shards"]:
         path = Path(data) / sh["name"]
@@ -105,6 +108,8 @@ def table2(model: str | Path, limit: int | None = None, progress=None) -> dict:
             return scene.in_collision()
 
         q0 = sample_start_q(rng, StartPoseConfig(), collides, table)
+        if q0 is None:
+            raise click.ClickException(f"no start pose for table3 trajectory {tr.index}")
         scene.set_q(q0)
         rgb = preprocess(scene.camera.network_frame(policy.crop_resize, True), policy.crop_resize)
         est = [T for _, T in policy.estimate(rgb)]
@@ -119,9 +124,9 @@ def table2(model: str | Path, limit: int | None = None, progress=None) -> dict:
             continue
         xy = np.array([T[:2, 3] for T in est])
         d = np.linalg.norm(xy[:, None] - true[None], axis=2)  # (estimates, mugs) m
-        row["mugs_found"] += int(np.sum(d.min(0) < TABLE2_M))
+        row["mugs_found"] += int(np.sum(d.min(0) < TRANSLATION_THRESHOLD_M))
         Vs = [clf_control(q0, mug_goal(T, policy.mug), tcp=policy.T_flange_tcp)[0] for T in est]
-        row["followed_ok"] += int(d[int(np.argmin(Vs))].min() < TABLE2_M)
+        row["followed_ok"] += int(d[int(np.argmin(Vs))].min() < TRANSLATION_THRESHOLD_M)
     scene.close()
     out = {}
     for n, r in sorted(by.items()):
@@ -173,14 +178,19 @@ def pose_eval_cmd(model, data, limit, no_table2, json_path):
     t0 = time.perf_counter()
     out = {"model": str(model)}
     if data:
-        calib = from_dict(read_manifest(data)["calibration"], where=f"{data}/manifest.json")
+        m = read_manifest(data)
+        if "calibration" not in m:
+            raise click.ClickException(f"{data}/manifest.json has no calibration (not a 'lyrn datagen' folder)")
+        calib = from_dict(m["calibration"], where=f"{data}/manifest.json")
         out["add_s"] = add_s_accuracy(
             PbvsPolicy.load(model, calib=calib, threads=2), data, limit=limit, progress=_progress
         )
         a = out["add_s"]
         click.echo(
-            f"ADD-S < {a['threshold_mm']:.0f} mm: {a['accuracy_percent']:.1f} % of {a['samples']} "
-            f"(median {a['add_s_mm_median']} mm, {a['detected']} detected)"
+            f"ADD-S < {a['threshold_mm']:.0f} mm: {a['accuracy_percent']:.1f} % of {a['samples']}, < "
+            f"{a['diameter_threshold_mm']:.1f} mm: {a['accuracy_at_diameter_percent']:.1f} % (median "
+            f"{'-' if a['add_s_mm_median'] is None else round(a['add_s_mm_median'], 1)} mm, "
+            f"{a['detected']} detected)"
         )
     if not no_table2:
         out["table2"] = table2(model, limit, progress=_progress)

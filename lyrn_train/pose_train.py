@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from lyrn_train.augment import Augment
+from lyrn_train.checkpoints import CheckpointError, _first_line, versions
 from lyrn_train.dataset_format import (
     SPLITS,
     DatasetError,
@@ -169,15 +170,19 @@ def build(cfg: PoseTrainConfig) -> PoseNet:
     if cfg.init:
         from lyrn_train.pose_network import init_from_lyrn
 
-        init_from_lyrn(model, _lyrn_state(cfg.init))
+        if init_from_lyrn(model, _lyrn_state(cfg.init)) == 0:
+            raise CheckpointError(f"--init {cfg.init}: no backbone or FPN tensor fits preset {cfg.preset!r}")
     return model
 
 
 def _lyrn_state(path: str) -> dict:
     if str(path).endswith(".onnx"):
-        from lyrn_train.onnx_import import model_from_onnx
+        from lyrn_train.onnx_import import OnnxImportError, model_from_onnx
 
-        return model_from_onnx(path).state_dict()
+        try:
+            return model_from_onnx(path).state_dict()
+        except OnnxImportError as e:
+            raise CheckpointError(f"--init {path}: {e}") from None
     from lyrn_train.train import load_model
 
     return load_model(path)[0].state_dict()
@@ -196,14 +201,19 @@ def train(cfg: PoseTrainConfig, out: str | Path, resume: bool = False, progress=
     out.mkdir(parents=True, exist_ok=True)
     train_ds = PoseDataset(cfg.data, "train", cfg.max_samples)
     val_ds = PoseDataset(cfg.data, "val", None if cfg.max_samples is None else max(16, cfg.max_samples // 9))
+    preset = get_preset(cfg.preset)
+    if (preset.input_size, preset.grid) != (train_ds.input_size, train_ds.grid):
+        raise DatasetError(f"{cfg.data[0]} has input size {train_ds.input_size}, grid {train_ds.grid}; "
+                           f"preset {cfg.preset!r} needs {preset.input_size}, {preset.grid} (give --preset)")
     model = build(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start, best = 0, float("inf")
     if resume and (out / "last.pt").is_file():
-        ck = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+        ck = load_pose_checkpoint(out / "last.pt", same_as=cfg)[1]
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         start, best = int(ck["epoch"]) + 1, float(ck["best"])
+    _keep_log_rows(out / "log.jsonl", start)  # a fresh run or a resume: no rows of epochs it runs again
     aug = Augment() if cfg.augment else None
     row = {}
     for epoch in range(start, cfg.epochs):
@@ -236,6 +246,7 @@ def train(cfg: PoseTrainConfig, out: str | Path, resume: bool = False, progress=
         best_now = val["kp_px_mean"] < best
         best = min(best, val["kp_px_mean"])
         ck = {
+            "version": versions()["lyrn"],
             "kind": CHECKPOINT_KIND,
             "model": model.state_dict(),
             "optimizer": opt.state_dict(),
@@ -253,16 +264,31 @@ def train(cfg: PoseTrainConfig, out: str | Path, resume: bool = False, progress=
     return row
 
 
-def load_pose_checkpoint(path: str | Path) -> tuple[PoseNet, dict]:
-    """(the network in eval mode, the checkpoint) of a ``best.pt`` / ``last.pt`` written by ``train``."""
-    from lyrn_train.checkpoints import CheckpointError, _first_line
+#: config fields a resumed run may change (how long and how fast it runs, not what it trains)
+RESUME_MAY_CHANGE = ("epochs", "threads")
 
+
+def _keep_log_rows(path: Path, start: int) -> None:
+    if path.is_file():
+        rows = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["epoch"] < start]
+        path.write_text("".join(r + "\n" for r in rows))
+
+
+def load_pose_checkpoint(path: str | Path, same_as: PoseTrainConfig | None = None) -> tuple[PoseNet, dict]:
+    """(the network in eval mode, the checkpoint) of a ``best.pt`` / ``last.pt`` written by ``train``;
+    ``same_as``: refuse a checkpoint trained with another config (``RESUME_MAY_CHANGE`` aside)."""
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise CheckpointError(f"cannot read pose checkpoint {path}: {_first_line(e)}") from None
     if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
         raise CheckpointError(f"{path} is not a pose checkpoint (written by 'lyrn pose train')")
+    if same_as is not None:
+        now, then = _config_dict(same_as), ck.get("config") or {}
+        differ = sorted(k for k in now if k not in RESUME_MAY_CHANGE and now[k] != then.get(k))
+        if differ:
+            raise CheckpointError(f"{path} was trained with other {differ}: resume with the same options, "
+                                  "or train into a new --out")
     model = PoseNet(get_preset(ck["config"]["preset"]))
     model.load_state_dict(ck["model"])
     return model.eval(), ck

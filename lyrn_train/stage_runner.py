@@ -42,6 +42,9 @@ class RunSettings:
     address: str | None = ExecutorConfig.address
 
 
+#: training commands that continue from ``last.pt`` with ``--resume``
+RESUMABLE = ("train", "pose train")
+
 def stage_dir(out: Path, stage: Stage) -> Path:
     return out / stage.name
 
@@ -181,8 +184,9 @@ def run_stage(stage: Stage, recipe: Recipe, out: Path, settings: RunSettings, di
     if state == "done":
         rec = json.loads((folder / STAGE_FILE).read_text())
         return {**row, "status": "skipped", "seconds": rec.get("seconds"), "result": rec.get("result")}
-    if stage.run == "train" and (folder / "last.pt").exists():
-        args = args[:1] + ["--resume"] + args[1:]
+    if stage.run in RESUMABLE and (folder / "last.pt").exists():
+        n = len(stage.run.split())  # the flag after the command's words ("pose train --resume ...")
+        args = args[:n] + ["--resume"] + args[n:]
     folder.mkdir(parents=True, exist_ok=True)
     rec = {**row, "recipe": recipe.name, "inputs": {r: digests[r] for r in stage.refs()}, "argv": args,
            "complete": False, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}

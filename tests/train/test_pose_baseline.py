@@ -252,7 +252,7 @@ def test_lyrn_run_sim_and_bench_take_a_pose_model(pose_run, tmp_path):
     assert r.exit_code == 0, r.output
     assert json.loads(out.read_text())["status"] in ("timeout", "converged", "no_target")
     r = CliRunner().invoke(
-        main, ["bench", "--model", str(pose_run["onnx"]), "--frames", "20", "--threads", "1", "--no-floor"]
+        main, ["bench", "--model", str(pose_run["onnx"]), "--frames", "20", "--threads", "1"]
     )
     assert r.exit_code == 0, r.output
     assert "end_to_end" in r.output
@@ -270,7 +270,8 @@ def test_errors_name_the_problem(pose_run, tmp_path):
     )
     assert r.exit_code != 0 and "not a pose model" in r.output
     r = runner.invoke(main, ["pose", "export", str(lyrn), "-o", str(tmp_path / "x.onnx")])
-    assert r.exit_code != 0 and "cannot read pose checkpoint" in r.output and "Traceback" not in r.output
+    assert r.exit_code != 0 and "cannot read pose checkpoint" in r.output
+    assert isinstance(r.exception, SystemExit)  # a one-line error, not an exception out of the command
     plain = tmp_path / "plain"
     r = runner.invoke(
         main,
@@ -281,3 +282,47 @@ def test_errors_name_the_problem(pose_run, tmp_path):
     assert r.exit_code != 0 and "no pose labels" in r.output
     r = runner.invoke(main, ["datagen", "--mugs", "x-2", "--scenes", "10", "--out", str(tmp_path / "d")])
     assert r.exit_code != 0 and "--mugs" in r.output
+
+
+def test_resume_continues_and_refuses_another_config(pose_run, tmp_path):
+    from dataclasses import replace
+
+    from lyrn_train.checkpoints import CheckpointError
+    from lyrn_train.pose_train import PoseTrainConfig, train
+
+    cfg = PoseTrainConfig(data=(str(pose_run["data"]),), preset="tiny", epochs=1, batch_size=8, threads=1)
+    out = tmp_path / "run"
+    train(cfg, out)
+    train(replace(cfg, epochs=2), out, resume=True)
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [0, 1]
+    with pytest.raises(CheckpointError, match="lr"):
+        train(replace(cfg, epochs=3, lr=1e-2), out, resume=True)
+    train(cfg, out)  # a fresh run into the folder starts its log again
+    assert [json.loads(x)["epoch"] for x in (out / "log.jsonl").read_text().splitlines()] == [0]
+
+
+def test_bad_network_output_or_metadata_stops_or_refuses(pose_run, monkeypatch):
+    from lyrn_runtime.calibration_file import load as default_calibration
+    from lyrn_runtime.model_meta import PolicyLoadError
+    from lyrn_runtime.pbvs_policy import PbvsPolicy
+    from lyrn_runtime.policy import Status
+
+    pol = PbvsPolicy.load(pose_run["onnx"], calib=default_calibration(), threads=1)
+    q = np.array([0.0, -1.2, 1.2, -1.5, -1.57, 0.0])
+    frame = np.full((768, 1280, 3), 90, np.uint8)
+    S = pol.meta.grid
+    for conf, kp in (
+        (np.full((S, S), np.nan), np.zeros((S, S, 9, 2))),
+        (np.zeros((S, 2)), np.zeros((S, 2, 9, 2))),
+    ):
+        monkeypatch.setattr(pol, "infer", lambda rgb, conf=conf, kp=kp: (conf, kp))
+        cmd = pol.step(frame, q)
+        assert cmd.status == Status.STOPPED and not np.any(cmd.qd) and "network output" in cmd.reason
+    meta = pol.meta
+    for key, bad in (("lyrn.pose.conf_threshold", "nan"), ("lyrn.pose.mug", "{not json"), ("lyrn.clf", "[]")):
+        broken = type(meta)(**{**meta.__dict__, "extra": {**meta.extra, key: bad}})
+        with pytest.raises(PolicyLoadError, match=key):
+            PbvsPolicy(broken, default_calibration())
+    with pytest.raises(TypeError):
+        pol.postprocess(None, None, None)
