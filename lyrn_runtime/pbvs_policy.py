@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lyrn_runtime.command import Command, check_q
+from lyrn_runtime.command import Command
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.lyapunov import DEFAULT_CLF, ClfConfig, clf_control
 from lyrn_runtime.model_meta import ModelMeta, PolicyLoadError, verify_digest
@@ -24,7 +24,7 @@ from lyrn_runtime.policy import Policy
 from lyrn_runtime.pose_decode import CONF_THRESHOLD, Detection, detect
 from lyrn_runtime.pose_model import KIND_KEY, POSE_KIND, POSE_OUTPUTS
 from lyrn_runtime.pose_points import pose_from_points
-from lyrn_runtime.preprocess import check_frame, preprocess, to_network_input
+from lyrn_runtime.preprocess import to_network_input
 
 
 @dataclass(frozen=True)
@@ -163,15 +163,10 @@ class PbvsPolicy(Policy):
         )
 
     def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
-        q_ok, why = check_q(q)
-        if why is None:
-            why = check_frame(image_bgr)
-        if why is not None:
-            return self._state.stop(why)
-        try:
-            rgb = preprocess(image_bgr, self.crop_resize)
-        except ValueError as e:
-            return self._state.stop(f"frame rejected by preprocessing: {e}")
+        checked = self._checked_input(image_bgr, q)
+        if isinstance(checked, Command):
+            return checked
+        q_ok, rgb = checked
         t1 = time.perf_counter()
         try:
             conf, kp = self.infer(rgb)

@@ -205,16 +205,24 @@ class Policy:
 
         return self._state.guarded_step(body, dt)
 
-    def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
+    def _checked_input(self, image_bgr, q) -> tuple[np.ndarray, np.ndarray] | Command:
+        """(q (6,) rad, the network image (S_in, S_in, 3) uint8 RGB), or the ``stopped`` command that a bad
+        q or frame gets (the step contract; shared by every policy built on this one)."""
         q_ok, why = check_q(q)
         if why is None:
             why = check_frame(image_bgr)
         if why is not None:
             return self._state.stop(why)
         try:
-            rgb = preprocess(image_bgr, self.crop_resize)
+            return q_ok, preprocess(image_bgr, self.crop_resize)
         except ValueError as e:
             return self._state.stop(f"frame rejected by preprocessing: {e}")
+
+    def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
+        checked = self._checked_input(image_bgr, q)
+        if isinstance(checked, Command):
+            return checked
+        q_ok, rgb = checked
         t1 = time.perf_counter()
         try:
             if self.u_source == "network":
