@@ -126,7 +126,8 @@ class DatagenConfig(ShardedConfig):
     sensor: SensorConfig = field(default_factory=SensorConfig)
     profile: str = "default"  # the PROFILES entry the options came from (a label: the fields are the data)
     # the pose baseline's labels (lyrn_runtime.pose_points): each instance's T_base_mug and its 9 control
-    # points in input pixels through the rendering camera (shard keys ``T_base_mug``, ``keypoints``)
+    # points in input pixels through the rendering camera, and that camera (``T_base_mug``, ``keypoints``,
+    # ``T_base_cam``)
     pose_labels: bool = False
 
     DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view", "occluders",
