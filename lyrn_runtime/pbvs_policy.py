@@ -17,10 +17,10 @@ import numpy as np
 from lyrn_runtime.command import Command
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.lyapunov import DEFAULT_CLF, ClfConfig, clf_control
-from lyrn_runtime.model_meta import ModelMeta, PolicyLoadError, verify_digest
+from lyrn_runtime.model_meta import ModelMeta, PolicyLoadError
 from lyrn_runtime.objects import MugGeometry, mug_goal
-from lyrn_runtime.ort_options import OrtOptions, make_session_options
-from lyrn_runtime.policy import Policy
+from lyrn_runtime.ort_options import OrtOptions
+from lyrn_runtime.policy import Policy, open_model
 from lyrn_runtime.pose_decode import CONF_THRESHOLD, Detection, detect
 from lyrn_runtime.pose_model import KIND_KEY, POSE_KIND, POSE_OUTPUTS
 from lyrn_runtime.pose_points import pose_from_points
@@ -98,21 +98,7 @@ class PbvsPolicy(Policy):
     ) -> PbvsPolicy:
         """Open a pose model (``lyrn pose export``); ``PolicyLoadError`` names a missing, corrupt, modified
         or non-pose file or a calibration that does not fit it."""
-        import onnxruntime as ort
-
-        path = Path(path)
-        if not path.is_file():
-            raise PolicyLoadError(f"model file {path} does not exist")
-        data = path.read_bytes()
-        try:
-            sess = ort.InferenceSession(
-                data, sess_options=make_session_options(threads, ort_options), providers=list(providers)
-            )
-        except Exception as e:
-            raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
-        props = dict(sess.get_modelmeta().custom_metadata_map)
-        meta = ModelMeta.from_props(props, source=str(path))
-        verify_digest(data, props, source=str(path))
+        sess, meta = open_model(path, threads, providers, ort_options)
         return cls(meta, calib, session=sess, control=control, ort_options=ort_options)
 
     def _check_session(self, sess) -> None:

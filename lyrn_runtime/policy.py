@@ -66,6 +66,31 @@ from lyrn_runtime.selection import (  # noqa: F401  (re-exported)
 U_SOURCES = ("network", "gradient", "blend")
 
 
+def open_model(path: str | Path, threads: int, providers: Sequence[str], ort_options: OrtOptions | None):
+    """(onnxruntime session, validated ``ModelMeta``) of the lyrn model at ``path``, its digest checked
+    on the very bytes onnxruntime loaded; ``PolicyLoadError`` names a missing, unreadable, corrupt,
+    modified or invalid file. Shared by every policy's ``load``."""
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyLoadError(f"model file {path} does not exist (export one with 'lyrn export')")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise PolicyLoadError(f"cannot read model file {path}: {e}") from None
+    try:
+        sess = ort.InferenceSession(
+            data, sess_options=make_session_options(threads, ort_options), providers=list(providers)
+        )
+    except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
+        raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
+    props = dict(sess.get_modelmeta().custom_metadata_map)
+    meta = ModelMeta.from_props(props, source=str(path))
+    verify_digest(data, props, source=str(path))
+    return sess, meta
+
+
 class Policy:
     """The LyRN edge policy. Build with ``Policy.load(path)``; ``Policy(meta)`` (no session) gives the
     post-processing path only (``postprocess``), for tests and offline analysis."""
@@ -116,24 +141,7 @@ class Policy:
         """Open ``path`` with onnxruntime (``threads`` intra-op threads, ``ort_options``), read and validate
         the lyrn metadata and check the model digest (``lyrn.model_sha256``). Raises
         ``PolicyLoadError`` with the reason for a missing, corrupt, modified or invalid file."""
-        import onnxruntime as ort
-
-        path = Path(path)
-        if not path.is_file():
-            raise PolicyLoadError(f"model file {path} does not exist (export one with 'lyrn export')")
-        try:
-            data = path.read_bytes()
-        except OSError as e:
-            raise PolicyLoadError(f"cannot read model file {path}: {e}") from None
-        try:
-            sess = ort.InferenceSession(
-                data, sess_options=make_session_options(threads, ort_options), providers=list(providers)
-            )
-        except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
-            raise PolicyLoadError(f"cannot load {path} as an ONNX model: {e}") from e
-        props = dict(sess.get_modelmeta().custom_metadata_map)
-        meta = ModelMeta.from_props(props, source=str(path))
-        verify_digest(data, props, source=str(path))  # the very bytes onnxruntime loaded
+        sess, meta = open_model(path, threads, providers, ort_options)
         return cls(meta, session=sess, control=control, ioc_threshold=ioc_threshold, u_source=u_source,
                    grad_step=grad_step, ort_options=ort_options)
 

@@ -161,7 +161,8 @@ def _mug_range(text: str) -> tuple[int, int]:
     except ValueError:
         raise click.BadParameter(f"expected N or LO-HI, got {text!r}", param_hint="--mugs") from None
     if not 1 <= lo <= hi <= 4:
-        raise click.BadParameter(f"mugs per scene must be 1-4 with LO <= HI, got {text!r}", param_hint="--mugs")
+        raise click.BadParameter(f"mugs per scene must be 1-4 with LO <= HI, got {text!r}",
+                                 param_hint="--mugs")
     return lo, hi
 
 

@@ -25,7 +25,6 @@ from lyrn_runtime.pose_metrics import TRANSLATION_THRESHOLD_M
 from lyrn_runtime.pose_points import pose_from_points
 
 
-
 def add_s_accuracy(policy, data: str | Path, limit: int | None = None, progress=None) -> dict:
     """ADD-S figures of ``policy`` (a ``PbvsPolicy``) on the samples of ``data`` (both splits): accuracy
     at the paper's 12 mm and at 10 % of this mug's body diameter (``pose_metrics.diameter_threshold_m``)."""
@@ -180,7 +179,8 @@ def pose_eval_cmd(model, data, limit, no_table2, json_path):
     if data:
         m = read_manifest(data)
         if "calibration" not in m:
-            raise click.ClickException(f"{data}/manifest.json has no calibration (not a 'lyrn datagen' folder)")
+            raise click.ClickException(f"{data}/manifest.json has no calibration (not a 'lyrn datagen' "
+                                       "folder)")
         calib = from_dict(m["calibration"], where=f"{data}/manifest.json")
         out["add_s"] = add_s_accuracy(
             PbvsPolicy.load(model, calib=calib, threads=2), data, limit=limit, progress=_progress
