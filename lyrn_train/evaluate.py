@@ -7,6 +7,8 @@ cells the runtime would keep, target ``ioc > 0.6``):
 - ``diff_error``: mean |eq. 6 residual| over object cells and joints, without lambda_diff, at the
   perturbation ``delta`` (default the schedule's floor, 0.003 rad, so epochs and runs compare);
 - ``ioc_precision``, ``ioc_recall``: predicted ``ioc^ > 0.6`` against target ``ioc > 0.6``; ``ioc_mae``;
+- ``empty_clear``: of the ``n_empty`` samples without a mug, the share with no cell predicted above 0.6
+  (the frames the runtime reports ``no_target`` on; None without such samples);
 - ``n_samples``, ``n_object_cells``, ``score`` = 0.2 V_mae + u_mae (the ``best.pt`` criterion: eq. 4 weights);
 - ``V_by_bin``: on the kept cells (target ``ioc > 0.6``), binned by the target V (edges ``V_BIN_EDGES``):
   cells, mean target V, mean predicted V, their ratio (``bias`` < 1: V predicted low, the failure that
@@ -63,6 +65,8 @@ def _batch_sums(out: dict, batch: dict, delta: float, bins: bool = True) -> dict
         "pred_pos": pred.sum(),
         "ioc_ae": (out["ioc"] - batch["ioc"]).abs().sum(),
         "cells": torch.tensor(obj.numel()),
+        "n_empty": (~obj.flatten(1).any(1)).sum(),
+        "empty_clear": (~obj.flatten(1).any(1) & ~pred.flatten(1).any(1)).sum(),
     }
 
 
@@ -105,6 +109,8 @@ def _finish(a: dict, n: int) -> dict:
         "ioc_precision": a["tp"] / max(a["pred_pos"], 1.0),
         "ioc_recall": a["tp"] / n_conf,
         "ioc_mae": a["ioc_ae"] / max(a["cells"], 1.0),
+        "empty_clear": a["empty_clear"] / a["n_empty"] if a["n_empty"] else None,
+        "n_empty": int(a["n_empty"]),
         "n_samples": n,
         "n_object_cells": int(a["n_obj"]),
     }

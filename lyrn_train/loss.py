@@ -8,6 +8,11 @@ divides by the global batch's counts (``counts``), so the ranks' losses add up t
 
 - ``L_reg = 1/N_obj sum_obj (lambda_V |V - V^| + lambda_u/6 sum_j |u_j - u^_j| + lambda_obj |C - C^|)
   + lambda_noobj / N_noobj sum_noobj |C - C^|``.
+- ``L_hardneg = lambda_hardneg / N_obj sum_noobj max(0, C^ - m)`` (not in the paper; off by default):
+  no-object cells predicted above the margin ``m`` (0.3, half the runtime's 0.6 threshold) weigh as much
+  as object cells. In eq. 4 the no-object mean runs over some 20 times more cells than the object mean,
+  at a tenth of the weight, so a dozen false-positive cells on a look-alike cost ~1e-4 of a loss near 0.1:
+  two epochs with a tenth of the scenes empty left the IoC head firing on mug-less scenes.
 - ``L_diff = lambda_diff / (6 N_obj) sum_obj sum_i |e_i^T JtQJ u^ + (V^(q + d e_i) - V^(q)) / d|``:
   the Siamese pass of paper Fig. 2: the head re-evaluated at the six perturbed joint vectors on the SAME
   image features (one batched head call of 6B rows); gradients flow through both branches.
@@ -41,12 +46,16 @@ class LossConfig:
     lambda_obj: float = 0.8
     lambda_noobj: float = 0.08
     lambda_diff: float = 0.1
+    lambda_hardneg: float = 0.0  # the hard-negative term (module docstring); 0: the paper's eq. 4
+    hardneg_margin: float = 0.3  # IoC above which a no-object cell counts as a hard negative
 
     def __post_init__(self):
-        for name in ("lambda_V", "lambda_u", "lambda_obj", "lambda_noobj", "lambda_diff"):
+        for name in ("lambda_V", "lambda_u", "lambda_obj", "lambda_noobj", "lambda_diff", "lambda_hardneg"):
             v = getattr(self, name)
             if not (v >= 0.0 and v < float("inf")):
                 raise ValueError(f"LossConfig.{name} must be finite and >= 0, got {v}")
+        if not (0.0 <= self.hardneg_margin < 1.0):
+            raise ValueError(f"LossConfig.hardneg_margin must be in [0, 1), got {self.hardneg_margin}")
 
 
 def perturbed_q(q: torch.Tensor, delta: float) -> torch.Tensor:
@@ -118,9 +127,14 @@ def cell_counts(batch: dict) -> torch.Tensor:
     return torch.stack([obj.sum(), (1.0 - obj).sum()])
 
 
-def reg_terms(out: dict, batch: dict, counts: torch.Tensor | None = None) -> dict:
-    """Unweighted per-term means of eq. 4 (tensors); ``counts`` (2,) divide the sums (default: this
-    batch's ``cell_counts``)."""
+def reg_terms(
+    out: dict,
+    batch: dict,
+    counts: torch.Tensor | None = None,
+    hardneg_margin: float = LossConfig.hardneg_margin,
+) -> dict:
+    """Unweighted per-term means of eq. 4 and of the hard-negative term (tensors); ``counts`` (2,)
+    divide the sums (default: this batch's ``cell_counts``)."""
     obj = (batch["ioc"] > 0).to(out["V"].dtype)  # (B, S, S)
     noobj = 1.0 - obj
     n_obj, n_noobj = (cell_counts(batch) if counts is None else counts).to(obj.dtype).clamp(min=1.0)
@@ -130,6 +144,7 @@ def reg_terms(out: dict, batch: dict, counts: torch.Tensor | None = None) -> dic
         "u": (obj[..., None] * (batch["u_cell"] - out["u"]).abs()).sum() / (6.0 * n_obj),
         "obj": (obj * c_err).sum() / n_obj,
         "noobj": (noobj * c_err).sum() / n_noobj,
+        "hardneg": (noobj * (out["ioc"] - hardneg_margin).clamp(min=0.0)).sum() / n_obj,
     }
 
 
@@ -148,16 +163,18 @@ def lyrn_loss(
     delta: float | None = None,
     counts: torch.Tensor | None = None,
 ):
-    """(total, terms): ``terms`` holds the unweighted ``V, u, obj, noobj, diff`` means and the weighted
-    ``reg`` and ``total`` (all detached). ``out`` comes from ``TrainStep``; ``V_perturbed`` (and
+    """(total, terms): ``terms`` holds the unweighted ``V, u, obj, noobj, hardneg, diff`` means and the
+    weighted ``reg`` and ``total`` (all detached). ``out`` comes from ``TrainStep``; ``V_perturbed`` (and
     ``delta``) are needed only when ``cfg.lambda_diff > 0``. ``counts``: see ``reg_terms``."""
-    t = reg_terms(out, batch, counts)
+    t = reg_terms(out, batch, counts, cfg.hardneg_margin)
     reg = (
         cfg.lambda_V * t["V"]
         + cfg.lambda_u * t["u"]
         + cfg.lambda_obj * t["obj"]
         + cfg.lambda_noobj * t["noobj"]
     )
+    if cfg.lambda_hardneg > 0:
+        reg = reg + cfg.lambda_hardneg * t["hardneg"]
     total = reg
     if cfg.lambda_diff > 0:
         if delta is None or "V_perturbed" not in out:

@@ -67,6 +67,13 @@ def _default(name: str):
     f"[default: {_default('lambda_diff')}].",
 )
 @click.option(
+    "--lambda-hardneg",
+    type=click.FloatRange(0),
+    default=None,
+    help="Weight of the hard-negative term: no-object cells predicted above IoC 0.3 weigh as object cells "
+    f"(lyrn_train.loss; for data with empty scenes and look-alikes) [default: {_default('lambda_hardneg')}].",
+)
+@click.option(
     "--resume",
     is_flag=True,
     help="Continue OUT/last.pt exactly (its config; the options given here override).",

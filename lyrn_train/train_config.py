@@ -24,6 +24,7 @@ class TrainConfig:
     lr_step_epochs: int = 15  # lr *= lr_gamma every this many epochs
     lr_gamma: float = 0.1
     lambda_diff: float = LossConfig.lambda_diff  # 0: vanilla regression baseline
+    lambda_hardneg: float = LossConfig.lambda_hardneg  # false-positive IoC cells (lyrn_train.loss); 0: paper
     seed: int = 0
     threads: int = 2  # torch CPU threads
     device: str = "cpu"  # "cpu" or "cuda" / "cuda:N"
@@ -67,10 +68,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
-        self.loss_config()  # validates lambda_diff
+        self.loss_config()  # validates the loss weights
 
     def loss_config(self) -> LossConfig:
-        return LossConfig(lambda_diff=self.lambda_diff)
+        return LossConfig(lambda_diff=self.lambda_diff, lambda_hardneg=self.lambda_hardneg)
 
     def lr_at(self, epoch: int) -> float:
         return self.lr * self.lr_gamma ** (epoch // self.lr_step_epochs)

@@ -157,6 +157,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
                 "lr": cfg.lr_at(epoch),
                 "delta": delta_schedule(epoch),
                 "lambda_diff": cfg.lambda_diff,
+                "lambda_hardneg": cfg.lambda_hardneg,
                 "train": terms,
                 "val": metrics,
                 "best": best_now,
@@ -172,8 +173,9 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
             click.echo(
                 f"epoch {epoch}: loss {terms.get('total', float('nan')):.4f}  val V_mae "
                 f"{metrics['V_mae']:.4f} u_mae {metrics['u_mae']:.4f} diff {metrics['diff_error']:.4f} "
-                f"ioc P/R {metrics['ioc_precision']:.3f}/{metrics['ioc_recall']:.3f}  "
-                f"{row['seconds']:.0f} s",
+                f"ioc P/R {metrics['ioc_precision']:.3f}/{metrics['ioc_recall']:.3f}"
+                + ("" if metrics["empty_clear"] is None else f" empty clear {metrics['empty_clear']:.3f}")
+                + f"  {row['seconds']:.0f} s",
                 err=True,
             )
         over = cfg.max_minutes is not None and (time.monotonic() - t_start) / 60.0 >= cfg.max_minutes

@@ -35,3 +35,25 @@ def test_offline_metrics_report_bins_over_kept_cells(tiny_data):
             assert r["V_range"][0] <= r["V_mean"] < r["V_range"][1]
             assert abs(r["bias"] - r["V_hat_mean"] / r["V_mean"]) < 1e-6
     assert "V_by_bin" not in offline_metrics(model, ds, batch_size=4, bins=False)
+
+
+def test_empty_clear_counts_mugless_samples_without_a_kept_cell():
+    from lyrn_train.evaluate import _batch_sums, _finish
+
+    B, S = 4, 3
+    ioc = torch.zeros(B, S, S)
+    ioc[0, 1, 1] = 0.9  # sample 0 holds a mug; 1-3 do not
+    out_ioc = torch.zeros(B, S, S)
+    out_ioc[1, 0, 0] = 0.7  # a false positive above the runtime's 0.6 on sample 1
+    out_ioc[2, 2, 2] = 0.5  # below it on sample 2
+    q = torch.zeros(B, 6)
+    batch = {"ioc": ioc, "V_cell": torch.zeros(B, S, S), "u_cell": torch.zeros(B, S, S, 6), "q": q,
+             "JtQJ": torch.eye(6).expand(B, 6, 6)}
+    out = {"ioc": out_ioc, "V": torch.zeros(B, S, S), "u": torch.zeros(B, S, S, 6),
+           "V_perturbed": torch.zeros(B, S, S, 6)}
+    m = _finish({k: (v if isinstance(v, np.ndarray) else float(v))
+                 for k, v in _batch_sums(out, batch, 0.01, bins=False).items()}, B)
+    assert m["n_empty"] == 3 and abs(m["empty_clear"] - 2 / 3) < 1e-9
+    ioc[:] = 0.9
+    m = _finish({k: float(v) for k, v in _batch_sums(out, batch, 0.01, bins=False).items()}, B)
+    assert m["n_empty"] == 0 and m["empty_clear"] is None

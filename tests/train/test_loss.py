@@ -180,3 +180,47 @@ def test_siamese_on_object_cells_only_equals_full_grid():
     lf = lyrn_loss(full, batch, LossConfig(), 0.03)[1]["diff"]
     lp = lyrn_loss(part, batch, LossConfig(), 0.03)[1]["diff"]
     assert float(lf) == pytest.approx(float(lp), rel=1e-6)
+
+
+def test_hard_negative_term_equals_hand_computation_and_is_off_by_default():
+    out, batch = hand_batch(3)
+    t_out = {k: torch.tensor(v) for k, v in out.items()}
+    t_batch = {k: torch.tensor(v) for k, v in batch.items()}
+    margin, lam = 0.3, 0.8
+    hard, n_obj = 0.0, 0
+    for b in range(2):
+        for y in range(2):
+            for x in range(2):
+                if batch["ioc"][b, y, x] > 0:
+                    n_obj += 1
+                else:
+                    hard += max(0.0, float(out["ioc"][b, y, x]) - margin)
+    assert hard > 0  # the draw holds no-object cells above the margin
+    paper, t0 = lyrn_loss(t_out, t_batch, LossConfig(lambda_diff=0.0))
+    cfg = LossConfig(lambda_diff=0.0, lambda_hardneg=lam, hardneg_margin=margin)
+    with_hn, t1 = lyrn_loss(t_out, t_batch, cfg)
+    assert float(t1["hardneg"]) == pytest.approx(hard / n_obj, rel=1e-6)
+    assert float(with_hn - paper) == pytest.approx(lam * hard / n_obj, rel=1e-5)
+    assert LossConfig().lambda_hardneg == 0.0 and float(t0["total"]) == pytest.approx(float(t0["reg"]))
+
+
+def test_hard_negative_gradient_reaches_only_no_object_cells_above_the_margin():
+    out, batch = hand_batch(3)
+    ioc = torch.tensor(out["ioc"], requires_grad=True)
+    t_out = {k: torch.tensor(v) for k, v in out.items()} | {"ioc": ioc}
+    t_batch = {k: torch.tensor(v) for k, v in batch.items()}
+    _, terms = lyrn_loss(t_out, t_batch, LossConfig(lambda_diff=0.0, lambda_hardneg=1.0))
+    reg = lyrn_loss(t_out, t_batch, LossConfig(lambda_diff=0.0, lambda_hardneg=1.0))[0]
+    base = lyrn_loss(t_out, t_batch, LossConfig(lambda_diff=0.0))[0]
+    (g,) = torch.autograd.grad(reg - base, ioc)
+    hard = (t_batch["ioc"] == 0) & (ioc.detach() > 0.3)
+    assert bool((g[hard] > 0).all()) and float(g[~hard].abs().max()) == 0.0
+    assert float(terms["hardneg"]) > 0
+
+
+@pytest.mark.parametrize(
+    "bad", [dict(lambda_hardneg=-1.0), dict(hardneg_margin=1.0), dict(hardneg_margin=-0.1)]
+)
+def test_hard_negative_options_are_validated(bad):
+    with pytest.raises(ValueError, match="hardneg"):
+        LossConfig(**bad)

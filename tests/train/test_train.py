@@ -150,15 +150,17 @@ def test_cli_trains_on_two_folders_from_an_init(tiny_data, tmp_path, dataset_wri
     train(_cfg(tiny_data, tmp_path / "a", epochs=1), show_progress=False)
     args = ["--preset", "tiny", "--data", str(tiny_data), "--data", str(tmp_path / "extra"),
             "--out", str(tmp_path / "ft"), "--epochs", "1", "--batch-size", "8", "--threads", "1",
-            "--init", str(tmp_path / "a" / "last.pt")]
+            "--init", str(tmp_path / "a" / "last.pt"), "--lambda-hardneg", "0.8"]
     r = CliRunner().invoke(train_cmd, args)
     assert r.exit_code == 0, r.output
     ck = torch.load(tmp_path / "ft" / "last.pt", weights_only=True)
+    assert ck["config"]["train"]["lambda_hardneg"] == 0.8 and ck["config"]["loss"]["lambda_hardneg"] == 0.8
     assert ck["config"]["train"]["data"] == (str(tiny_data), str(tmp_path / "extra"))
     assert ck["config"]["train"]["init"] == str(tmp_path / "a" / "last.pt")
     assert [d["seed"] for d in ck["config"]["extra_datasets"]] == [7]
     row = json.loads((tmp_path / "ft" / "log.jsonl").read_text().splitlines()[0])
     assert row["samples"] == 32 + 16  # both training splits
+    assert row["lambda_hardneg"] == 0.8 and row["train"]["hardneg"] >= 0.0
 
 
 # ----------------------------------------------------------------------------- checkpoint loading
