@@ -19,6 +19,13 @@ convergence is the state that most needs a label. Labels are ``datagen.instance_
 instance, the same IoC/owner maps and ``J^T Q J`` as the offline data: the output folder is a regular
 dataset (``lyrn train --data OFFLINE --data THIS --init CKPT`` fine-tunes on the union).
 
+The scene options of the data generator (``datagen_config``: ``empty_fraction``, ``lookalike_prob`` /
+``lookalikes``, ``scene`` with its randomisation and the rendering camera's perturbation, ``ioc_view``;
+``--profile robust`` sets the robust profile's) shape the scenes the same way (``scene_sampler.setup_scene``):
+the policy then drives on mug-less scenes, beside look-alikes and through a moved camera, and the states it
+visits there are labelled (IoC 0 everywhere on a scene without a mug, ``followed`` -1). The image
+degradations (occluders, blur, noise, JPEG) are not applied: the policy sees the rendered frame.
+
 ``move_prob > 0`` adds the dynamic protocol's perturbation: in that fraction of the trajectories the
 followed mug is moved 10-20 cm to a free place (``closed_loop.free_spot``) at 0.4-1.6 s; the goals and
 IoC/owner maps are recomputed there, and the mugs go back before the scene's next start.
@@ -36,13 +43,17 @@ import numpy as np
 
 from lyrn_runtime.lyapunov import jtqj
 from lyrn_runtime.preprocess import CropResize, preprocess
+from lyrn_runtime.sim.distractors import LookalikeConfig
+from lyrn_runtime.sim.scene_config import SceneConfig
 from lyrn_train.datagen import ShardedConfig, generate, instance_labels
+from lyrn_train.datagen_config import IOC_VIEWS, PROFILES
 from lyrn_train.evaluator import majority_owner
 from lyrn_train.executor import Executor, executor_from_options, executor_options
 from lyrn_train.labels import ioc_and_owner, mug_box_input
 from lyrn_train.presets import get_preset
 from lyrn_train.protocols import free_spot
 from lyrn_train.sampling import PURPOSE_DAGGER, StartPoseConfig, sample_start_q, scene_seed
+from lyrn_train.scene_sampler import setup_scene
 
 
 def file_sha256(path: str | Path) -> str:
@@ -59,6 +70,9 @@ class DaggerConfig(ShardedConfig):
     path and the thread count: the model's content (``model_sha256``) counts."""
 
     DIGEST_SKIP = ("model", "threads")
+    DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view", "profile")
+    #: the ``DatagenConfig`` scene options a DAgger run takes (``from_profile`` keeps these of a profile)
+    SCENE_OPTIONS = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view")
 
     model: str  # ONNX file from ``lyrn export``
     preset: str  # the model's preset (its metadata's lyrn.preset): the dataset's input size and grid
@@ -81,6 +95,22 @@ class DaggerConfig(ShardedConfig):
     move_prob: float = 0.0
     move_distance: tuple = (0.10, 0.20)  # m
     move_time: tuple = (0.4, 1.6)  # s after the start
+    # the data generator's scene options (datagen_config.DatagenConfig, same meaning and defaults)
+    empty_fraction: float = 0.0
+    lookalike_prob: float = 0.0
+    lookalikes: LookalikeConfig = field(default_factory=LookalikeConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    ioc_view: str = "calibration"
+    profile: str = "default"  # the datagen PROFILES entry the scene options came from (a label)
+
+    @classmethod
+    def from_profile(cls, name: str = "default", **fields_) -> DaggerConfig:
+        """The config with the scene options (``SCENE_OPTIONS``) of datagen profile ``name``; ``fields_``
+        on top."""
+        if name not in PROFILES:
+            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {name!r}")
+        scene_options = {k: v for k, v in PROFILES[name].items() if k in cls.SCENE_OPTIONS}
+        return cls(**{**scene_options, **fields_, "profile": name})
 
     def input_files(self) -> tuple:
         return (self.model,)
@@ -105,8 +135,11 @@ class DaggerConfig(ShardedConfig):
             raise ValueError(
                 f"need 0 < dt <= 0.2 s and max_time >= dt, got dt={self.dt}, max_time={self.max_time}"
             )
-        if not 0.0 <= self.move_prob <= 1.0:
-            raise ValueError(f"move_prob must be in [0, 1], got {self.move_prob}")
+        for name in ("move_prob", "empty_fraction", "lookalike_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.ioc_view not in IOC_VIEWS:
+            raise ValueError(f"ioc_view must be one of {IOC_VIEWS}, got {self.ioc_view!r}")
         (d0, d1), (t0, t1) = self.move_distance, self.move_time
         if not (0 < d0 <= d1 and 0 <= t0 <= t1):
             raise ValueError(
@@ -134,7 +167,7 @@ class DaggerSampler:
 
         self.cfg = cfg
         self.preset = get_preset(cfg.preset)
-        self.scene = scene if scene is not None else SimScene()
+        self.scene = scene if scene is not None else SimScene(config=cfg.scene)
         self.policy = policy if policy is not None else Policy.load(cfg.model, threads=cfg.threads)
         if (self.policy.meta.input_size, self.policy.meta.grid) != (self.preset.input_size, self.preset.grid):
             raise ValueError(
@@ -155,10 +188,11 @@ class DaggerSampler:
         seed = scene_seed(cfg.seed, index, PURPOSE_DAGGER)
         rng = np.random.default_rng(seed)
         n_mugs = int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1))
-        self.scene.reset(seed, n_mugs=n_mugs)
         calib = self.scene.camera.calib
         cr = CropResize(calib.crop, calib.image_size, p.input_size)
-        ctx = dict(index=index, n_mugs=n_mugs, cr=cr)
+        sc = setup_scene(self.scene, cfg, seed, n_mugs, cr, p)  # n_mugs 0 on an empty scene
+        self._T_view, n_mugs = sc["T_view"], sc["n_mugs"]
+        ctx = dict(index=index, n_mugs=n_mugs, cr=cr, record=sc["record"])
         out = []
         home = self.scene.mug_poses()
         for _ in range(cfg.starts_per_scene):
@@ -177,14 +211,15 @@ class DaggerSampler:
 
     def _labels(self, cr: CropResize) -> tuple[list, np.ndarray, np.ndarray]:
         """``(goals, ioc, owner)`` at the mugs' current places: every instance's T_base_goal and the
-        IoC/owner maps of their projected boxes."""
+        IoC/owner maps of their boxes projected through the scene's IoC camera (``ioc_view``)."""
         calib, p = self.scene.camera.calib, self.preset
-        boxes = np.array([mug_box_input(calib.K, calib.T_base_cam, T, cr) for T in self.scene.mug_poses()])
+        boxes = np.array([mug_box_input(calib.K, self._T_view, T, cr) for T in self.scene.mug_poses()])
         return (self.scene.mug_goals(), *ioc_and_owner(boxes, p.input_size, p.grid))
 
-    def trajectory(self, q0, index, n_mugs, cr, move: dict | None = None) -> list[dict]:
+    def trajectory(self, q0, index, n_mugs, cr, move: dict | None = None, record: dict | None = None) -> list:
         """Run the policy from ``q0``; the recorded samples (see the module doc for the rule). ``move``:
-        ``{"t": s, "rng": Generator}`` moves the followed mug at time t (``done`` is set once moved)."""
+        ``{"t": s, "rng": Generator}`` moves the followed mug at time t (``done`` is set once moved);
+        ``record``: the scene's optional per-sample keys (``setup_scene``), added to every sample."""
         cfg = self.cfg
         self.policy.reset()
         goals, ioc, owner = self._labels(cr)
@@ -216,9 +251,10 @@ class DaggerSampler:
                     ioc=ioc,
                     owner=owner,
                     JtQJ=jtqj(q).astype(np.float32),
-                    followed=np.int8(followed_instance(k, s["V"])),
+                    followed=np.int8(followed_instance(k, s["V"]) if n_mugs else -1),
                     scene_id=np.int64(index),
                     split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
+                    **(record or {}),
                 )
                 out.append(s)
                 q_last = q.copy()
@@ -265,12 +301,19 @@ def collect(
 @click.option("--move-prob", type=float, default=DaggerConfig.move_prob, show_default=True,
               help="Probability that a trajectory has its followed mug moved 10-20 cm mid-reach "
               "(the dynamic protocol's perturbation).")
+@click.option("--profile", type=click.Choice(sorted(PROFILES)), default="default", show_default=True,
+              help="Scene options of this datagen profile: 'robust' adds empty scenes, look-alikes, the "
+              "rendering camera's perturbation, wider light and colours, noise textures.")
+@click.option("--empty-fraction", type=click.FloatRange(0, 1), default=None,
+              help="Share of scenes without a mug (default: the profile's).")
+@click.option("--lookalike-prob", type=click.FloatRange(0, 1), default=None,
+              help="Share of scenes with 1-3 look-alikes, never targets (default: the profile's).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
 @executor_options
 @click.option("--out", type=click.Path(file_okay=False), required=True,
               help="Dataset folder (created; resumed if it exists).")
-def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mugs, move_prob, workers,
-               executor, address, out):
+def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mugs, move_prob, profile,
+               empty_fraction, lookalike_prob, workers, executor, address, out):
     """Run a trained policy closed loop and label the states it visits with the exact cLf (DAgger)."""
     from lyrn_runtime.policy import Policy, PolicyLoadError
 
@@ -279,9 +322,13 @@ def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mu
     except PolicyLoadError as e:
         raise click.ClickException(str(e)) from None
     try:
-        cfg = DaggerConfig(model=str(model), preset=meta.preset, model_sha256=file_sha256(model),
-                           scenes=scenes, starts_per_scene=starts_per_scene, max_time=max_time,
-                           record_every=record_every, seed=seed, mugs=tuple(mugs), move_prob=move_prob)
+        options = {k: v for k, v in (("empty_fraction", empty_fraction), ("lookalike_prob", lookalike_prob))
+                   if v is not None}
+        cfg = DaggerConfig.from_profile(
+            profile, model=str(model), preset=meta.preset, model_sha256=file_sha256(model), scenes=scenes,
+            starts_per_scene=starts_per_scene, max_time=max_time, record_every=record_every, seed=seed,
+            mugs=tuple(mugs), move_prob=move_prob, **options,
+        )
     except ValueError as e:
         raise click.UsageError(str(e)) from None
     m = collect(cfg, out, executor=executor_from_options(executor, workers, address))

@@ -81,7 +81,8 @@ class SceneSampler:
         cfg = self.cfg
         seed = scene_seed(cfg.seed, index, PURPOSE_TRAIN)
         rng = np.random.default_rng(seed)
-        sc = self._setup_scene(seed, int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1)))
+        n_mugs = int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1))
+        sc = setup_scene(self.scene, cfg, seed, n_mugs, self.cr, self.preset, cfg.pose_labels)
         n_mugs, goals = sc["n_mugs"], sc["goals"]
         out = []
         for _ in range(cfg.samples_per_scene):
@@ -114,40 +115,6 @@ class SceneSampler:
                 break
         return out
 
-    def _setup_scene(self, seed: int, n_mugs: int) -> dict:
-        """Reset the simulator to scene ``seed`` with ``n_mugs`` mugs (or none: ``empty_fraction``) and the
-        scene's look-alikes; returns ``n_mugs``, ``goals`` (the mugs', or one phantom goal for a scene
-        without a mug), the ``ioc`` / ``owner`` maps and ``record``, the optional per-sample keys. The
-        options draw from the scene's own stream, so the main stream (mugs, clutter, colours, start poses,
-        rollouts) is the same as without them."""
-        cfg, p, scene = self.cfg, self.preset, self.scene
-        options = np.random.default_rng([seed, _OPTIONS_TAG])
-        empty = bool(options.random() < cfg.empty_fraction) if cfg.empty_fraction > 0 else False
-        lookalikes = bool(options.random() < cfg.lookalike_prob) if cfg.lookalike_prob > 0 else False
-        scene.reset(seed, n_mugs=0 if empty else n_mugs)
-        handles = []
-        if lookalikes:
-            handles = place_lookalikes(scene, cfg.lookalikes, np.random.default_rng([seed, _LOOKALIKE_TAG]))
-        calib = scene.camera.calib  # the calibration: the crop and the intrinsics
-        T_render = calib.T_base_cam if scene.camera.T_base_cam is None else scene.camera.T_base_cam
-        T_view = T_render if cfg.ioc_view == "render" else calib.T_base_cam
-        poses = scene.mug_poses()
-        boxes = np.array([mug_box_input(calib.K, T_view, T, self.cr) for T in poses])
-        ioc, owner = ioc_and_owner(boxes, p.input_size, p.grid)
-        record = {}
-        if cfg.lookalike_prob > 0:
-            la = np.full((MAX_LOOKALIKES, 4), np.nan, np.float32)
-            for i, h in enumerate(handles):
-                la[i] = points_box_input(calib.K, T_view, lookalike_corners(scene, h), self.cr)
-            record["lookalike_box"] = la
-        if cfg.pose_labels:
-            record.update(pose_labels(calib.K, T_render, poses, self.cr, cfg.k_max))
-        if _moves_camera(cfg.scene):
-            record["camera_error"] = np.array(pose_error(calib.T_base_cam, T_render), np.float32)
-        goals = scene.mug_goals() if poses else [self._phantom_goal(options)]
-        return {"n_mugs": len(poses), "goals": goals, "ioc": ioc, "owner": owner, "record": record,
-                "boxes": [b / p.input_size for b in boxes]}
-
     def _degrade(self, image: np.ndarray, mug_boxes: list, rng: np.random.Generator) -> tuple:
         """(image, record): the sample's occluder and sensor effects (``DatagenConfig.occluders`` /
         ``sensor``) and their records (``OPTIONAL_KEYS``); the image unchanged and no record when both are
@@ -161,18 +128,57 @@ class SceneSampler:
             record["sensor"] = np.array(applied, np.float32)
         return image, record
 
-    def _phantom_goal(self, rng: np.random.Generator) -> np.ndarray:
-        """``T_base_goal`` of a mug pose drawn uniformly in the workspace (yaw included): where the rollouts
-        of a scene without a mug head, so that its arm poses are those of a reach."""
-        sc = self.scene.config
-        xy, yaw = (rng.uniform(*sc.workspace_x), rng.uniform(*sc.workspace_y)), rng.uniform(-np.pi, np.pi)
-        T = np.eye(4)
-        T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-        T[:3, 3] = [xy[0], xy[1], self.scene.calib.table_height]
-        return mug_goal(T)
+
+def setup_scene(
+    scene, opts, seed: int, n_mugs: int, cr: CropResize, preset, pose_labels: bool = False
+) -> dict:
+    """Reset ``scene`` to scene ``seed`` with ``n_mugs`` mugs (or none: ``opts.empty_fraction``) and the
+    scene's look-alikes (``opts.lookalike_prob`` / ``lookalikes``); ``opts`` is a ``DatagenConfig`` or a
+    ``dagger.DaggerConfig`` (``ioc_view``, ``scene``, ``k_max`` too). Returns ``n_mugs``, ``goals`` (the
+    mugs', or one phantom goal for a scene without a mug), the ``ioc`` / ``owner`` maps, ``T_view`` (the
+    camera the IoC boxes are projected through), ``record`` (the optional per-sample keys) and ``boxes``.
+    The options draw from the scene's own stream, so the main stream (mugs, clutter, colours, start poses,
+    rollouts) is the same as without them."""
+    options = np.random.default_rng([seed, _OPTIONS_TAG])
+    empty = bool(options.random() < opts.empty_fraction) if opts.empty_fraction > 0 else False
+    lookalikes = bool(options.random() < opts.lookalike_prob) if opts.lookalike_prob > 0 else False
+    scene.reset(seed, n_mugs=0 if empty else n_mugs)
+    handles = []
+    if lookalikes:
+        handles = place_lookalikes(scene, opts.lookalikes, np.random.default_rng([seed, _LOOKALIKE_TAG]))
+    calib = scene.camera.calib  # the calibration: the crop and the intrinsics
+    T_render = calib.T_base_cam if scene.camera.T_base_cam is None else scene.camera.T_base_cam
+    T_view = T_render if opts.ioc_view == "render" else calib.T_base_cam
+    poses = scene.mug_poses()
+    boxes = np.array([mug_box_input(calib.K, T_view, T, cr) for T in poses])
+    ioc, owner = ioc_and_owner(boxes, preset.input_size, preset.grid)
+    record = {}
+    if opts.lookalike_prob > 0:
+        la = np.full((MAX_LOOKALIKES, 4), np.nan, np.float32)
+        for i, h in enumerate(handles):
+            la[i] = points_box_input(calib.K, T_view, lookalike_corners(scene, h), cr)
+        record["lookalike_box"] = la
+    if pose_labels:
+        record.update(pose_labels_of(calib.K, T_render, poses, cr, opts.k_max))
+    if _moves_camera(opts.scene):
+        record["camera_error"] = np.array(pose_error(calib.T_base_cam, T_render), np.float32)
+    goals = scene.mug_goals() if poses else [phantom_goal(scene, options)]
+    return {"n_mugs": len(poses), "goals": goals, "ioc": ioc, "owner": owner, "T_view": T_view,
+            "record": record, "boxes": [b / preset.input_size for b in boxes]}
 
 
-def pose_labels(K, T_base_cam, poses: list, cr: CropResize, k_max: int) -> dict:
+def phantom_goal(scene, rng: np.random.Generator) -> np.ndarray:
+    """``T_base_goal`` of a mug pose drawn uniformly in the workspace (yaw included): where the rollouts
+    of a scene without a mug head, so that its arm poses are those of a reach."""
+    sc = scene.config
+    xy, yaw = (rng.uniform(*sc.workspace_x), rng.uniform(*sc.workspace_y)), rng.uniform(-np.pi, np.pi)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T[:3, 3] = [xy[0], xy[1], scene.calib.table_height]
+    return mug_goal(T)
+
+
+def pose_labels_of(K, T_base_cam, poses: list, cr: CropResize, k_max: int) -> dict:
     """``T_base_mug`` (K, 4, 4) and ``keypoints`` (K, 9, 2) input px (the control points through the
     camera the frame is rendered from), NaN-padded to ``k_max``, and that camera's ``T_base_cam`` (4, 4)
     (the calibration's plus the scene's jitter: the pose network's accuracy is scored in its frame)."""

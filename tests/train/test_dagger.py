@@ -175,3 +175,87 @@ def test_digest_without_moves_is_unchanged_by_the_move_fields(tiny_model):
     assert "move_prob" not in d and "move_time" not in d
     with pytest.raises(ValueError, match="move_prob"):
         _cfg(tiny_model, move_prob=1.5)
+
+
+def test_scene_options_enter_the_digest_only_when_set(tiny_model):
+    base = _cfg(tiny_model)
+    assert DaggerConfig.from_profile("default", **{k: getattr(base, k) for k in (
+        "model", "preset", "model_sha256", "scenes", "starts_per_scene", "max_time", "record_every", "min_dq",
+        "scenes_per_shard", "val_every")}).digest() == base.digest()
+    assert _cfg(tiny_model, empty_fraction=0.5).digest() != base.digest()
+    robust = DaggerConfig.from_profile("robust", model=str(tiny_model), preset="tiny")
+    assert robust.profile == "robust" and robust.ioc_view == "render" and robust.empty_fraction == 0.1
+    assert robust.scene.camera_perturb_pos == 0.02 and robust.lookalike_prob == 0.5
+    for bad, msg in ((dict(empty_fraction=1.5), "empty_fraction"), (dict(ioc_view="x"), "ioc_view")):
+        with pytest.raises(ValueError, match=msg):
+            _cfg(tiny_model, **bad)
+    with pytest.raises(ValueError, match="profile"):
+        DaggerConfig.from_profile("huge", model=str(tiny_model), preset="tiny")
+
+
+def test_empty_scenes_are_labelled_absent_and_the_policy_still_drives(tiny_model):
+    """empty_fraction 1: no mug; every recorded state has IoC 0, no owner, no V/u target, followed -1,
+    while the (stub) policy keeps moving the arm, the states a phantom target leads into."""
+    from lyrn_runtime.policy import Policy
+
+    cfg = _cfg(tiny_model, scenes=1, max_time=0.2, record_every=5, empty_fraction=1.0)
+    qd = np.array([0.05, 0.0, 0.0, 0.0, 0.0, -0.05])
+    s = DaggerSampler(cfg, policy=_AllCellsPolicy(Policy.load(tiny_model, threads=1).meta, qd))
+    try:
+        out = s.scene_samples(0)
+        assert s.scene.mug_poses() == []
+    finally:
+        s.scene.close()
+    assert len(out) == 3  # frames 0, 5 and the last (9)
+    for o in out:
+        assert o["n_instances"] == 0 and o["followed"] == -1 and float(o["ioc"].max()) == 0.0
+        assert (o["owner"] == -1).all() and np.isnan(o["V"]).all() and np.isnan(o["u"]).all()
+    assert not np.array_equal(out[0]["q"], out[-1]["q"])
+
+
+def test_robust_scene_options_shape_the_scene_and_label_through_the_rendering_camera(tiny_model):
+    """Look-alikes placed and recorded, the rendering camera moved (camera_error recorded), and the IoC
+    map is that of the mugs' boxes through the camera the frame is rendered from (ioc_view render)."""
+    from lyrn_runtime.policy import Policy
+    from lyrn_runtime.preprocess import CropResize
+    from lyrn_runtime.sim.distractors import LookalikeConfig
+    from lyrn_runtime.sim.scene_config import SceneConfig
+    from lyrn_train.labels import ioc_and_owner, mug_box_input
+
+    cfg = _cfg(tiny_model, scenes=1, max_time=0.1, record_every=5, mugs=(2, 2), lookalike_prob=1.0,
+               lookalikes=LookalikeConfig(count=(2, 2)), ioc_view="render",
+               scene=SceneConfig(camera_perturb_pos=0.02, camera_perturb_rot=float(np.radians(2.0))))
+    s = DaggerSampler(cfg, policy=_ConstantPolicy(Policy.load(tiny_model, threads=1).meta, np.zeros(6)))
+    try:
+        out = s.scene_samples(0)
+        cam, calib = s.scene.camera, s.scene.camera.calib
+        cr = CropResize(calib.crop, calib.image_size, 64)
+        boxes = np.array([mug_box_input(calib.K, cam.T_base_cam, T, cr) for T in s.scene.mug_poses()])
+        ioc_render, _ = ioc_and_owner(boxes, 64, 8)
+        boxes_cal = np.array([mug_box_input(calib.K, calib.T_base_cam, T, cr) for T in s.scene.mug_poses()])
+        ioc_calib, _ = ioc_and_owner(boxes_cal, 64, 8)
+    finally:
+        s.scene.close()
+    o = out[0]
+    assert o["n_instances"] == 2 and np.isfinite(o["lookalike_box"][:2]).all()
+    assert np.isnan(o["lookalike_box"][2:]).all()
+    rot_deg, shift_m = o["camera_error"]
+    assert 0.0 < rot_deg <= 2.0 + 0.3 and 0.0 < shift_m <= 0.02 * np.sqrt(3) + 0.01
+    np.testing.assert_allclose(o["ioc"], ioc_render, atol=1e-6)
+    assert not np.allclose(ioc_render, ioc_calib)  # the camera's move shows in the labels
+
+
+def test_cli_profile_and_overrides_reach_the_manifest(tiny_model, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from lyrn_train.dagger import dagger_cmd
+
+    r = CliRunner().invoke(dagger_cmd, [
+        "--model", str(tiny_model), "--out", str(tmp_path / "d"), "--scenes", "1", "--max-time", "0.1",
+        "--profile", "robust", "--empty-fraction", "1", "--lookalike-prob", "0"])
+    assert r.exit_code == 0, r.output
+    c = json.loads((tmp_path / "d" / "manifest.json").read_text())["config"]
+    assert c["profile"] == "robust" and c["empty_fraction"] == 1.0 and c["lookalike_prob"] == 0.0
+    assert c["ioc_view"] == "render" and c["scene"]["noise_textures"] is True
