@@ -65,7 +65,7 @@ def tour_commands(readme: str) -> list[list[str]]:
 
 
 def _words(argv: list[str]) -> tuple:
-    """The command words of ``argv`` (``lyrn evaluate closed-loop --x`` -> ``("evaluate", "closed-loop")``)."""
+    """The command words of ``argv``: ``lyrn evaluate closed-loop --x`` -> ``("evaluate", "closed-loop")``."""
     words = []
     for a in argv[1:]:
         if a.startswith("-"):
@@ -143,7 +143,8 @@ def main(scale, workdir, keep, json_path):
             shutil.rmtree(base if workdir is None else clone, ignore_errors=True)
     total = time.monotonic() - t0
     ok = len(rows) == len(cmds) and all(r["returncode"] == 0 for r in rows)
-    click.echo(f"{'all' if ok else 'stopped after'} {len(rows)} of {len(cmds)} commands in {total / 60:.1f} min")
+    done = "all" if ok else "stopped after"
+    click.echo(f"{done} {len(rows)} of {len(cmds)} commands in {total / 60:.1f} min")
     if json_path:
         from lyrn_runtime.atomic import atomic_write_text
 

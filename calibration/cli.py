@@ -20,7 +20,7 @@ from calibration.export import FORMATS, CameraInfoConfig
 from calibration.io import CalibrationError, save
 from calibration.io import load as load_calibration
 from calibration.modes import TARGETS, run_dir, run_robot, run_sim
-from lyrn_runtime.atomic import atomic_write_text
+from lyrn_runtime.atomic import atomic_path, atomic_write_text
 
 
 def _board_options(f):
@@ -238,8 +238,12 @@ def board_cmd(output, dpi, squares, square_size, marker_size, dictionary):
         img = render_board_dpi(board, dpi)
     except ValueError as e:
         raise click.BadParameter(str(e)) from e
-    if not cv2.imwrite(str(output), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise click.ClickException(f"cannot write {output}")
+    try:
+        with atomic_path(output) as tmp:
+            if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+                raise OSError("OpenCV cannot encode an image for this file name (use .png)")
+    except (OSError, cv2.error) as e:
+        raise click.ClickException(f"cannot write {output}: {str(e).strip().splitlines()[-1]}") from None
     w, h = board.size
     click.echo(
         f"wrote {output}: {img.shape[1]}x{img.shape[0]} px at {dpi:g} dpi; chessboard {w * 1e3:.0f} x "

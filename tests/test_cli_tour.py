@@ -184,3 +184,19 @@ def test_closed_loop_json_defaults_to_out_protocol(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     assert (tmp_path / "out" / "table3.json").is_file() and (tmp_path / "out" / "table3.md").is_file()
     assert "wrote out/table3.json" in r.output
+
+
+def test_picture_commands_create_missing_output_folders(tmp_path):
+    """A fresh clone has no out/: the tour's first command writes out/scene.png."""
+    pytest.importorskip("pybullet")
+    png = tmp_path / "out" / "scene.png"
+    r = invoke("sim", "snapshot", "--mugs", "1", "-o", png)
+    assert r.exit_code == 0, r.output
+    assert png.stat().st_size > 1000 and not list(png.parent.glob(".*tmp*"))
+    board = tmp_path / "print" / "board.png"
+    r = invoke("calibrate", "board", "-o", board)
+    assert r.exit_code == 0, r.output
+    assert board.stat().st_size > 1000
+    r = invoke("sim", "snapshot", "-o", tmp_path / "scene.unknown-ext")
+    assert r.exit_code == 1 and "could not write" in r.output and "Traceback" not in r.output
+    assert not list(tmp_path.glob("*scene*"))

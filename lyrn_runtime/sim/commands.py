@@ -73,8 +73,14 @@ def snapshot(mugs, clutter, seed, scale, calib_path, output):
         frame, f"camera (seed {seed}, crop)", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 255, 255), 2
     )
     cv2.putText(over, "overview", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 255, 255), 2)
-    if not cv2.imwrite(output, np.hstack([frame, over])):
-        raise click.ClickException(f"could not write {output}")
+    from lyrn_runtime.atomic import atomic_path
+
+    try:
+        with atomic_path(output) as tmp:  # creates out/ on a fresh clone
+            if not cv2.imwrite(str(tmp), np.hstack([frame, over])):
+                raise OSError("OpenCV cannot encode an image for this file name (use .png or .jpg)")
+    except (OSError, cv2.error) as e:
+        raise click.ClickException(f"could not write {output}: {str(e).strip().splitlines()[-1]}") from None
     click.echo(f"wrote {output}: {len(scene.active_mugs)} mugs, {len(scene.active_clutter)} distractors")
     scene.close()
 
