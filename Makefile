@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test lint demo eval bench clean
+.PHONY: venv test lint demo tour eval bench clean
 
 $(STAMP): pyproject.toml lyrn_runtime/_ap.c
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -24,6 +24,9 @@ lint: $(STAMP)
 
 demo: $(STAMP)  # writes out/demo.mp4, out/demo.png and out/demo.json and prints where they are
 	$(BIN)/python -m lyrn_runtime.demo
+
+tour: $(STAMP)  # the README's quick tour on a fresh clone of HEAD, smoke scale (about 3 min on 2 cores)
+	$(BIN)/python benchmarks/readme_tour.py --json out/tour.json
 
 eval: $(STAMP)
 	$(BIN)/lyrn evaluate closed-loop --model exports/lyrn-edge.onnx --protocol table3 --workers 2 --json out/eval-table3.json
