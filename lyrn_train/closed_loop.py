@@ -199,9 +199,10 @@ def parse_control_overrides(items) -> dict:
               help="Override a ControlConfig field of the network policy, e.g. --control v_settle=1e-3 "
               "(repeatable; numbers only).")
 @click.option("--shift", "shift_name", type=click.Choice(sorted(PURPOSE_SHIFTS)), default=None,
-              help="Run the protocol (table3 or dynamic) under a distribution shift of lyrn_train.shifts, on "
-              "scenes of its own: colour, lookalikes, light, camera-error (1.5 deg, 1 cm), occlusion (up to "
-              "25 % of the crop), far, packed (4 mugs), empty (no mug: success = no motion; table3 only).")
+              help="Run the protocol under a distribution shift of lyrn_train.shifts, on scenes of its own "
+              "(table3 / dynamic: reported; dev / dev-dynamic: for choosing): colour, lookalikes, light, "
+              "camera-error (1.5 deg, 1 cm), occlusion (up to 25 % of the crop), far, packed (4 mugs), empty "
+              "(no mug: success = no motion; not the dynamic shapes).")
 def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, u_source, json_path,
                     v_converged, control_kv, shift_name):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""

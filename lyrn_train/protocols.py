@@ -18,10 +18,11 @@ fewer than ``move_spots_min`` spots is replaced by the next seed of the protocol
 At the move the first planned spot that is still clear and does not touch the arm is used; each
 trajectory's ``move`` records where it went, or why it did not happen.
 
-Shifted protocols (``--shift NAME``, ``lyrn_train.shifts``): table3 or dynamic with the scenes drawn away
-from the training distribution (look-alikes, light, colours, camera error, occlusion, mug placement, no mug),
-each on a scene stream of its own (``sampling.PURPOSE_SHIFTS``); ``ProtocolConfig.shift`` names the shift,
-and the ``Evaluator`` builds its scenes and wraps its episodes by it.
+Shifted protocols (``--shift NAME``, ``lyrn_train.shifts``): table3 or dynamic (reported), dev or
+dev-dynamic (for choosing) with the scenes drawn away from the training distribution (look-alikes, light,
+colours, camera error, occlusion, mug placement, no mug), each pair on a scene stream of its own
+(``sampling.PURPOSE_SHIFTS``); ``ProtocolConfig.shift`` names the shift, and the ``Evaluator`` builds its
+scenes and wraps its episodes by it.
 
 ``dev``: table3's 40-scene shape with 2 starts per scene (80 trajectories) on scenes of their own
 (``sampling.PURPOSE_DEV``): where deployment settings such as ``--control`` are chosen, so that the table3
@@ -76,9 +77,10 @@ class ProtocolConfig:
         if self.shift is not None:
             if self.shift not in PURPOSE_SHIFTS:
                 raise ValueError(f"shift must be one of {sorted(PURPOSE_SHIFTS)}, got {self.shift!r}")
-            if self.name not in ("table3", "dynamic") or self.purpose is None:
+            if self.name not in PURPOSE_SHIFTS[self.shift]:
                 raise ValueError(f"the {self.shift!r} shift does not apply to protocol {self.name!r} "
-                                 "(shifts: table3 and dynamic; dynamic moves a mug, so not 'empty')")
+                                 f"(it applies to {', '.join(PURPOSE_SHIFTS[self.shift])}; the dynamic "
+                                 "shapes move a mug, so not 'empty')")
         if not all(0 <= n <= 4 for n in self.mug_counts):
             raise ValueError(f"mug counts must lie in 1..4 (0 for the empty shift), got {self.mug_counts}")
         if (self.shift == "empty") != (set(self.mug_counts) == {0}):
@@ -107,7 +109,7 @@ class ProtocolConfig:
         """The scene-seed stream (``sampling`` purpose): the protocol's, or its shift's under this shape."""
         if self.shift is None:
             return _PURPOSES[self.name]
-        return PURPOSE_SHIFTS[self.shift][int(self.name == "dynamic")]
+        return PURPOSE_SHIFTS[self.shift][self.name]
 
 
 #: each protocol's scene-seed stream (disjoint from each other and from every training stream)

@@ -22,17 +22,18 @@ PURPOSE_DAGGER = 3  # closed-loop data collection (lyrn_train.dagger): training 
 PURPOSE_DEV = 4  # the 'dev' closed-loop protocol: scenes for tuning deployment settings, never for reporting
 PURPOSE_DEV_DYNAMIC = 5  # 'dev-dynamic': the dynamic protocol on scenes for tuning, never for reporting
 PURPOSE_FAULTS = 6  # the fault-injection campaign (lyrn_train.faults)
-#: the shift suite (lyrn_train.shifts): each shift's scene stream under the table3 shape and under the dynamic
-#: one (None: the dynamic protocol does not take that shift; ``empty`` has no mug to move)
+#: the shift suite (lyrn_train.shifts): each shift's scene stream under each protocol shape it applies to. The
+#: reported figures come from table3 and dynamic; dev and dev-dynamic are the streams models and settings are
+#: chosen on. ``empty`` has no mug to move, so no dynamic shape.
 PURPOSE_SHIFTS = {
-    "colour": (7, 8),
-    "lookalikes": (9, 10),
-    "light": (11, 12),
-    "camera-error": (13, 14),
-    "occlusion": (15, 16),
-    "far": (17, 18),
-    "packed": (19, 20),
-    "empty": (21, None),
+    "colour": {"table3": 7, "dynamic": 8, "dev": 22, "dev-dynamic": 23},
+    "lookalikes": {"table3": 9, "dynamic": 10, "dev": 24, "dev-dynamic": 25},
+    "light": {"table3": 11, "dynamic": 12, "dev": 26, "dev-dynamic": 27},
+    "camera-error": {"table3": 13, "dynamic": 14, "dev": 28, "dev-dynamic": 29},
+    "occlusion": {"table3": 15, "dynamic": 16, "dev": 30, "dev-dynamic": 31},
+    "far": {"table3": 17, "dynamic": 18, "dev": 32, "dev-dynamic": 33},
+    "packed": {"table3": 19, "dynamic": 20, "dev": 34, "dev-dynamic": 35},
+    "empty": {"table3": 21, "dev": 36},
 }
 
 #: tool pointing straight down (tcp z = -base z), tcp x = base x

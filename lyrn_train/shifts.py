@@ -115,7 +115,7 @@ class Shift:
         """JSON-ready: name, description, parameters and the scene streams' purposes."""
         d = asdict(self)
         d["scene"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.scene}
-        d["purposes"] = {"table3": PURPOSE_SHIFTS[self.name][0], "dynamic": PURPOSE_SHIFTS[self.name][1]}
+        d["purposes"] = dict(PURPOSE_SHIFTS[self.name])
         return d
 
 

@@ -42,7 +42,7 @@ def test_shift_streams_are_disjoint_from_training_every_protocol_and_each_other(
     from lyrn_train.sampling import PURPOSE_FAULTS, PURPOSE_SHIFTS
     from lyrn_train.shifts import SHIFTS, shifted_protocol
 
-    purposes = [p for pair in PURPOSE_SHIFTS.values() for p in pair if p is not None]
+    purposes = [p for by_protocol in PURPOSE_SHIFTS.values() for p in by_protocol.values()]
     base = [PROTOCOLS[n].purpose for n in PROTOCOLS] + [PURPOSE_TRAIN, PURPOSE_DAGGER, PURPOSE_FAULTS]
     assert len(set(purposes)) == len(purposes) and not set(purposes) & set(base)
     assert set(SHIFTS) == set(PURPOSE_SHIFTS)
@@ -52,6 +52,9 @@ def test_shift_streams_are_disjoint_from_training_every_protocol_and_each_other(
         seeds = {t.scene_seed for t in trajectories(cfg)}
         assert len(seeds) == 40 and cfg.shift == name, name
         streams[name] = seeds
+        dev = shifted_protocol("dev", name)  # the stream models are chosen on
+        streams[f"dev-{name}"] = {t.scene_seed for t in trajectories(dev)}
+        assert len(trajectories(dev)) == 80 and dev.purpose == PURPOSE_SHIFTS[name]["dev"], name
     train = {scene_seed(base, i, PURPOSE_TRAIN) for base in range(3) for i in range(20000)}
     train |= {scene_seed(base, i, PURPOSE_DAGGER) for base in range(3) for i in range(5000)}
     names = list(streams)
@@ -59,10 +62,11 @@ def test_shift_streams_are_disjoint_from_training_every_protocol_and_each_other(
         assert not streams[a] & train, a
         for b in names[i + 1 :]:
             assert not streams[a] & streams[b], (a, b)
-    for name, (_, dyn) in PURPOSE_SHIFTS.items():  # the dynamic shape's purpose seeds its own first scenes
-        if dyn is not None:
-            first = {scene_seed(2026, i, dyn) for i in range(40)}
-            assert not first & set().union(*streams.values()), name
+    for name, by_protocol in PURPOSE_SHIFTS.items():  # the dynamic shapes seed their own first scenes
+        for shape in ("dynamic", "dev-dynamic"):
+            if shape in by_protocol:
+                first = {scene_seed(2026, i, by_protocol[shape]) for i in range(40)}
+                assert not first & set().union(*streams.values()), (name, shape)
 
 
 def test_start_poses_are_reproducible():

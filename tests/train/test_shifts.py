@@ -48,8 +48,10 @@ def test_shifted_protocols_keep_40_scenes_and_fix_the_mug_count_where_stated():
     assert len(trajectories(shifted_protocol("dynamic", "far"))) == 40
     with pytest.raises(ValueError, match="empty"):
         shifted_protocol("dynamic", "empty")
-    with pytest.raises(ValueError, match="shift"):
-        shifted_protocol("dev", "colour")
+    with pytest.raises(ValueError, match="empty"):
+        shifted_protocol("dev-dynamic", "empty")
+    assert len(trajectories(shifted_protocol("dev", "empty"))) == 80
+    assert {t.n_mugs for t in trajectories(shifted_protocol("dev", "packed"))} == {4}
 
 
 def test_colour_and_light_change_the_frame_not_the_placement(plain):
