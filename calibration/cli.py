@@ -112,7 +112,9 @@ def _board(squares: str, square_size: float, marker_size: float, dictionary: str
     "--fix-intrinsics", is_flag=True, help="Keep calibrateCamera's intrinsics in the joint refinement."
 )
 @click.option("--plan-seed", default=0, show_default=True, type=int, help="Seed of the view planner.")
-@click.option("--physics", is_flag=True, help="Simulator: drive moveJ through the physics (slow).")
+@click.option("--physics/--teleport", default=True, show_default=True,
+              help="Simulator: drive the views with the simulated controller's moveJ through the physics, as "
+              "on the arm (--teleport sets the joints: about half the time, no check of the moves).")
 @click.option(
     "-o", "--output", type=click.Path(dir_okay=False), default=None, help="Calibration file to write."
 )

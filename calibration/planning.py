@@ -13,8 +13,10 @@ import numpy as np
 from calibration.board import BoardConfig, outline_3d
 from calibration.io import Calibration
 from calibration.solve import T_base_table_board
-from lyrn_runtime.kinematics import Q_HOME, inverse_kinematics, joint_frames
+from lyrn_runtime.kinematics import Q_HOME, inverse_kinematics, joint_frames, wrap_to_pi
 from lyrn_runtime.se3 import rotvec_to_matrix
+
+ELBOW = 2  # joint index of the elbow
 
 
 def default_T_flange_board(
@@ -42,6 +44,11 @@ class PlanConfig:
     image_margin_px: float = 20.0  # the whole plate must project this far inside the image
     min_flange_z: float = 0.12  # m above the table top for the flange
     min_board_z: float = 0.06  # m above the table top for the lowest plate corner
+    # m above the table top for the elbow, wrist and flange frames and the plate corners all along the
+    # joint-space line of the move to a view (the path moveJ takes): views whose move swept the forearm
+    # into the table stopped the simulated arm (calibrate --sim --physics)
+    min_path_z: float = 0.05
+    path_samples: int = 24  # points checked along each move
     seed: int = 0
     max_tries: int = 4000
 
@@ -95,11 +102,14 @@ def plan_views(
     T_flange_board: np.ndarray,
     cfg: PlanConfig | None = None,
     accept: Callable[[np.ndarray], bool] | None = None,
+    path_ok: Callable[[np.ndarray], bool] | None = None,
 ) -> list[np.ndarray]:
     """Joint configurations showing the whole board to the (nominal) camera ``calib``: board centres
     stratified over the image and over depth, tilted towards the camera by ``tilt_deg`` about varied
     axes, reachable elbow-up, plate above the table, arm not in front of the board. ``accept(q)``
-    adds a check (e.g. the simulator's collision and occlusion tests). Ordered for short moves."""
+    adds a check (e.g. the simulator's collision and occlusion tests); each move from the view before
+    (from ``Q_HOME`` for the first) must pass ``path_clear``, and ``path_ok(q)`` on its points where given
+    (e.g. the simulator's self-collision test). Ordered for short moves."""
     cfg = cfg or PlanConfig()
     rng = np.random.default_rng(cfg.seed)
     W, H = calib.image_size
@@ -146,14 +156,40 @@ def plan_views(
         ik = inverse_kinematics(T_base_flange, q_seed=q_prev, rng=rng)
         if not ik.success:
             continue
-        q = ik.q
+        q = ik.q.copy()
+        # the elbow cannot turn through +-pi (the forearm folds into the upper arm): its equivalent in
+        # [-pi, pi) is the one a joint move reaches; IK's nearest-to-seed wrap let it drift to 4.6 rad, and
+        # the move there stopped on self-contact (calibrate --sim --physics)
+        q[ELBOW] = wrap_to_pi(q[ELBOW])
         if np.abs(q - q_prev).max() > 2.5 or _arm_hides_board(q, T_base_board, calib, board):
             continue
         if accept is not None and not accept(q):
             continue
+        if not path_clear(q_prev, q, T_flange_board, board, calib.table_height + cfg.min_path_z,
+                          cfg.path_samples, path_ok):
+            continue
         out.append(q)
         q_prev = q
     return out
+
+
+def path_clear(q_a: np.ndarray, q_b: np.ndarray, T_flange_board: np.ndarray, board: BoardConfig, z_min: float,
+               samples: int = 24, path_ok: Callable[[np.ndarray], bool] | None = None) -> bool:
+    """Whether the joint-space line from ``q_a`` to ``q_b`` (rad; the path of ``moveJ``) keeps the frames from
+    the elbow on (``joint_frames``; a straight link's lowest point is one of its ends) and the board plate's
+    corners above ``z_min`` (m, base frame), and passes ``path_ok`` at every point where given. The height
+    test is kinematic, so the real arm's plan is checked too."""
+    q_a, q_b = np.asarray(q_a, float), np.asarray(q_b, float)
+    plate = np.c_[outline_3d(board), np.ones(len(outline_3d(board)))]  # (4, 4) homogeneous, board frame
+    for s in np.linspace(0.0, 1.0, max(2, samples)):
+        frames = joint_frames(q_a + s * (q_b - q_a))
+        if min(F[2, 3] for F in frames[2:]) < z_min:
+            return False
+        if ((frames[-1] @ T_flange_board @ plate.T)[2]).min() < z_min:
+            return False
+        if path_ok is not None and not path_ok(q_a + s * (q_b - q_a)):
+            return False
+    return True
 
 
 def table_board_poses(board: BoardConfig, table_height: float, n: int = 4, seed: int = 0) -> list[np.ndarray]:

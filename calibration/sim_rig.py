@@ -192,14 +192,18 @@ def capture_sim(
     rig = SimBoard(scene, board, T_flange_board_true)
     control = sim_control(scene, physics)
 
-    def accept(q: np.ndarray) -> bool:
+    def collision_free(q: np.ndarray) -> bool:
         scene.set_q(q)
         rig.follow_flange()
-        return not scene.in_collision() and rig.visible(T_cam)
+        return not scene.in_collision()
+
+    def accept(q: np.ndarray) -> bool:
+        return collision_free(q) and rig.visible(T_cam)
 
     if qs is None:
         qs = plan_views(
-            nominal, board, T_flange_board_guess, PlanConfig(n_views=n_views, seed=seed), accept=accept
+            nominal, board, T_flange_board_guess, PlanConfig(n_views=n_views, seed=seed), accept=accept,
+            path_ok=collision_free
         )
     offsets = []
     images = []

@@ -33,6 +33,11 @@ from lyrn_runtime.sim.gripper import SimGripper
 from lyrn_runtime.sim.scene import SimScene
 from lyrn_runtime.sim.ur5 import JOINT_EFFORT
 
+#: rad, max joint error at which a blocking ``moveJ`` has arrived (at rest). The joint motors come to rest
+#: up to ~1.1e-4 rad short of a target under gravity, so a 1e-4 tolerance never arrived (calibrate --physics
+#: timed out on its first view); 5e-4 rad is 0.3 mm at 0.6 m.
+MOVEJ_TOLERANCE = 5e-4
+
 
 @dataclass(frozen=True)
 class RTDEConfig:
@@ -162,14 +167,16 @@ class SimRobot:
                 return True
         return False
 
-    def set_velocity(self, qd: np.ndarray, acceleration: float) -> bool:
+    def set_velocity(self, qd: np.ndarray, acceleration) -> bool:
+        """Ramp towards ``qd`` (6,) rad/s at ``acceleration`` rad/s^2 (a scalar, or (6,) per joint)."""
         if self.stopped:
             return False
         qd = np.asarray(qd, float).reshape(6)
         if not np.all(np.isfinite(qd)):
             raise ValueError(f"speedJ: non-finite joint speed {qd}")
         self.qd_target = np.clip(qd, -QD_MAX, QD_MAX)
-        self.accel = float(np.clip(acceleration, 1e-3, QDD_MAX[0]))
+        a = np.clip(np.asarray(acceleration, float), 1e-3, QDD_MAX[0])
+        self.accel = float(a) if a.ndim == 0 else a
         return True
 
 
@@ -203,13 +210,15 @@ class SimRTDEControl:
             if r.stopped:
                 return False
             err = q - self.scene.get_q()
-            if np.max(np.abs(err)) < 1e-4 and np.max(np.abs(self.scene.get_qd())) < 1e-3:
+            if np.max(np.abs(err)) < MOVEJ_TOLERANCE and np.max(np.abs(self.scene.get_qd())) < 1e-3:
                 self.speedStop(acceleration)
                 return True
-            # speed profile that can still brake at ``acceleration`` (scaled so all joints arrive together)
-            v = np.sqrt(2 * acceleration * np.abs(err)) * 0.9
-            v = np.minimum(np.minimum(v, speed), 8.0 * np.abs(err) + 1e-6)
-            r.set_velocity(np.sign(err) * v, acceleration)
+            # along the joint-space line, as the UR's moveJ: the joint furthest from its target sets a speed
+            # that can still brake at ``acceleration``, the others move in proportion so all arrive together
+            lead = float(np.max(np.abs(err)))
+            v_lead = min(np.sqrt(2 * acceleration * lead) * 0.9, speed, 8.0 * lead + 1e-6)
+            share = np.abs(err) / lead  # each joint's part of the lead's motion, speed and ramp alike
+            r.set_velocity(err / lead * v_lead, acceleration * np.maximum(share, 1e-3))
             r.last_kick = self.scene.time  # a blocking call keeps the watchdog quiet, as on the robot
             r.advance(1)
         return False

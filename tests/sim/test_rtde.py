@@ -127,6 +127,28 @@ def test_movej_reaches_target(scene):
     np.testing.assert_allclose(recv.getActualQ(), target, atol=2e-3)
 
 
+def test_movej_follows_the_joint_line_and_arrives_at_rest(scene):
+    """As the UR's moveJ: all joints arrive together (the path is the joint-space line, which a planner
+    checks), and a target the motors settle ~1e-4 rad short of still counts as reached."""
+    ctrl, recv, conn = _fresh(scene)
+    q0 = np.asarray(recv.getActualQ(), float)
+    target = q0 + np.array([0.6, -0.2, 0.3, 0.0, -0.5, 0.1])
+    path = []
+    advance = conn.sim.advance
+
+    def recording(n=1):
+        advance(n)
+        path.append(np.asarray(scene.get_q(), float))
+
+    conn.sim.advance = recording
+    assert ctrl.moveJ(target, 1.0, 2.0)
+    d = target - q0
+    for q in path:
+        s = float(np.dot(q - q0, d) / np.dot(d, d))
+        assert np.abs(q - (q0 + s * d)).max() < 0.03  # rad off the line
+    assert np.abs(np.asarray(recv.getActualQ()) - target).max() < 5e-4
+
+
 def test_sim_gripper_is_a_gripper(scene):
     from lyrn_runtime.gripper import Gripper
     from lyrn_runtime.sim.gripper import STROKE
