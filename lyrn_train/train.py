@@ -25,7 +25,7 @@ from lyrn_train.checkpoints import (
     read_checkpoint,
     versions,
 )
-from lyrn_train.train_config import PRECISIONS, TrainConfig
+from lyrn_train.train_config import PRECISIONS, TRAINABLE, TrainConfig
 from lyrn_train.train_loop import _step, epoch_batches, train, train_epoch  # noqa: F401 (_step: tests/train/ddp_step.py)
 
 
@@ -72,6 +72,13 @@ def _default(name: str):
     default=None,
     help="Weight of the hard-negative term: no-object cells predicted above IoC 0.3 weigh as object cells "
     f"(lyrn_train.loss; for data with empty scenes and look-alikes) [default: {_default('lambda_hardneg')}].",
+)
+@click.option(
+    "--trainable",
+    type=click.Choice(TRAINABLE),
+    default=None,
+    help="What the run trains: every weight, or only the IoC branch of the --init model (the rest frozen "
+    f"in eval mode: V and u stay the init's) [default: {_default('trainable')}].",
 )
 @click.option(
     "--resume",

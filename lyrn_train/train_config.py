@@ -11,6 +11,9 @@ from lyrn_train.loss import LossConfig
 from lyrn_train.presets import get_preset
 
 PRECISIONS = ("auto", "fp32", "bf16")
+#: ``TrainConfig.trainable``: every weight, or only the IoC branch (``LyrnNet.ioc_branch``, a 1x1 conv on the
+#: shared trunk) with the rest frozen in eval mode, so that V and u stay the init's exactly
+TRAINABLE = ("all", "ioc")
 
 
 @dataclass
@@ -25,6 +28,7 @@ class TrainConfig:
     lr_gamma: float = 0.1
     lambda_diff: float = LossConfig.lambda_diff  # 0: vanilla regression baseline
     lambda_hardneg: float = LossConfig.lambda_hardneg  # false-positive IoC cells (lyrn_train.loss); 0: paper
+    trainable: str = "all"  # one of TRAINABLE
     seed: int = 0
     threads: int = 2  # torch CPU threads
     device: str = "cpu"  # "cpu" or "cuda" / "cuda:N"
@@ -66,6 +70,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.batch_size must be >= 2 (batch norm), got {self.batch_size}")
         if not self.device.startswith(("cpu", "cuda")):
             raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.trainable not in TRAINABLE:
+            raise ValueError(f"TrainConfig.trainable must be one of {TRAINABLE}, got {self.trainable!r}")
+        if self.trainable != "all" and not (self.init or self.pretrained):
+            raise ValueError("TrainConfig.trainable='ioc' trains the IoC branch of a trained model: "
+                             "give init")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         self.loss_config()  # validates the loss weights

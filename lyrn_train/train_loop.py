@@ -104,6 +104,25 @@ def _recalibrate_from_data(model, ds: LyrnDataset, cfg: TrainConfig, device) -> 
     click.echo(f"init: batch-norm statistics from {n} training samples", err=True)
 
 
+def trainable_parameters(model, trainable: str) -> list:
+    """The parameters ``trainable`` (``train_config.TRAINABLE``) names; the others get
+    ``requires_grad = False``."""
+    keep = list(model.parameters()) if trainable == "all" else list(model.ioc_branch.parameters())
+    ids = {id(p) for p in keep}
+    for p in model.parameters():
+        p.requires_grad_(id(p) in ids)
+    return keep
+
+
+def set_train_mode(model, trainable: str) -> None:
+    """``model.train()``, except that a partial fine-tune keeps the frozen part in eval mode (batch-norm
+    statistics frozen too: the IoC branch has no batch norm, so the whole model runs in eval mode)."""
+    if trainable == "all":
+        model.train()
+    else:
+        model.eval()
+
+
 # ----------------------------------------------------------------------------- the run
 def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) -> list[dict]:
     """Train (or resume) to ``cfg.epochs`` or the time limit; returns this invocation's log rows."""
@@ -117,7 +136,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
     dist = Dist(cfg.device)
     out = Path(cfg.out)
     model = build_model(cfg).to(dist.device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(trainable_parameters(model, cfg.trainable), lr=cfg.lr)
     start_epoch, step, best = 0, 0, float("inf")
     if resume:
         ck = read_checkpoint(out / "last.pt", dist.device, require=RESUME_KEYS)
@@ -136,7 +155,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
         t0 = time.monotonic()
         for g in opt.param_groups:
             g["lr"] = cfg.lr_at(epoch)
-        model.train()
+        set_train_mode(model, cfg.trainable)
         terms, n_steps, n_samples = train_epoch(
             step_fn, opt, train_ds, cfg, epoch, dist, show_progress and dist.main
         )

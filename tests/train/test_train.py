@@ -239,3 +239,21 @@ def test_export_names_a_bad_checkpoint(ckpt_file, tmp_path):
     with pytest.raises(CheckpointError, match=r"m\.pt cannot be loaded"):
         export_checkpoint(ckpt_file, tmp_path / "m.onnx")
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_ioc_only_fine_tune_changes_the_ioc_branch_alone(tiny_data, tmp_path):
+    """--trainable ioc: every weight and batch-norm statistic outside the IoC branch stays the init's
+    bit for bit (V and u unchanged), the IoC branch learns."""
+    train(_cfg(tiny_data, tmp_path / "a", epochs=1), show_progress=False)
+    init = tmp_path / "a" / "last.pt"
+    train(_cfg(tiny_data, tmp_path / "b", epochs=1, init=str(init), trainable="ioc", lambda_hardneg=0.8),
+          show_progress=False)
+    before = torch.load(init, weights_only=True)["model"]
+    after = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["model"]
+    assert before.keys() == after.keys()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and changed <= {k for k in before if k.startswith("ioc_branch.")}
+    with pytest.raises(ValueError, match="init"):
+        _cfg(tiny_data, tmp_path / "c", trainable="ioc")
+    with pytest.raises(ValueError, match="trainable"):
+        _cfg(tiny_data, tmp_path / "c", trainable="heads", init=str(init))
