@@ -9,13 +9,15 @@ ones a user copies. ``--scale smoke`` shrinks only the sizes (scenes, epochs, tr
 time: ``SMOKE``) so that every command, every option and every file one command hands the next is
 exercised in minutes; the commands, their order and their paths stay the README's. Every command runs in
 a ``git clone`` of the repository's HEAD (the tracked files a new user gets: the shipped models, no
-datasets, no runs) with this Python environment's ``lyrn``. The run stops at the first failing command
-and prints its output; the exit status is 1 then.
+datasets, no runs) with this Python environment's ``lyrn`` importing the clone's code (``PYTHONPATH``; the
+C extension built in place), so an uncommitted change in this checkout does not leak in. The run stops at
+the first failing command and prints its output; the exit status is 1 then.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 import shutil
@@ -96,13 +98,13 @@ def at_scale(argv: list[str], scale: str) -> list[str]:
     return argv
 
 
-def run_tour(cmds: list[list[str]], cwd: Path, lyrn: str, echo=click.echo) -> list[dict]:
-    """Run ``cmds`` in ``cwd`` (``lyrn`` replaced by the executable ``lyrn``); one row per command run,
-    stopping after the first failure."""
+def run_tour(cmds: list[list[str]], cwd: Path, lyrn: str, echo=click.echo, env: dict | None = None) -> list:
+    """Run ``cmds`` in ``cwd`` (``lyrn`` replaced by the executable ``lyrn``; ``env`` the environment);
+    one row per command run, stopping after the first failure."""
     rows = []
     for i, argv in enumerate(cmds):
         t0 = time.monotonic()
-        p = subprocess.run([lyrn, *argv[1:]], cwd=cwd, capture_output=True, text=True)
+        p = subprocess.run([lyrn, *argv[1:]], cwd=cwd, capture_output=True, text=True, env=env)
         row = {"index": i, "command": shlex.join(argv), "returncode": p.returncode,
                "seconds": round(time.monotonic() - t0, 2)}
         rows.append(row)
@@ -135,9 +137,17 @@ def main(scale, workdir, keep, json_path):
     subprocess.run(["git", "clone", "--quiet", str(ROOT), str(clone)], check=True)
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=clone, capture_output=True,
                           text=True, check=True).stdout.strip()
+    # the clone's code, not this checkout's (an editable install points at it): its C extension in place
+    subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "build_ext", "--inplace",
+                    "-q"], cwd=clone, check=True, capture_output=True)
+    env = {**os.environ, "PYTHONPATH": str(clone)}
+    where = subprocess.run([sys.executable, "-c", "import lyrn_runtime; print(lyrn_runtime.__file__)"],
+                           cwd=clone, env=env, capture_output=True, text=True, check=True).stdout.strip()
+    if not Path(where).resolve().is_relative_to(clone.resolve()):
+        raise click.ClickException(f"lyrn_runtime imports from {where}, not from the clone {clone}")
     click.echo(f"fresh clone of {head} in {clone} ({scale} scale, {len(cmds)} commands)")
     try:
-        rows = run_tour(cmds, clone, lyrn)
+        rows = run_tour(cmds, clone, lyrn, env=env)
     finally:
         if not keep:
             shutil.rmtree(base if workdir is None else clone, ignore_errors=True)

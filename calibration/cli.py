@@ -245,7 +245,8 @@ def board_cmd(output, dpi, squares, square_size, marker_size, dictionary):
             if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
                 raise OSError("OpenCV cannot encode an image for this file name (use .png)")
     except (OSError, cv2.error) as e:
-        raise click.ClickException(f"cannot write {output}: {str(e).strip().splitlines()[-1]}") from None
+        why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
+        raise click.ClickException(f"could not write {output}: {why}") from None
     w, h = board.size
     click.echo(
         f"wrote {output}: {img.shape[1]}x{img.shape[0]} px at {dpi:g} dpi; chessboard {w * 1e3:.0f} x "

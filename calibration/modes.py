@@ -170,6 +170,23 @@ def run_robot(board, nom, guess, cfg, url, device, n_views, n_table, plan_seed, 
             raise click.ClickException("the camera returned no frame")
         return frame
 
+    from calibration.planning import first_unsafe_move
+
+    cfg_plan = PlanConfig()
+    q_now = None if receive is None else np.asarray(receive.getActualQ(), float)
+    bad = first_unsafe_move(q_now, qs, guess, board, nom.table_height + cfg_plan.min_path_z,
+                            cfg_plan.path_samples)
+    if bad is not None:
+        for obj in (control, cam):
+            for m in ("stopScript", "disconnect", "close"):
+                if hasattr(obj, m):
+                    getattr(obj, m)()
+        where = "from the arm's present pose" if bad == 0 else f"from view {bad - 1}"
+        raise click.ClickException(
+            f"the move to view {bad} ({where}) would sweep the arm or the board within "
+            f"{cfg_plan.min_path_z * 100:.0f} cm of the table: nothing moved; jog the arm up (e.g. to "
+            "home) or fix the --q-list"
+        )
     try:
         first = grab()
         meta = CaptureMeta(board, (first.shape[1], first.shape[0]), nom.crop, guess.tolist(), url)

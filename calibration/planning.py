@@ -205,3 +205,16 @@ def table_board_poses(board: BoardConfig, table_height: float, n: int = 4, seed:
         T[:3, 3] -= T[:3, :3] @ board.center - np.array([x, y, 0.0])  # centre at (x, y)
         out.append(T)
     return out
+
+
+def first_unsafe_move(q_start: np.ndarray | None, qs: list, T_flange_board: np.ndarray, board: BoardConfig,
+                      z_min: float, samples: int = 24) -> int | None:
+    """The index in ``qs`` of the first move (from ``q_start``, then from view to view) that fails
+    ``path_clear``, or None when every move is clear; without ``q_start`` the first move is not checked."""
+    prev = None if q_start is None else np.asarray(q_start, float)
+    for i, q in enumerate(qs):
+        if prev is not None and not path_clear(prev, q, T_flange_board, board, z_min, samples):
+            return i
+        prev = np.asarray(q, float)
+    return None
+

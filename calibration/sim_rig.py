@@ -14,9 +14,9 @@ import numpy as np
 from calibration.board import BoardConfig, corners_3d, outline_3d, render_board
 from calibration.capture_dir import CaptureWriter
 from calibration.io import Calibration
-from calibration.planning import PlanConfig, plan_views, table_board_poses
+from calibration.planning import PlanConfig, path_clear, plan_views, table_board_poses
 from calibration.views import FLANGE, TABLE
-from lyrn_runtime.kinematics import forward_kinematics
+from lyrn_runtime.kinematics import Q_HOME, forward_kinematics
 from lyrn_runtime.se3 import rotvec_to_matrix
 
 #: Arm posture for the table views: panned to the side and folded, out of the over-the-shoulder
@@ -217,7 +217,13 @@ def capture_sim(
             T_bb = rig.follow_flange()
             offsets.append(np.linalg.inv(forward_kinematics(q)) @ T_bb)
         else:
-            if control.moveJ([float(v) for v in q_park], 1.0, 1.4) is False:
+            q_here = scene.get_q()
+            if not path_clear(q_here, q_park, T_flange_board_true, board, truth.table_height + 0.05,
+                              path_ok=collision_free):
+                for q_via in (Q_HOME, q_park):  # park by way of home when the straight move is not clear
+                    if control.moveJ([float(v) for v in q_via], 1.0, 1.4) is False:
+                        raise RuntimeError("moveJ to the park posture by way of home failed (simulator)")
+            elif control.moveJ([float(v) for v in q_park], 1.0, 1.4) is False:
                 raise RuntimeError("moveJ to the park posture failed in the simulator")
             q = None
             rig.place(item)

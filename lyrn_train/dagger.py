@@ -46,7 +46,7 @@ from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.distractors import LookalikeConfig
 from lyrn_runtime.sim.scene_config import SceneConfig
 from lyrn_train.datagen import ShardedConfig, generate, instance_labels
-from lyrn_train.datagen_config import IOC_VIEWS, PROFILES
+from lyrn_train.datagen_config import IOC_VIEWS, PROFILES, DatagenConfig
 from lyrn_train.evaluator import majority_owner
 from lyrn_train.executor import Executor, executor_from_options, executor_options
 from lyrn_train.labels import ioc_and_owner, mug_box_input
@@ -96,12 +96,12 @@ class DaggerConfig(ShardedConfig):
     move_distance: tuple = (0.10, 0.20)  # m
     move_time: tuple = (0.4, 1.6)  # s after the start
     # the data generator's scene options (datagen_config.DatagenConfig, same meaning and defaults)
-    empty_fraction: float = 0.0
-    lookalike_prob: float = 0.0
+    empty_fraction: float = DatagenConfig.empty_fraction
+    lookalike_prob: float = DatagenConfig.lookalike_prob
     lookalikes: LookalikeConfig = field(default_factory=LookalikeConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
-    ioc_view: str = "calibration"
-    profile: str = "default"  # the datagen PROFILES entry the scene options came from (a label)
+    ioc_view: str = DatagenConfig.ioc_view
+    profile: str = DatagenConfig.profile  # the datagen PROFILES entry the scene options came from (a label)
 
     @classmethod
     def from_profile(cls, name: str = "default", **fields_) -> DaggerConfig:
@@ -140,6 +140,8 @@ class DaggerConfig(ShardedConfig):
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.ioc_view not in IOC_VIEWS:
             raise ValueError(f"ioc_view must be one of {IOC_VIEWS}, got {self.ioc_view!r}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
         (d0, d1), (t0, t1) = self.move_distance, self.move_time
         if not (0 < d0 <= d1 and 0 <= t0 <= t1):
             raise ValueError(
@@ -301,7 +303,8 @@ def collect(
 @click.option("--move-prob", type=float, default=DaggerConfig.move_prob, show_default=True,
               help="Probability that a trajectory has its followed mug moved 10-20 cm mid-reach "
               "(the dynamic protocol's perturbation).")
-@click.option("--profile", type=click.Choice(sorted(PROFILES)), default="default", show_default=True,
+@click.option("--profile", type=click.Choice(sorted(PROFILES)), default=DaggerConfig.profile,
+              show_default=True,
               help="Scene options of this datagen profile: 'robust' adds empty scenes, look-alikes, the "
               "rendering camera's perturbation, wider light and colours, noise textures.")
 @click.option("--empty-fraction", type=click.FloatRange(0, 1), default=None,

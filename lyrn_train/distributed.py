@@ -71,12 +71,15 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
 
 def convert_batchnorm(module: nn.Module) -> nn.Module:
     """Replace every ``BatchNorm2d`` under ``module`` by a ``GlobalBatchNorm2d`` holding the same
-    parameters and buffers (in place; returns ``module``)."""
+    parameter objects (an optimiser over ``module.parameters()`` built before still trains them; their
+    ``requires_grad`` stays) and copies of its buffers (in place; returns ``module``)."""
     for name, child in module.named_children():
         if type(child) is nn.BatchNorm2d:
             g = GlobalBatchNorm2d(child.num_features, child.eps, child.momentum, child.affine,
                                   child.track_running_stats, device=child.running_mean.device)
             g.load_state_dict(child.state_dict())
+            if child.affine:  # the same Parameter objects: an optimiser built before the swap keeps them
+                g.weight, g.bias = child.weight, child.bias
             g.train(child.training)
             setattr(module, name, g)
         else:

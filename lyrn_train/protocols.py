@@ -69,7 +69,7 @@ class ProtocolConfig:
     move_spots: int = 8  # planned target spots kept per mug (dynamic), tried in order at the move
     move_spots_min: int = 3  # a scene with a mug of fewer spots is redrawn (the arm may cover some of them)
     move_draws: int = 400  # random (direction, distance) draws per mug when planning
-    shift: str | None = None  # a distribution shift of lyrn_train.shifts (table3 and dynamic only)
+    shift: str | None = None  # a shift of lyrn_train.shifts (sampling.PURPOSE_SHIFTS: the shapes it takes)
 
     def __post_init__(self):
         if self.name not in _PURPOSES:

@@ -98,8 +98,8 @@ class Shift:
         return ShiftedScene(self)
 
     def protocol(self, base: ProtocolConfig) -> ProtocolConfig:
-        """``base`` (table3 or dynamic) under the shift: same scene count and starts, the shift's mug count
-        where it fixes one, its own scene stream (``ProtocolConfig.purpose``)."""
+        """``base`` (a protocol shape of ``PURPOSE_SHIFTS[name]``) under the shift: same scene count and
+        starts, the shift's mug count where it fixes one, its scene stream (``ProtocolConfig.purpose``)."""
         if base.shift is not None:
             raise ValueError(f"protocol {base.name!r} is already shifted ({base.shift})")
         if self.mug_count is None:

@@ -25,6 +25,7 @@ from lyrn_train.checkpoints import (
     read_checkpoint,
     versions,
 )
+from lyrn_train.loss import LossConfig
 from lyrn_train.train_config import PRECISIONS, TRAINABLE, TrainConfig
 from lyrn_train.train_loop import _step, epoch_batches, train, train_epoch  # noqa: F401 (_step: tests/train/ddp_step.py)
 
@@ -70,8 +71,9 @@ def _default(name: str):
     "--lambda-hardneg",
     type=click.FloatRange(0),
     default=None,
-    help="Weight of the hard-negative term: no-object cells predicted above IoC 0.3 weigh as object cells "
-    f"(lyrn_train.loss; for data with empty scenes and look-alikes) [default: {_default('lambda_hardneg')}].",
+    help=f"Weight of the hard-negative term: no-object cells predicted above IoC {LossConfig.hardneg_margin} "
+    "weigh as object cells (lyrn_train.loss; for data with empty scenes and look-alikes) "
+    f"[default: {_default('lambda_hardneg')}].",
 )
 @click.option(
     "--trainable",
@@ -182,6 +184,12 @@ def train_cmd(out, resume, overwrite, no_augment, **opts):
         ck = read_checkpoint(last, require=RESUME_KEYS)
         if not isinstance(ck["config"].get("train"), dict):
             raise CheckpointError(f"--resume: {last} holds no training config ('config.train')")
+        was = ck["config"]["train"].get("trainable", "all")
+        if given.get("trainable", was) != was:
+            raise click.UsageError(
+                f"--resume: the run in {out} trains {was!r}; --trainable {given['trainable']} needs a new "
+                "--out (its optimiser holds other weights)"
+            )
         try:
             cfg = TrainConfig(**{**ck["config"]["train"], **given, "out": out})
         except TypeError as e:  # a field this lyrn's TrainConfig lacks

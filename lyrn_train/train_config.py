@@ -72,7 +72,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if self.trainable not in TRAINABLE:
             raise ValueError(f"TrainConfig.trainable must be one of {TRAINABLE}, got {self.trainable!r}")
-        if self.trainable != "all" and not (self.init or self.pretrained):
+        if self.trainable != "all" and not self.init:
             raise ValueError("TrainConfig.trainable='ioc' trains the IoC branch of a trained model: "
                              "give init")
         if self.precision not in PRECISIONS:
@@ -80,7 +80,9 @@ class TrainConfig:
         self.loss_config()  # validates the loss weights
 
     def loss_config(self) -> LossConfig:
-        return LossConfig(lambda_diff=self.lambda_diff, lambda_hardneg=self.lambda_hardneg)
+        """The loss; an IoC-only fine-tune skips the Siamese pass (none of its gradient reaches the IoC)."""
+        lambda_diff = self.lambda_diff if self.trainable == "all" else 0.0
+        return LossConfig(lambda_diff=lambda_diff, lambda_hardneg=self.lambda_hardneg)
 
     def lr_at(self, epoch: int) -> float:
         return self.lr * self.lr_gamma ** (epoch // self.lr_step_epochs)

@@ -114,6 +114,12 @@ def trainable_parameters(model, trainable: str) -> list:
     return keep
 
 
+def best_criterion(metrics: dict, trainable: str) -> float:
+    """What ``best.pt`` minimises: the validation ``score`` (V and u, eq. 4 weights), or for an IoC-only
+    fine-tune, whose V and u do not change, the IoC's mean absolute error."""
+    return float(metrics["score"] if trainable == "all" else metrics["ioc_mae"])
+
+
 def set_train_mode(model, trainable: str) -> None:
     """``model.train()``, except that a partial fine-tune keeps the frozen part in eval mode (batch-norm
     statistics frozen too: the IoC branch has no batch norm, so the whole model runs in eval mode)."""
@@ -147,8 +153,8 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
             _rewrite_log(out / "log.jsonl", ck["epoch"])
     train_ds = LyrnDataset(cfg.data, "train", preset=model.preset)
     val_ds = LyrnDataset(cfg.data, "val", preset=model.preset, max_samples=cfg.val_max_samples)
-    if cfg.init and str(cfg.init).endswith(".onnx") and not resume:
-        _recalibrate_from_data(model, train_ds, cfg, dist.device)
+    if cfg.init and str(cfg.init).endswith(".onnx") and not resume and cfg.trainable == "all":
+        _recalibrate_from_data(model, train_ds, cfg, dist.device)  # a frozen model keeps the file's exactly
     step_fn = dist.wrap(TrainStep(model, cfg.autocast_dtype(dist.device)))
     rows = []
     for epoch in range(start_epoch, cfg.epochs):
@@ -163,8 +169,9 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
         t_train = time.monotonic() - t0
         if dist.main:
             metrics = offline_metrics(model, val_ds, batch_size=cfg.batch_size, device=dist.device)
-            best_now = metrics["score"] < best
-            best = min(best, metrics["score"])
+            score = best_criterion(metrics, cfg.trainable)
+            best_now = score < best
+            best = min(best, score)
             ck = make_checkpoint(model, opt, cfg, epoch, step, metrics, best, train_ds.manifest,
                                  train_ds.manifests[1:])
             save_checkpoint(out / "last.pt", ck)

@@ -222,3 +222,32 @@ def test_bugs_keep_their_traceback(monkeypatch, error):
     monkeypatch.setattr(cli._resolve("lyrn_runtime.bench:bench_cmd"), "callback", fail)
     r = CliRunner().invoke(cli.main, ["bench"])
     assert r.exception is error and "Error:" not in r.output
+
+
+def test_calibrate_robot_refuses_a_move_through_the_table_before_moving(monkeypatch, tmp_path):
+    """A --q-list whose second view lies below the table: refused before any moveJ, the arm disconnected."""
+    from lyrn_runtime.kinematics import Q_HOME
+
+    calls = []
+
+    class _Arm:
+        def moveJ(self, *a, **k):
+            calls.append("moveJ")
+            return True
+
+        def getActualQ(self):
+            return list(Q_HOME)
+
+        def disconnect(self):
+            calls.append("disconnect")
+
+    arm = _Arm()
+    monkeypatch.setattr("lyrn_runtime.camera.OpenCVCamera", _Camera)
+    monkeypatch.setattr("lyrn_runtime.robot.connect", lambda url: (arm, arm))
+    q_list = tmp_path / "q.json"
+    low = (np.asarray(Q_HOME) + [0.0, 1.2, 0.0, 0.0, 0.0, 0.0]).tolist()
+    q_list.write_text(json.dumps([(np.asarray(Q_HOME) + 0.05).tolist(), low, list(Q_HOME)]))
+    _, line = lyrn("calibrate", "--robot", "ur-rtde://10.0.0.2", "--camera", "0", "--q-list", q_list,
+                   "--save-dir", tmp_path / "cap")
+    assert "move to view 1 (from view 0)" in line and "nothing moved" in line
+    assert "moveJ" not in calls and "disconnect" in calls

@@ -80,7 +80,8 @@ def snapshot(mugs, clutter, seed, scale, calib_path, output):
             if not cv2.imwrite(str(tmp), np.hstack([frame, over])):
                 raise OSError("OpenCV cannot encode an image for this file name (use .png or .jpg)")
     except (OSError, cv2.error) as e:
-        raise click.ClickException(f"could not write {output}: {str(e).strip().splitlines()[-1]}") from None
+        why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
+        raise click.ClickException(f"could not write {output}: {why}") from None
     click.echo(f"wrote {output}: {len(scene.active_mugs)} mugs, {len(scene.active_clutter)} distractors")
     scene.close()
 

@@ -217,8 +217,13 @@ class SimRTDEControl:
             # that can still brake at ``acceleration``, the others move in proportion so all arrive together
             lead = float(np.max(np.abs(err)))
             v_lead = min(np.sqrt(2 * acceleration * lead) * 0.9, speed, 8.0 * lead + 1e-6)
-            share = np.abs(err) / lead  # each joint's part of the lead's motion, speed and ramp alike
-            r.set_velocity(err / lead * v_lead, acceleration * np.maximum(share, 1e-3))
+            qd = err / lead * v_lead if lead > 0 else np.zeros(6)
+            # each joint ramps by its share of the lead's motion, so they stay on the line; a joint
+            # faster than its target (a move begun in motion) brakes at the full acceleration
+            share = np.abs(err) / lead if lead > 0 else np.ones(6)
+            accel = acceleration * np.maximum(share, 1e-3)
+            accel[np.abs(qd) < np.abs(r.qd_cmd)] = acceleration
+            r.set_velocity(qd, accel)
             r.last_kick = self.scene.time  # a blocking call keeps the watchdog quiet, as on the robot
             r.advance(1)
         return False

@@ -32,7 +32,21 @@ def test_planned_views_keep_every_move_clear_and_the_elbow_in_range():
     qs = plan_views(calib, board, T_fb, cfg)
     assert len(qs) == 10
     prev = Q_HOME
-    for q in qs:
+    for q in qs:  # checked densely and by hand, independently of path_clear's sampling
         assert -np.pi <= q[2] < np.pi
-        assert path_clear(prev, q, T_fb, board, calib.table_height + cfg.min_path_z, cfg.path_samples)
+        for s in np.linspace(0.0, 1.0, 200):
+            frames = joint_frames(prev + s * (q - prev))
+            assert min(F[2, 3] for F in frames[2:]) > calib.table_height + 0.03
         prev = q
+
+
+def test_first_unsafe_move_names_the_move_and_skips_an_unknown_start():
+    from calibration.planning import first_unsafe_move
+
+    _, board, T_fb = _setup()
+    low = Q_HOME + np.array([0.0, 1.2, 0.0, 0.0, 0.0, 0.0])
+    up = [Q_HOME + 0.05, Q_HOME + 0.1]
+    assert first_unsafe_move(Q_HOME, up, T_fb, board, 0.05) is None
+    assert first_unsafe_move(low, up, T_fb, board, 0.05) == 0  # from the arm's present pose
+    assert first_unsafe_move(None, [low, Q_HOME], T_fb, board, 0.05) == 1
+    assert first_unsafe_move(Q_HOME, [Q_HOME, low], T_fb, board, 0.05) == 1

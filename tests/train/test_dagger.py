@@ -177,6 +177,14 @@ def test_digest_without_moves_is_unchanged_by_the_move_fields(tiny_model):
         _cfg(tiny_model, move_prob=1.5)
 
 
+def test_digests_of_configs_without_scene_options_are_pinned():
+    """Datasets collected before the scene options existed resume: their digests stay these literals."""
+    kw = dict(model="m.onnx", model_sha256="0" * 64)
+    assert DaggerConfig(preset="tiny", scenes=2, starts_per_scene=1, max_time=0.3, record_every=5, min_dq=0.0,
+                        scenes_per_shard=1, val_every=2, **kw).digest() == "79d9c20217169214"
+    assert DaggerConfig(preset="edge", move_prob=0.5, **kw).digest() == "2f6273dc1f9810ac"
+
+
 def test_scene_options_enter_the_digest_only_when_set(tiny_model):
     base = _cfg(tiny_model)
     assert DaggerConfig.from_profile("default", **{k: getattr(base, k) for k in (

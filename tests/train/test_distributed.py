@@ -113,6 +113,19 @@ def test_global_batchnorm_in_one_process_is_batchnorm():
     assert torch.allclose(g.running_mean, ref.running_mean) and torch.allclose(g.running_var, ref.running_var)
 
 
+def test_converted_batchnorm_keeps_the_parameters_an_optimiser_holds():
+    """The swap happens after the optimiser is built (train_loop): its weight and bias must be the same
+    objects, so they are still trained, and a frozen one stays frozen."""
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.BatchNorm2d(4))
+    net[1].bias.requires_grad_(False)
+    opt = torch.optim.SGD(net.parameters(), lr=0.1)
+    before = [id(p) for p in net.parameters()]
+    convert_batchnorm(net)
+    assert isinstance(net[1], GlobalBatchNorm2d) and [id(p) for p in net.parameters()] == before
+    assert {id(p) for g in opt.param_groups for p in g["params"]} == set(before)
+    assert net[1].weight.requires_grad and not net[1].bias.requires_grad
+
+
 def test_bf16_image_path_keeps_the_head_and_the_difference_in_float32(tiny_data):
     ds = LyrnDataset(tiny_data, "train")
     torch.manual_seed(0)

@@ -257,3 +257,9 @@ def test_ioc_only_fine_tune_changes_the_ioc_branch_alone(tiny_data, tmp_path):
         _cfg(tiny_data, tmp_path / "c", trainable="ioc")
     with pytest.raises(ValueError, match="trainable"):
         _cfg(tiny_data, tmp_path / "c", trainable="heads", init=str(init))
+    with pytest.raises(ValueError, match="init"):
+        _cfg(tiny_data, tmp_path / "c", trainable="ioc", pretrained="resnet18.pth")
+    assert _cfg(tiny_data, tmp_path / "c", trainable="ioc", init=str(init)).loss_config().lambda_diff == 0.0
+    r = CliRunner().invoke(train_cmd, ["--out", str(tmp_path / "b"), "--resume", "--trainable", "all",
+                                       "--epochs", "2"])
+    assert r.exit_code == 2 and "trains 'ioc'" in r.output
