@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import platform
 import zipfile
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import click
@@ -115,8 +115,14 @@ def load_model(path: str | os.PathLike, map_location="cpu") -> tuple[LyrnNet, di
 
 
 def build_model(cfg: TrainConfig) -> LyrnNet:
+    """The network a run trains: ``cfg.preset`` (with ``cfg.ioc_head`` where given), from ``cfg.init``'s
+    weights or ``cfg.pretrained``'s backbone. An init whose IoC head is of another kind gives every weight
+    but its IoC branch, which starts fresh."""
     torch.manual_seed(cfg.seed)
-    model = LyrnNet(get_preset(cfg.preset))
+    preset = get_preset(cfg.preset)
+    if cfg.ioc_head is not None:
+        preset = replace(preset, ioc_head=cfg.ioc_head)
+    model = LyrnNet(preset)
     if cfg.init and str(cfg.init).endswith(".onnx"):
         from lyrn_train.onnx_import import OnnxImportError, model_from_onnx
 
@@ -124,21 +130,27 @@ def build_model(cfg: TrainConfig) -> LyrnNet:
             imported = model_from_onnx(cfg.init)
         except OnnxImportError as e:
             raise CheckpointError(str(e)) from None
-        if imported.preset.to_dict() != model.preset.to_dict():
+        if _body(imported.preset.to_dict()) != _body(model.preset.to_dict()):
             raise CheckpointError(
                 f"--init {cfg.init} holds a {imported.preset.name!r} model, not {cfg.preset!r}"
             )
         click.echo(f"init: weights of {cfg.init} (ONNX, parity-checked)", err=True)
-        return imported.train()
+        if imported.preset.ioc_head == model.preset.ioc_head:
+            return imported.train()
+        _transplant(model, imported.state_dict(), cfg.init)
+        return model
     if cfg.init:
         ck = read_checkpoint(cfg.init)
-        preset = ck["config"]["preset"]
-        if preset != model.preset.to_dict():
+        given = ck["config"]["preset"]
+        if _body(given) != _body(model.preset.to_dict()):
             raise CheckpointError(
-                f"--init {cfg.init} holds a {preset.get('name', '?')!r} model whose preset differs from "
-                f"{cfg.preset!r} ({preset} against {model.preset.to_dict()})"
+                f"--init {cfg.init} holds a {given.get('name', '?')!r} model whose preset differs from "
+                f"{cfg.preset!r} ({given} against {model.preset.to_dict()})"
             )
-        load_weights(model, ck, cfg.init)
+        if given.get("ioc_head", "linear") == model.preset.ioc_head:
+            load_weights(model, ck, cfg.init)
+        else:
+            _transplant(model, ck["model"], cfg.init)
         click.echo(f"init: weights of {cfg.init} (epoch {ck.get('epoch')})", err=True)
     if cfg.pretrained:
         rep = load_pretrained_backbone(model, cfg.pretrained)
@@ -149,6 +161,22 @@ def build_model(cfg: TrainConfig) -> LyrnNet:
             err=True,
         )
     return model
+
+
+def _body(preset: dict) -> dict:
+    """A preset dict without its IoC head kind (what an init must match)."""
+    return {k: v for k, v in preset.items() if k != "ioc_head"}
+
+
+def _transplant(model: LyrnNet, state: dict, source) -> None:
+    """Every weight of ``state`` but the IoC branch's into ``model`` (whose IoC head is of another kind)."""
+    body = {k: v for k, v in state.items() if not k.startswith("ioc_branch.")}
+    missing, unexpected = model.load_state_dict(body, strict=False)
+    missing = [k for k in missing if not k.startswith("ioc_branch.")]
+    if missing or unexpected:
+        raise CheckpointError(f"--init {source}: weights do not fit (missing {missing[:4]}, unexpected "
+                              f"{unexpected[:4]})")
+    click.echo(f"init: a fresh {model.preset.ioc_head} IoC head on the weights of {source}", err=True)
 
 
 def make_checkpoint(

@@ -31,6 +31,7 @@ import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_bytes
 from lyrn_runtime.model_meta import IOC_THRESHOLD, ModelInfo, ModelMeta, stamp
+from lyrn_train.presets import IOC_HEAD_KEY
 
 PARITY_TOL = 1e-4
 DEFAULT_OPSET = 17
@@ -75,7 +76,8 @@ def make_meta(
         lambda_diff=float(lam),
         T_flange_tcp=np.asarray(T_FLANGE_TCP, float),
         opset=int(opset),
-        extra={"lyrn.clf": json.dumps(ds.get("clf") or DEFAULT_CLF.to_dict(), sort_keys=True)},
+        extra={"lyrn.clf": json.dumps(ds.get("clf") or DEFAULT_CLF.to_dict(), sort_keys=True),
+               **({} if preset.ioc_head == "linear" else {IOC_HEAD_KEY: preset.ioc_head})},
     )
 
 

@@ -159,7 +159,11 @@ class LyrnNet(nn.Module):
             self.register_buffer("coords", cell_coords(S), persistent=False)
             self.embed_coord = nn.Conv2d(2, H, 1, bias=False)
         self.trunk = nn.Sequential(nn.Conv2d(H, H, 1), nn.ReLU(inplace=True))
-        self.ioc_branch = nn.Conv2d(H, 1, 1)
+        if preset.ioc_head == "conv":  # on the embedding (before the joint angles), see Preset.ioc_head
+            self.ioc_branch = nn.Sequential(nn.Conv2d(H, H // 2, 3, 1, 1), nn.ReLU(inplace=True),
+                                            nn.Conv2d(H // 2, 1, 1))
+        else:
+            self.ioc_branch = nn.Conv2d(H, 1, 1)
         self.reg_branch = nn.Sequential(nn.Conv2d(H, H, 1), nn.ReLU(inplace=True), nn.Conv2d(H, 7, 1))
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
@@ -184,7 +188,8 @@ class LyrnNet(nn.Module):
             e_q = self.embed_q(encode_q(q))
         x = F.relu(emb + e_q[:, :, None, None])  # tiled q: (B, H, 1, 1) broadcast
         x = self.trunk(x)  # (B, H, S, S)
-        ioc = torch.sigmoid(self.ioc_branch(x))[:, 0]  # (B, S, S)
+        ioc_in = emb if self.preset.ioc_head == "conv" else x
+        ioc = torch.sigmoid(self.ioc_branch(ioc_in))[:, 0]  # (B, S, S)
         reg = self.reg_branch(x).permute(0, 2, 3, 1)  # (B, S, S, 7)
         if not self.preset.kinematic_head:
             return ioc, reg[..., 0], reg[..., 1:]

@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
+from dataclasses import replace
 
 import numpy as np
 import torch
 from torch import nn
 
 from lyrn_train.network import LyrnNet
-from lyrn_train.presets import get_preset
+from lyrn_train.presets import IOC_HEAD_KEY, get_preset
 
 
 class OnnxImportError(Exception):
@@ -70,7 +71,8 @@ def model_from_onnx(path: str | os.PathLike, check: bool = True) -> LyrnNet:
     if "lyrn.preset" not in meta:
         raise OnnxImportError(f"{path}: no lyrn.preset in its metadata (not exported by 'lyrn export')")
     try:
-        model = LyrnNet(get_preset(meta["lyrn.preset"]))
+        preset = replace(get_preset(meta["lyrn.preset"]), ioc_head=meta.get(IOC_HEAD_KEY, "linear"))
+        model = LyrnNet(preset)
     except Exception as e:
         raise OnnxImportError(f"{path}: preset {meta['lyrn.preset']!r} is unknown here ({e})") from None
     sd = model.state_dict()

@@ -18,6 +18,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+IOC_HEADS = ("linear", "conv")  # Preset.ioc_head
+#: the exported model's metadata key of a non-linear IoC head; absent: linear (every earlier model)
+IOC_HEAD_KEY = "lyrn.ioc_head"
+
 
 @dataclass(frozen=True)
 class Preset:
@@ -32,8 +36,16 @@ class Preset:
     #: the TCP pose besides [sin q, cos q], and u = M(q) w with M the damped pseudo-inverse of the TCP
     #: Jacobian and w a predicted base-frame TCP twist. False: the paper's plain tiled-q head.
     kinematic_head: bool = False
+    #: The IoC read-out (``IOC_HEADS``): ``linear``, the paper's 1x1 convolution on the shared trunk (after
+    #: the joint angles are mixed in); ``conv``, a head of its own on the joint-independent embedding: a 3x3
+    #: convolution (each cell sees its neighbours: a handle, a rim) with ``head_hidden / 2`` channels,
+    #: ReLU, 1x1. With ``--trainable ioc`` it learns presence on a frozen model whose V and u stay as
+    #: they are; a linear read-out of the trunk could not learn absence (docs/experiments.md, ioc1).
+    ioc_head: str = "linear"
 
     def __post_init__(self):
+        if self.ioc_head not in IOC_HEADS:
+            raise ValueError(f"ioc_head must be one of {IOC_HEADS}, got {self.ioc_head!r}")
         if self.input_size % self.grid:
             raise ValueError(f"input_size {self.input_size} must be a multiple of grid {self.grid}")
         stride = self.input_size // self.grid
@@ -45,7 +57,11 @@ class Preset:
         return self.input_size // self.grid
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields; ``ioc_head`` only when it is not ``linear`` (the dict of every earlier preset)."""
+        d = asdict(self)
+        if d["ioc_head"] == "linear":
+            del d["ioc_head"]
+        return d
 
 
 PRESETS = {

@@ -26,6 +26,7 @@ from lyrn_train.checkpoints import (
     versions,
 )
 from lyrn_train.loss import LossConfig
+from lyrn_train.presets import IOC_HEADS
 from lyrn_train.train_config import PRECISIONS, TRAINABLE, TrainConfig
 from lyrn_train.train_loop import _step, epoch_batches, train, train_epoch  # noqa: F401 (_step: tests/train/ddp_step.py)
 
@@ -81,6 +82,13 @@ def _default(name: str):
     default=None,
     help="What the run trains: every weight, or only the IoC branch of the --init model (the rest frozen "
     f"in eval mode: V and u stay the init's) [default: {_default('trainable')}].",
+)
+@click.option(
+    "--ioc-head",
+    type=click.Choice(IOC_HEADS),
+    default=None,
+    help="The IoC head (lyrn_train.presets.Preset.ioc_head): an --init with another kind gives every other "
+    "weight and a fresh head [default: the preset's, or the --init's].",
 )
 @click.option(
     "--resume",

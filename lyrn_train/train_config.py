@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 
 from lyrn_train.loss import LossConfig
-from lyrn_train.presets import get_preset
+from lyrn_train.presets import IOC_HEADS, get_preset
 
 PRECISIONS = ("auto", "fp32", "bf16")
 #: ``TrainConfig.trainable``: every weight, or only the IoC branch (``LyrnNet.ioc_branch``, a 1x1 conv on the
@@ -29,6 +29,7 @@ class TrainConfig:
     lambda_diff: float = LossConfig.lambda_diff  # 0: vanilla regression baseline
     lambda_hardneg: float = LossConfig.lambda_hardneg  # false-positive IoC cells (lyrn_train.loss); 0: paper
     trainable: str = "all"  # one of TRAINABLE
+    ioc_head: str | None = None  # presets.IOC_HEADS: the IoC head to train (None: the preset's or init's)
     seed: int = 0
     threads: int = 2  # torch CPU threads
     device: str = "cpu"  # "cpu" or "cuda" / "cuda:N"
@@ -70,6 +71,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.batch_size must be >= 2 (batch norm), got {self.batch_size}")
         if not self.device.startswith(("cpu", "cuda")):
             raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.ioc_head is not None and self.ioc_head not in IOC_HEADS:
+            raise ValueError(f"TrainConfig.ioc_head must be one of {IOC_HEADS} or None, got "
+                             f"{self.ioc_head!r}")
         if self.trainable not in TRAINABLE:
             raise ValueError(f"TrainConfig.trainable must be one of {TRAINABLE}, got {self.trainable!r}")
         if self.trainable != "all" and not self.init:
