@@ -1,7 +1,6 @@
 """benchmarks/readme_tour.py: the README's quick tour is parsed into real commands, scaled down only in
 its sizes."""
 
-import importlib.util
 from pathlib import Path
 
 import click
@@ -12,11 +11,6 @@ from lyrn_runtime import cli
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("readme_tour", ROOT / "benchmarks" / "readme_tour.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _resolve(words):
@@ -35,8 +29,8 @@ def _resolve(words):
     return cmd
 
 
-def test_every_tour_line_is_a_lyrn_command_whose_options_exist_at_both_scales():
-    mod = _module()
+def test_every_tour_line_is_a_lyrn_command_whose_options_exist_at_both_scales(benchmark_script):
+    mod = benchmark_script("readme_tour")
     cmds = mod.tour_commands((ROOT / "README.md").read_text())
     assert len(cmds) >= 15 and cmds[0][:3] == ["lyrn", "sim", "snapshot"]
     for scale in ("full", "smoke"):
@@ -47,8 +41,8 @@ def test_every_tour_line_is_a_lyrn_command_whose_options_exist_at_both_scales():
             assert set(given) <= known, (argv, set(given) - known)
 
 
-def test_smoke_scale_changes_only_sizes_and_keeps_datagen_inspect_apart():
-    mod = _module()
+def test_smoke_scale_changes_only_sizes_and_keeps_datagen_inspect_apart(benchmark_script):
+    mod = benchmark_script("readme_tour")
     gen = ["lyrn", "datagen", "--scenes", "4000", "--out", "data/edge"]
     assert mod.at_scale(gen, "smoke") == ["lyrn", "datagen", "--scenes", "10", "--out", "data/edge"]
     assert mod.at_scale(gen, "full") == gen
@@ -58,8 +52,8 @@ def test_smoke_scale_changes_only_sizes_and_keeps_datagen_inspect_apart():
     assert t3[-2:] == ["--limit", "2"]
 
 
-def test_tour_parser_joins_continuations_and_refuses_other_programs():
-    mod = _module()
+def test_tour_parser_joins_continuations_and_refuses_other_programs(benchmark_script):
+    mod = benchmark_script("readme_tour")
     md = "## Quick tour\n\n```bash\nlyrn train --data a \\\n    --epochs 3   # fine-tune\n```\n"
     assert mod.tour_commands(md) == [["lyrn", "train", "--data", "a", "--epochs", "3"]]
     with pytest.raises(ValueError, match="'lyrn' command"):
@@ -68,8 +62,8 @@ def test_tour_parser_joins_continuations_and_refuses_other_programs():
         mod.tour_commands("# nothing here\n")
 
 
-def test_a_failing_command_stops_the_tour_with_its_output(tmp_path):
-    mod = _module()
+def test_a_failing_command_stops_the_tour_with_its_output(tmp_path, benchmark_script):
+    mod = benchmark_script("readme_tour")
     fake = tmp_path / "lyrn"
     fake.write_text("#!/bin/sh\necho \"ran $*\"\n[ \"$1\" != fail ]\n")
     fake.chmod(0o755)

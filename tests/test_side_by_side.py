@@ -1,21 +1,15 @@
 """benchmarks/side_by_side.py: the README's LyRN / PBVS / oracle table comes from the result files."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("side_by_side", ROOT / "benchmarks" / "side_by_side.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
-def test_every_cell_comes_from_its_result_file(tmp_path):
-    mod = _module()
+def test_every_cell_comes_from_its_result_file(tmp_path, benchmark_script):
+    mod = benchmark_script("side_by_side")
     results = ROOT / "exports" / "results"
     text = mod.table(results, ROOT)
     rows = {line.split(" | ")[0].strip("| *"): line for line in text.splitlines()[2:]}
