@@ -20,7 +20,7 @@ from calibration.export import FORMATS, CameraInfoConfig
 from calibration.io import CalibrationError, save
 from calibration.io import load as load_calibration
 from calibration.modes import TARGETS, run_dir, run_robot, run_sim
-from lyrn_runtime.atomic import atomic_path, atomic_write_text
+from lyrn_runtime.atomic import atomic_write_image, atomic_write_text
 
 
 def _board_options(f):
@@ -241,12 +241,9 @@ def board_cmd(output, dpi, squares, square_size, marker_size, dictionary):
     except ValueError as e:
         raise click.BadParameter(str(e)) from e
     try:
-        with atomic_path(output) as tmp:
-            if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-                raise OSError("OpenCV cannot encode an image for this file name (use .png)")
-    except (OSError, cv2.error) as e:
-        why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
-        raise click.ClickException(f"could not write {output}: {why}") from None
+        atomic_write_image(output, img, (cv2.IMWRITE_PNG_COMPRESSION, 9))
+    except OSError as e:
+        raise click.ClickException(f"could not write {output}: {e}") from None
     w, h = board.size
     click.echo(
         f"wrote {output}: {img.shape[1]}x{img.shape[0]} px at {dpi:g} dpi; chessboard {w * 1e3:.0f} x "

@@ -52,3 +52,17 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (mode 0644)."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_image(path: str | os.PathLike, image, params: tuple = ()) -> None:
+    """``cv2.imwrite`` of ``image`` to ``path`` atomically (missing folders created); an ``OSError`` with a
+    one-line reason when OpenCV cannot encode it (an unknown extension) or the file cannot be written."""
+    import cv2  # only where an image is written: ``import lyrn_runtime`` stays cheap
+
+    try:
+        with atomic_path(path) as tmp:
+            if not cv2.imwrite(str(tmp), image, list(params)):
+                raise OSError("OpenCV cannot encode an image for this file name (use .png or .jpg)")
+    except cv2.error as e:
+        raise OSError((str(e).strip().splitlines() or [type(e).__name__])[-1]) from None
+

@@ -106,10 +106,8 @@ class DaggerConfig(ShardedConfig):
     @classmethod
     def from_profile(cls, name: str = "default", **fields_) -> DaggerConfig:
         """The config with the scene options (``SCENE_OPTIONS``) of datagen profile ``name``; ``fields_``
-        on top."""
-        if name not in PROFILES:
-            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {name!r}")
-        scene_options = {k: v for k, v in PROFILES[name].items() if k in cls.SCENE_OPTIONS}
+        on top (an unknown ``name`` is refused by the validation)."""
+        scene_options = {k: v for k, v in PROFILES.get(name, {}).items() if k in cls.SCENE_OPTIONS}
         return cls(**{**scene_options, **fields_, "profile": name})
 
     def input_files(self) -> tuple:

@@ -73,15 +73,12 @@ def snapshot(mugs, clutter, seed, scale, calib_path, output):
         frame, f"camera (seed {seed}, crop)", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 255, 255), 2
     )
     cv2.putText(over, "overview", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 255, 255), 2)
-    from lyrn_runtime.atomic import atomic_path
+    from lyrn_runtime.atomic import atomic_write_image
 
     try:
-        with atomic_path(output) as tmp:  # creates out/ on a fresh clone
-            if not cv2.imwrite(str(tmp), np.hstack([frame, over])):
-                raise OSError("OpenCV cannot encode an image for this file name (use .png or .jpg)")
-    except (OSError, cv2.error) as e:
-        why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
-        raise click.ClickException(f"could not write {output}: {why}") from None
+        atomic_write_image(output, np.hstack([frame, over]))  # creates out/ on a fresh clone
+    except OSError as e:
+        raise click.ClickException(f"could not write {output}: {e}") from None
     click.echo(f"wrote {output}: {len(scene.active_mugs)} mugs, {len(scene.active_clutter)} distractors")
     scene.close()
 
