@@ -125,6 +125,15 @@ def _entry_key(payload: bytes) -> str | None:
     return None
 
 
+def file_sha256(path) -> str:
+    """sha256 (hex) of a file's bytes, read in 1 MiB chunks: the identity of a model file in results."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def model_digest(model_bytes: bytes) -> str:
     """SHA-256 (hex) of every top-level field of a serialized ``ModelProto`` except ``metadata_props``,
     in file order: the graph with its weights, opset imports, IR version, functions."""

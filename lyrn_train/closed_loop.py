@@ -16,6 +16,7 @@ import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.control import ControlConfig
+from lyrn_runtime.model_meta import file_sha256
 from lyrn_train.evaluator import (  # noqa: F401  (re-exported)
     MRE_EPS,
     Episode,
@@ -74,11 +75,14 @@ def evaluate_closed_loop(
     on_result=None,
     control: dict | None = None,
     executor: Executor | None = None,
+    reuse: list[dict] | None = None,
 ) -> dict:
     """Run the protocol's trajectories (the first ``limit``) on ``executor`` (default: a local pool of
     ``workers`` processes); ``on_result(partial_output)`` is called after each trajectory with the output
     so far (the command uses it to keep the JSON file current). ``control``: ``ControlConfig`` field
-    overrides for the network policy (the oracle keeps its own)."""
+    overrides for the network policy (the oracle keeps its own). ``reuse``: per-trajectory results of an
+    earlier run of the same evaluation (``resume_mismatches`` checks that it is); the trajectories they
+    cover are not run again (runs are deterministic, so a rerun gives the same result)."""
     executor = make_executor(workers=workers) if executor is None else executor
     run = executor.cfg.record()
     if control and not oracle:
@@ -86,12 +90,18 @@ def evaluate_closed_loop(
     trs = trajectories(protocol)
     if limit is not None:
         trs = trs[:limit]
+    done = _reusable(trs, reuse or [])
+    n_total = len(trs)
+    trs = [t for t in trs if t.index not in done]
+    run = {**run, "model_sha256": None if model is None else file_sha256(model), "reused": len(done)}
     args = (model, oracle, asdict(protocol), 1, u_source, control)
     t0 = time.monotonic()
-    results = []
+    results = list(done.values())
     sink = None if progress else open("/dev/null", "w")
     label = protocol.name if protocol.shift is None else f"{protocol.name}, shift {protocol.shift}"
     with click.progressbar(length=len(trs), label=f"closed loop ({label})", file=sink, show_pos=True) as bar:
+        if done and progress:
+            click.echo(f"resuming: {len(done)} of {n_total} trajectories reused, {len(trs)} to run", err=True)
         files = () if model is None else (model,)
         with run_unordered(executor, _init, args, _run_one, [asdict(t) for t in trs], files) as it:
             quiet_tty = progress and not sys.stdout.isatty()
@@ -100,13 +110,82 @@ def evaluate_closed_loop(
                 bar.update(1)
                 if on_result is not None:
                     on_result(_output(results, protocol, oracle, model, limit, u_source, run, t0,
-                                      len(trs), control))
+                                      n_total, control))
                 if quiet_tty:  # a log file gets one line per trajectory instead of a progress bar
                     ok = sum(x["success"] for x in results)
                     gss = 100 * ok / len(results)
-                    print(f"[{len(results)}/{len(trs)}] #{r['index']} mugs {r['n_mugs']} {r['status']} "
+                    print(f"[{len(results)}/{n_total}] #{r['index']} mugs {r['n_mugs']} {r['status']} "
                           f"success={r['success']} t={r['time_s']:.1f}s  running GSS {gss:.1f}%", flush=True)
-    return _output(results, protocol, oracle, model, limit, u_source, run, t0, len(trs), control)
+    return _output(results, protocol, oracle, model, limit, u_source, run, t0, n_total, control)
+
+
+def _reusable(trs: list[Trajectory], reuse: list[dict]) -> dict[int, dict]:
+    """The results in ``reuse`` that belong to one of ``trs`` (same index, scene, start and mug count),
+    by trajectory index."""
+    by_index = {t.index: t for t in trs}
+    out = {}
+    for r in reuse:
+        t = by_index.get(r.get("index"))
+        if t is not None and (r.get("scene"), r.get("start"), r.get("n_mugs")) == (t.scene, t.start,
+                                                                                      t.n_mugs):
+            out[t.index] = r
+    return out
+
+
+#: what must match for results to be reused (the shift's parameters, with its seed stream under this protocol)
+RESUME_KEYS = ("protocol", "shift", "mode", "model_sha256", "u_source", "control")
+
+
+def resume_mismatches(previous: dict, current: dict) -> list[str]:
+    """Why the results in ``previous`` (an earlier output) cannot stand in for a run described by
+    ``current`` (this run's output header): one line per differing field of ``RESUME_KEYS``; empty when
+    they can. A missing ``model_sha256`` counts as different: the model's content must be known. Of a
+    shift's seed streams (``purposes``) only this protocol's counts: adding a stream for another
+    protocol changes no scene of this one."""
+    out = []
+    name = (current.get("protocol") or {}).get("name")
+    for k in RESUME_KEYS:
+        a, b = previous.get(k), current.get(k)
+        if k == "shift":
+            a, b = _stream_of(a, name), _stream_of(b, name)
+        if a != b or (k == "model_sha256" and current.get("mode") == "network" and not a):
+            out.append(f"{k}: {_short(a)} in the file, {_short(b)} in this run")
+    return out
+
+
+def _stream_of(shift: dict | None, protocol_name: str | None) -> dict | None:
+    if not isinstance(shift, dict):
+        return shift
+    return {**shift, "purposes": (shift.get("purposes") or {}).get(protocol_name)}
+
+
+def _short(v) -> str:
+    s = json.dumps(v, sort_keys=True, default=str)
+    return s if len(s) <= 80 else s[:77] + "..."
+
+
+def _resume_from(json_path, model, oracle, protocol, u_source, control) -> list[dict]:
+    """The per-trajectory results of ``json_path`` that this run may reuse (none if the file does not
+    exist); a file that is unreadable or describes another evaluation is a usage error."""
+    path = Path(json_path)
+    if not path.exists():
+        return []
+    try:
+        previous = json.loads(path.read_text())
+        reuse = list(previous["trajectories"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise click.UsageError(f"--resume: {path} is not an evaluation's JSON ({e})") from None
+    current = {
+        "protocol": asdict(protocol), "shift": _shift_record(protocol),
+        "mode": "oracle" if oracle else "network",
+        "model_sha256": None if model is None else file_sha256(model),
+        "u_source": None if oracle else u_source, "control": None if oracle else _control_dict(control),
+    }
+    # JSON round trip: tuples in the protocol become lists, as in the file
+    bad = resume_mismatches(previous, json.loads(json.dumps(current)))
+    if bad:
+        raise click.UsageError(f"--resume: {path} is another evaluation: " + "; ".join(bad))
+    return reuse
 
 
 def _control_dict(control: dict | None) -> dict:
@@ -203,8 +282,12 @@ def parse_control_overrides(items) -> dict:
               "(table3 / dynamic: reported; dev / dev-dynamic: for choosing): colour, lookalikes, light, "
               "camera-error (1.5 deg, 1 cm), occlusion (up to 25 % of the crop), far, packed (4 mugs), empty "
               "(no mug: success = no motion; not the dynamic shapes).")
+@click.option("--resume", is_flag=True,
+              help="Reuse the trajectories already in --json (an interrupted run, or a shorter --limit) "
+              "when the file's protocol, model (sha256), u source and control settings are this run's; "
+              "refused otherwise.")
 def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, u_source, json_path,
-                    v_converged, control_kv, shift_name):
+                    v_converged, control_kv, shift_name, resume):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
@@ -226,12 +309,14 @@ def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, 
         ControlConfig(**control)  # validate names and ranges before any worker starts
     except (TypeError, ValueError) as e:
         raise click.UsageError(f"--control: {e}") from None
+    reuse = _resume_from(json_path, model, oracle, cfg, u_source, control) if resume else None
+
     def save(out):  # after every trajectory: an interrupted run keeps what it measured
         atomic_write_text(json_path, json.dumps(out, indent=1))
 
     out = evaluate_closed_loop(
         model, oracle, cfg, limit=limit, u_source=u_source, on_result=save, control=control,
-        executor=executor_from_options(executor, workers, address),
+        executor=executor_from_options(executor, workers, address), reuse=reuse,
     )
     save(out)
     name = "oracle" if oracle else Path(model).name

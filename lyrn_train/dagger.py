@@ -33,7 +33,6 @@ IoC/owner maps are recomputed there, and the mugs go back before the scene's nex
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ import click
 import numpy as np
 
 from lyrn_runtime.lyapunov import jtqj
+from lyrn_runtime.model_meta import file_sha256  # noqa: F401  (re-exported: DaggerConfig.model_sha256)
 from lyrn_runtime.preprocess import CropResize, preprocess
 from lyrn_runtime.sim.distractors import LookalikeConfig
 from lyrn_runtime.sim.scene_config import SceneConfig
@@ -54,14 +54,6 @@ from lyrn_train.presets import get_preset
 from lyrn_train.protocols import free_spot
 from lyrn_train.sampling import PURPOSE_DAGGER, StartPoseConfig, sample_start_q, scene_seed
 from lyrn_train.scene_sampler import setup_scene
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)

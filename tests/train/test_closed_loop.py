@@ -116,6 +116,9 @@ def test_two_trajectory_oracle_run_and_scene_reuse():
     assert all(r["success"] for r in out["trajectories"]), out["trajectories"]
     assert out["summary"]["overall"]["GSS_percent"] == 100.0
     assert [r["recoveries"] for r in out["trajectories"]] == [0, 0]  # the oracle is never blocked
+    again = evaluate_closed_loop(None, True, PROTOCOLS["table3"], workers=1, limit=2, progress=False,
+                                 reuse=out["trajectories"])  # nothing left to run
+    assert again["reused"] == 2 and again["complete"] and again["trajectories"] == out["trajectories"]
     ev = Evaluator(None, True, PROTOCOLS["table3"])
     tr = trajectories(PROTOCOLS["table3"])[1]
     seen = []  # the diagnostic hook sees every policy step, with the followed mug
@@ -240,3 +243,67 @@ def test_dynamic_oracle_moves_the_followed_mug_in_crowded_scenes():
         assert tuple(m["to_xy"]) == pytest.approx(tr.move_spots[m["mug"]][m["spot"]])
         assert set(r.judge) >= {"success", "failures", "contacts", "max_tilt_deg", "min_height_m"}
         assert r.summary()["judge"] == r.judge
+
+
+def test_resume_reuses_only_results_of_the_same_evaluation(tmp_path, monkeypatch):
+    """``--resume`` runs only the trajectories the JSON lacks, and refuses a file of another evaluation
+    (another control setting, model content or protocol) before any trajectory runs."""
+    import json
+    from dataclasses import asdict, replace
+
+    from click.testing import CliRunner
+
+    import lyrn_train.closed_loop as cl
+
+    calls = []
+
+    def fake_evaluate(model, oracle, protocol, limit=None, reuse=None, **kw):
+        trs = cl.trajectories(protocol)[:limit]
+        done = cl._reusable(trs, reuse or [])
+        calls.append(sorted(t.index for t in trs if t.index not in done))
+        new = dict(success=True, converged=True, status="converged", time_s=1.0, target_switches=0,
+                   protective_stops=0, no_target_frames=0, error_frames=10, V_mae=0.01, u_mae=0.1,
+                   V_mre=0.5, u_mre=1.0, retarget_frames=None, moved=False, recoveries=0)
+        results = list(done.values()) + [
+            {"index": t.index, "scene": t.scene, "start": t.start, "n_mugs": t.n_mugs, **new}
+            for t in trs if t.index not in done]
+        return {"protocol": asdict(protocol), "mode": "network", "model_sha256": cl.file_sha256(model),
+                "u_source": "network", "control": cl._control_dict(kw.get("control")),
+                "shift": cl._shift_record(protocol),
+                "wall_s": 0.0, "summary": cl.aggregate(results), "trajectories": results}
+
+    monkeypatch.setattr(cl, "evaluate_closed_loop", fake_evaluate)
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"model bytes")
+    js = tmp_path / "e.json"
+    run = CliRunner().invoke
+    base = ["--model", str(model), "--json", str(js)]
+    assert run(cl.closed_loop_cmd, base + ["--limit", "2"]).exit_code == 0
+    res = run(cl.closed_loop_cmd, base + ["--limit", "5", "--resume"])
+    assert res.exit_code == 0, res.output
+    assert calls == [[0, 1], [2, 3, 4]]
+    assert [r["index"] for r in json.loads(js.read_text())["trajectories"]] == [0, 1, 2, 3, 4]
+    res = run(cl.closed_loop_cmd, base + ["--limit", "6", "--resume", "--control", "k_dwell=10"])
+    assert res.exit_code != 0 and "another evaluation: control" in res.output
+    res = run(cl.closed_loop_cmd, base + ["--limit", "6", "--resume", "--shift", "colour"])
+    assert res.exit_code != 0 and "protocol" in res.output
+    model.write_bytes(b"other model bytes")
+    res = run(cl.closed_loop_cmd, base + ["--limit", "6", "--resume"])
+    assert res.exit_code != 0 and "model_sha256" in res.output
+    assert len(calls) == 2  # the refusals ran nothing
+    js.write_text("{not json")
+    res = run(cl.closed_loop_cmd, base + ["--resume"])
+    assert res.exit_code != 0 and "is not an evaluation's JSON" in res.output
+    # a run's own output header resumes itself; one without the model's digest does not
+    out = json.loads(json.dumps(fake_evaluate(str(model), False, cl.PROTOCOLS["table3"], limit=1)))
+    assert cl.resume_mismatches(out, out) == []
+    assert cl.resume_mismatches({**out, "model_sha256": None}, out) != []
+    shifted = json.loads(json.dumps(fake_evaluate(str(model), False, cl.PROTOCOLS["table3"], limit=1)))
+    shifted["protocol"]["shift"], shifted["shift"] = "colour", cl._shift_record(replace(
+        cl.PROTOCOLS["table3"], shift="colour"))
+    shifted = json.loads(json.dumps(shifted))
+    other_streams = json.loads(json.dumps(shifted))
+    other_streams["shift"]["purposes"] = {"table3": shifted["shift"]["purposes"]["table3"]}
+    assert cl.resume_mismatches(other_streams, shifted) == []  # another protocol's stream changes nothing
+    other_streams["shift"]["purposes"]["table3"] += 1
+    assert "shift" in cl.resume_mismatches(other_streams, shifted)[0]
