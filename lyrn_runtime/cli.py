@@ -38,6 +38,7 @@ _EVALUATE = {
     "closed-loop": ("lyrn_train.closed_loop:closed_loop_cmd", "Table III protocol in the simulator."),
     "pose": ("lyrn_train.pose_evaluate:pose_eval_cmd", "ADD-S and Table II figures of the pose baseline."),
     "compare": ("lyrn_train.compare:compare_cmd", "Paired comparison of two closed-loop results (McNemar)."),
+    "suite": ("lyrn_train.suite:suite_cmd", "The shift suite for one or more models, paired (resumable)."),
     "frames": ("lyrn_train.frame_check:frames_cmd", "Share of no_target steps on frames without a mug."),
     "faults": (
         "lyrn_train.faults:faults_cmd",
