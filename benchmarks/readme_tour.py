@@ -42,6 +42,8 @@ SMOKE: tuple = (
     (("dagger",), "--max-time", "2"),
     (("run",), "--max-time", "3"),
     (("evaluate", "closed-loop"), "--limit", "2"),
+    (("evaluate", "suite"), "--limit", "1"),
+    (("evaluate", "suite"), "--shifts", "colour"),
     (("evaluate", "faults"), "--trajectories", "2"),
     (("evaluate", "faults"), "--max-time", "3"),
     (("evaluate", "frames"), "--streams", "2"),

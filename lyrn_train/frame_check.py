@@ -1,10 +1,12 @@
 """Frame-level check of "no motion without a mug": the share of policy steps that report ``no_target`` on
 frames with no mug in them (``lyrn evaluate frames``).
 
-Three kinds of stream, each ``steps`` frames long, fed to a fresh ``Policy.step`` loop at the nominal
-period with the arm's q held: ``noise`` (uniform random pixels, a new frame each step), ``black`` and
+Four kinds of stream, each ``steps`` frames long, fed to a fresh ``Policy.step`` loop at the nominal
+period with the arm's q held: ``noise`` (uniform random pixels, a new frame each step), ``black``,
 ``mugless`` (simulator frames of scenes from the evaluation's own seed stream with every mug moved out of
-view: the table, the clutter and the arm remain). Per kind: the share of steps that are ``no_target`` and
+view: the table, the clutter and the arm remain) and ``lookalikes`` (the same scenes with 1-3 look-alikes,
+``LookalikeConfig``'s defaults, placed beside the mugs before the mugs are moved away: mug-shaped objects
+in the mugs' colour, and no mug). Per kind: the share of steps that are ``no_target`` and
 the share of streams whose command ever exceeded ``MOVE_SPEED`` (rad/s).
 """
 
@@ -20,23 +22,30 @@ from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.policy import Policy, Status
 from lyrn_train.sampling import PURPOSE_FAULTS, scene_seed
 
-KINDS = ("noise", "black", "mugless")
+KINDS = ("noise", "black", "mugless", "lookalikes")
 MOVE_SPEED = 0.05  # rad/s: a stream "moved" when any |qd_i| exceeded this
 
 
-def _mugless_scene(seed: int, k: int):
-    """A simulator frame source: a scene with its mugs moved 5 m away, the arm at a random start."""
+_LOOKALIKE_TAG = 11  # the look-alikes' stream of stream k: default_rng([seed, k, _LOOKALIKE_TAG])
+
+
+def _mugless_scene(seed: int, k: int, lookalikes: bool = False):
+    """A simulator frame source: a scene with its mugs moved 5 m away, the arm at a random start; with
+    ``lookalikes``, 1-3 look-alikes placed beside the mugs first. Returns ``(scene, look-alike handles)``."""
+    from lyrn_runtime.sim.distractors import LookalikeConfig, place_lookalikes
     from lyrn_runtime.sim.oracle import random_start
     from lyrn_runtime.sim.scene import SimScene
 
     scene = SimScene()
     scene.reset(scene_seed(seed, k, PURPOSE_FAULTS), n_mugs=1 + k % 4)
     random_start(scene, np.random.default_rng([seed, k, 7]), 0.35)
+    handles = (place_lookalikes(scene, LookalikeConfig(), np.random.default_rng([seed, k, _LOOKALIKE_TAG]))
+               if lookalikes else [])
     for i, T in enumerate(scene.mug_poses()):
         T = T.copy()
         T[0, 3] += 5.0 + i
         scene.move_mug(i, T)
-    return scene
+    return scene, handles
 
 
 def check_frames(model: str, streams: int = 20, steps: int = 25, control: ControlConfig | None = None,
@@ -51,7 +60,8 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
         for kind in KINDS:
             no_target = moved = total = 0
             for k in range(streams):
-                scene = _mugless_scene(seed, k) if kind == "mugless" else None
+                scene = (_mugless_scene(seed, k, kind == "lookalikes")[0]
+                         if kind in ("mugless", "lookalikes") else None)
                 q = scene.get_q() if scene is not None else np.array([0.0, -1.4, 1.6, -1.8, -1.57, 0.0])
                 policy.reset()
                 fast = False
@@ -78,7 +88,7 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
 @click.command("frames")
 @click.option("--model", type=click.Path(exists=True, dir_okay=False), required=True, help="ONNX model.")
 @click.option("--streams", type=click.IntRange(1, 10000), default=20, show_default=True,
-              help="Streams per kind (noise, black, mug-less simulator frames).")
+              help="Streams per kind (noise, black, mug-less simulator frames, look-alikes without a mug).")
 @click.option("--steps", type=click.IntRange(1, 1000), default=25, show_default=True,
               help="Policy steps per stream (50 Hz).")
 @click.option("--control", "control_kv", multiple=True, metavar="FIELD=VALUE",
@@ -92,7 +102,7 @@ def frames_cmd(model, streams, steps, control_kv, json_path):
     out = {"model": model, "control_overrides": parse_control_overrides(control_kv),
            "kinds": check_frames(model, streams, steps, control)}
     for kind, r in out["kinds"].items():
-        click.echo(f"{kind:8s} no_target {r['no_target_percent']:5.1f} % of {r['steps']} steps, "
+        click.echo(f"{kind:10s} no_target {r['no_target_percent']:5.1f} % of {r['steps']} steps, "
                    f"moved (> {MOVE_SPEED} rad/s) in {r['moved_percent']:5.1f} % of {r['streams']} streams")
     if json_path:
         atomic_write_text(json_path, json.dumps(out, indent=2) + "\n")
