@@ -156,6 +156,8 @@ def suite_markdown(names: list[str], rows: list[dict], cfg: SuiteConfig) -> str:
                 continue
             lo, hi = m["GSS_ci95"]
             mark = "" if m["GSS_percent"] >= r["target_percent"] else " (missed)"
+            if m["trajectories"] < cfg.limit:
+                mark += f" (partial: {m['trajectories']} of {cfg.limit})"
             cells.append(f"{m['GSS_percent']:.1f} % ({m['successes']}/{m['trajectories']}, "
                          f"{lo:.1f}-{hi:.1f}){mark}")
         for n in names[1:]:

@@ -65,6 +65,12 @@ def test_suite_runs_resumes_and_pairs(tmp_path, fake_eval):
     fake_eval.clear()
     assert CliRunner().invoke(suite_cmd, args + ["--limit", "6"]).exit_code == 0
     assert [idx for _, _, idx in fake_eval] == [[4, 5]] * 4
+    # a partial file (an interrupted run) is marked as such
+    js = out / "new" / "table3-empty-6.json"
+    d = json.loads(js.read_text())
+    js.write_text(json.dumps({**d, "trajectories": d["trajectories"][:3]}))
+    CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"])
+    assert "(partial: 3 of 6)" in (out / "suite.md").read_text()
     # --table-only runs nothing; a model whose file is missing is refused before anything runs
     fake_eval.clear()
     assert CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"]).exit_code == 0
