@@ -93,15 +93,18 @@ def evaluate_closed_loop(
     done = _reusable(trs, reuse or [])
     n_total = len(trs)
     trs = [t for t in trs if t.index not in done]
-    run = {**run, "model_sha256": None if model is None else file_sha256(model), "reused": len(done)}
+    sha = None if model is None or oracle else file_sha256(model)
+    run = {**run, "model_sha256": sha, "reused": len(done)}
     args = (model, oracle, asdict(protocol), 1, u_source, control)
     t0 = time.monotonic()
     results = list(done.values())
     sink = None if progress else open("/dev/null", "w")
     label = protocol.name if protocol.shift is None else f"{protocol.name}, shift {protocol.shift}"
+    if done and progress:
+        click.echo(f"resuming: {len(done)} of {n_total} trajectories reused, {len(trs)} to run", err=True)
+    if not trs:  # everything reused: no worker to start
+        return _output(results, protocol, oracle, model, limit, u_source, run, t0, n_total, control)
     with click.progressbar(length=len(trs), label=f"closed loop ({label})", file=sink, show_pos=True) as bar:
-        if done and progress:
-            click.echo(f"resuming: {len(done)} of {n_total} trajectories reused, {len(trs)} to run", err=True)
         files = () if model is None else (model,)
         with run_unordered(executor, _init, args, _run_one, [asdict(t) for t in trs], files) as it:
             quiet_tty = progress and not sys.stdout.isatty()
@@ -120,15 +123,17 @@ def evaluate_closed_loop(
 
 
 def _reusable(trs: list[Trajectory], reuse: list[dict]) -> dict[int, dict]:
-    """The results in ``reuse`` that belong to one of ``trs`` (same index, scene, start and mug count),
-    by trajectory index."""
+    """The results in ``reuse`` that belong to one of ``trs`` (same index, scene, start and mug count, and
+    the same scene seed where the result records it), by trajectory index."""
     by_index = {t.index: t for t in trs}
     out = {}
     for r in reuse:
         t = by_index.get(r.get("index"))
-        if t is not None and (r.get("scene"), r.get("start"), r.get("n_mugs")) == (t.scene, t.start,
-                                                                                      t.n_mugs):
-            out[t.index] = r
+        if t is None or (r.get("scene"), r.get("start"), r.get("n_mugs")) != (t.scene, t.start, t.n_mugs):
+            continue
+        if r.get("scene_seed") is not None and int(r["scene_seed"]) != int(t.scene_seed):
+            continue
+        out[t.index] = r
     return out
 
 
@@ -164,27 +169,39 @@ def _short(v) -> str:
     return s if len(s) <= 80 else s[:77] + "..."
 
 
-def _resume_from(json_path, model, oracle, protocol, u_source, control) -> list[dict]:
+def _resume_from(json_path, model, oracle, protocol, u_source, control, limit=None,
+                 what: str = "--resume") -> list[dict]:
     """The per-trajectory results of ``json_path`` that this run may reuse (none if the file does not
-    exist); a file that is unreadable or describes another evaluation is a usage error."""
+    exist). A file that is unreadable, describes another evaluation, or holds trajectories past
+    ``limit`` (a rerun would drop them) is a usage error, its message starting with ``what``."""
     path = Path(json_path)
     if not path.exists():
         return []
     try:
         previous = json.loads(path.read_text())
-        reuse = list(previous["trajectories"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise click.UsageError(f"--resume: {path} is not an evaluation's JSON ({e})") from None
-    current = {
-        "protocol": asdict(protocol), "shift": _shift_record(protocol),
-        "mode": "oracle" if oracle else "network",
-        "model_sha256": None if model is None else file_sha256(model),
-        "u_source": None if oracle else u_source, "control": None if oracle else _control_dict(control),
-    }
-    # JSON round trip: tuples in the protocol become lists, as in the file
-    bad = resume_mismatches(previous, json.loads(json.dumps(current)))
+        reuse = previous["trajectories"]
+        if not isinstance(previous, dict) or not isinstance(reuse, list) or not all(
+                isinstance(r, dict) and isinstance(r.get("index"), int) for r in reuse):
+            raise TypeError("'trajectories' is not a list of results with an index")
+        current = {
+            "protocol": asdict(protocol), "shift": _shift_record(protocol),
+            "mode": "oracle" if oracle else "network",
+            "model_sha256": None if model is None or oracle else file_sha256(model),
+            "u_source": None if oracle else u_source, "control": None if oracle else _control_dict(control),
+        }
+        # JSON round trip: tuples in the protocol become lists, as in the file
+        bad = resume_mismatches(previous, json.loads(json.dumps(current)))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise click.UsageError(f"{what}: {path} is not an evaluation's JSON ({e})") from None
     if bad:
-        raise click.UsageError(f"--resume: {path} is another evaluation: " + "; ".join(bad))
+        raise click.UsageError(f"{what}: {path} is another evaluation: " + "; ".join(bad))
+    if limit is not None:
+        beyond = sorted(r["index"] for r in reuse if r["index"] >= limit)
+        if beyond:
+            raise click.UsageError(
+                f"{what}: {path} holds {len(beyond)} trajectories past --limit {limit} (up to index "
+                f"{beyond[-1]}); resuming would drop them: give --limit {beyond[-1] + 1} or more, or another "
+                "--json")
     return reuse
 
 
@@ -309,7 +326,7 @@ def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, 
         ControlConfig(**control)  # validate names and ranges before any worker starts
     except (TypeError, ValueError) as e:
         raise click.UsageError(f"--control: {e}") from None
-    reuse = _resume_from(json_path, model, oracle, cfg, u_source, control) if resume else None
+    reuse = _resume_from(json_path, model, oracle, cfg, u_source, control, limit) if resume else None
 
     def save(out):  # after every trajectory: an interrupted run keeps what it measured
         atomic_write_text(json_path, json.dumps(out, indent=1))
@@ -326,5 +343,6 @@ def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, 
     atomic_write_text(Path(json_path).with_suffix(".md"), md)
     click.echo(md)
     o = out["summary"]["overall"]
-    click.echo(f"GSS {o['GSS_percent']:.1f}% over {o['trajectories']} trajectories in {out['wall_s']:.0f} s; "
-               f"wrote {json_path} and {Path(json_path).with_suffix('.md')}")
+    reused = f" ({out['reused']} reused)" if out.get("reused") else ""
+    click.echo(f"GSS {o['GSS_percent']:.1f}% over {o['trajectories']} trajectories{reused} in "
+               f"{out['wall_s']:.0f} s; wrote {json_path} and {Path(json_path).with_suffix('.md')}")

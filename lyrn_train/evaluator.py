@@ -75,6 +75,7 @@ class TrajectoryResult:
     judge: dict | None = None  # the grasp judge's details (``lyrn_runtime.sim.judge.judge_grasp``)
     move: dict | None = None  # dynamic: where the followed mug went and when, or why it did not move
     shift: dict | None = None  # what the protocol's shift drew and measured (``lyrn_train.shifts``)
+    scene_seed: int | None = None  # the scene's seed (``Trajectory.scene_seed``): what ``--resume`` matches
 
     def summary(self) -> dict:
         d = asdict(self)
@@ -270,6 +271,7 @@ class Evaluator:
             judge=res.judge,
             move=_move_record(dyn, tr, res) if p.moves_mug else None,
             shift=None if shifted is None else shifted.result(res, ep),
+            scene_seed=int(tr.scene_seed),
             **errs,
         )
 

@@ -58,10 +58,12 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
     out = {}
     with click.progressbar(length=streams * len(KINDS), label="frames") as bar:
         for kind in KINDS:
-            no_target = moved = total = 0
+            no_target = moved = total = placed = 0
             for k in range(streams):
-                scene = (_mugless_scene(seed, k, kind == "lookalikes")[0]
-                         if kind in ("mugless", "lookalikes") else None)
+                scene = None
+                if kind in ("mugless", "lookalikes"):
+                    scene, handles = _mugless_scene(seed, k, kind == "lookalikes")
+                    placed += len(handles)
                 q = scene.get_q() if scene is not None else np.array([0.0, -1.4, 1.6, -1.8, -1.57, 0.0])
                 policy.reset()
                 fast = False
@@ -82,6 +84,8 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
                 bar.update(1)
             out[kind] = {"streams": streams, "steps": total, "no_target_percent": 100.0 * no_target / total,
                          "moved_percent": 100.0 * moved / streams}
+            if kind == "lookalikes":  # a look-alike with no free place is left out (place_lookalikes)
+                out[kind]["lookalikes_placed"] = placed
     return out
 
 

@@ -18,7 +18,8 @@ from pathlib import Path
 import click
 
 from lyrn_runtime.atomic import atomic_write_text
-from lyrn_train.closed_loop import _resume_from, evaluate_closed_loop
+from lyrn_runtime.model_meta import file_sha256
+from lyrn_train.closed_loop import _resume_from, evaluate_closed_loop, resume_mismatches
 from lyrn_train.executor import executor_from_options, executor_options
 from lyrn_train.protocols import PROTOCOLS
 from lyrn_train.report import markdown_table
@@ -69,8 +70,10 @@ def parse_models(items) -> dict[str, str]:
     (the first is the baseline of the paired columns)."""
     out: dict[str, str] = {}
     for item in items:
-        name, sep, path = str(item).rpartition("=")
-        name = name.strip() if sep else Path(path).stem
+        name, sep, path = str(item).partition("=")
+        if not sep or "/" in name or Path(str(item)).is_file():  # a bare path (which may hold "=")
+            name, path = Path(str(item)).stem, str(item)
+        name = name.strip()
         if not name or "/" in name:
             raise click.UsageError(f"--model expects [NAME=]PATH with a plain NAME, got {item!r}")
         if name in out:
@@ -85,61 +88,91 @@ def parse_models(items) -> dict[str, str]:
 
 def run_suite(models: dict[str, str], cfg: SuiteConfig, out: Path, executor=None, progress=True) -> None:
     """Run (or resume) every (shift, model) evaluation of the suite; shift-major, so that a partial suite
-    already pairs the models on its first shifts."""
+    already pairs the models on its first shifts. Every file to resume from is checked first, so a file
+    of another model or setting stops the suite before anything runs, not hours into it."""
+    plan = []
     for shift in cfg.shifts:
         protocol = get_shift(shift).protocol(PROTOCOLS[cfg.protocol])
         for name, model in models.items():
-            path = cfg.path(out, name, shift)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            reuse = _resume_from(cfg.resume_path(out, name, shift), model, False, protocol, "network", {})
+            src = cfg.resume_path(out, name, shift)
+            reuse = _resume_from(src, model, False, protocol, "network", {}, cfg.limit,
+                                 what=f"suite, model {name!r}, shift {shift!r}")
+            plan.append((shift, protocol, name, model, reuse))
+    for shift, protocol, name, model, reuse in plan:
+        path = cfg.path(out, name, shift)
+        path.parent.mkdir(parents=True, exist_ok=True)
 
-            def save(o, path=path):
-                atomic_write_text(path, json.dumps(o, indent=1))
+        def save(o, path=path):
+            atomic_write_text(path, json.dumps(o, indent=1))
 
-            o = evaluate_closed_loop(model, False, protocol, limit=cfg.limit, progress=progress,
-                                     on_result=save, executor=executor, reuse=reuse)
-            save(o)
-            title = f"{name}: protocol {cfg.protocol}, shift {shift}, {len(o['trajectories'])} trajectories"
-            atomic_write_text(path.with_suffix(".md"), markdown_table(o["summary"], title))
+        o = evaluate_closed_loop(model, False, protocol, limit=cfg.limit, progress=progress,
+                                 on_result=save, executor=executor, reuse=reuse)
+        save(o)
+        title = f"{name}: protocol {cfg.protocol}, shift {shift}, {len(o['trajectories'])} trajectories"
+        atomic_write_text(path.with_suffix(".md"), markdown_table(o["summary"], title))
 
 
-def _outcomes(path: Path) -> dict[int, bool] | None:
+def _load(path: Path) -> dict | None:
+    """An evaluation's JSON with at least one trajectory, or None where there is none yet."""
     if not path.is_file():
         return None
     try:
         d = json.loads(path.read_text())
-        return {int(t["index"]): bool(t["success"]) for t in d["trajectories"]}
-    except (ValueError, KeyError, TypeError) as e:
+        for t in d["trajectories"]:
+            int(t["index"]), bool(t["success"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
         raise click.ClickException(f"{path} is not a 'lyrn evaluate closed-loop' JSON file: {e}") from None
+    return d if d["trajectories"] else None
 
 
-def suite_rows(names: list[str], cfg: SuiteConfig, out: Path) -> list[dict]:
+def _key(t: dict) -> tuple:
+    return (t.get("scene"), t.get("start"), t.get("n_mugs"), t.get("scene_seed"))
+
+
+def suite_rows(models: dict[str, str], cfg: SuiteConfig, out: Path) -> list[dict]:
     """One record per shift: each model's successes / trajectories (percent, Wilson 95 % interval; None
-    where its file is missing) and every model after the first paired against the first on the
-    trajectories both ran."""
+    where its file is missing; ``stale`` where the file was made by another model file than ``models``
+    names) and every model after the first paired against the first on the trajectories both ran (None
+    where the two files are not the same evaluation apart from the model)."""
+    names = list(models)
+    shas = {n: file_sha256(p) if Path(p).is_file() else None for n, p in models.items()}
     rows = []
     for shift in cfg.shifts:
-        res = {n: _outcomes(cfg.path(out, n, shift)) for n in names}
+        res = {n: _load(cfg.path(out, n, shift)) for n in names}
         row = {"shift": shift, "description": get_shift(shift).description,
                "target_percent": TARGETS.get(shift, TARGET_DEFAULT), "models": {}, "paired": {}}
-        for n, o in res.items():
-            if o is None:
+        for n, d in res.items():
+            if d is None:
                 row["models"][n] = None
                 continue
-            k, total = sum(o.values()), len(o)
+            k, total = sum(bool(t["success"]) for t in d["trajectories"]), len(d["trajectories"])
             row["models"][n] = {"successes": k, "trajectories": total, "GSS_percent": 100.0 * k / total,
-                                "GSS_ci95": wilson_interval(k, total)}
+                                "GSS_ci95": wilson_interval(k, total), "model_sha256": d.get("model_sha256"),
+                                "stale": shas[n] is not None and d.get("model_sha256") != shas[n]}
         base = res[names[0]]
         for n in names[1:]:
-            if base is None or res[n] is None or not set(base) & set(res[n]):
-                row["paired"][n] = None
-                continue
-            common = sorted(set(base) & set(res[n]))
-            c = mcnemar([base[i] for i in common], [res[n][i] for i in common])
-            row["paired"][n] = {"trajectories": c.n, "difference_points": c.difference_points,
-                                "gained": c.b_only, "lost": c.a_only, "mcnemar_p": c.p_value}
+            row["paired"][n] = _paired(base, res[n])
         rows.append(row)
     return rows
+
+
+def _paired(a: dict | None, b: dict | None) -> dict | None:
+    """McNemar of B against A on their common trajectories, or None: a file missing, no common index, or
+    the files differ in something other than the model (protocol, shift stream, control, u source) or
+    in what a common index is (scene, start, mug count, seed)."""
+    if a is None or b is None:
+        return None
+    differ = resume_mismatches(a, {**b, "model_sha256": a.get("model_sha256")})
+    if [m for m in differ if not m.startswith("model_sha256")]:
+        return None
+    ta = {int(t["index"]): t for t in a["trajectories"]}
+    tb = {int(t["index"]): t for t in b["trajectories"]}
+    common = sorted(set(ta) & set(tb))
+    if not common or any(_key(ta[i]) != _key(tb[i]) for i in common):
+        return None
+    c = mcnemar([bool(ta[i]["success"]) for i in common], [bool(tb[i]["success"]) for i in common])
+    return {"trajectories": c.n, "difference_points": c.difference_points, "gained": c.b_only,
+            "lost": c.a_only, "mcnemar_p": c.p_value}
 
 
 def suite_markdown(names: list[str], rows: list[dict], cfg: SuiteConfig) -> str:
@@ -156,25 +189,29 @@ def suite_markdown(names: list[str], rows: list[dict], cfg: SuiteConfig) -> str:
                 continue
             lo, hi = m["GSS_ci95"]
             mark = "" if m["GSS_percent"] >= r["target_percent"] else " (missed)"
+            if m["stale"]:
+                mark += " (stale: another model file)"
             if m["trajectories"] < cfg.limit:
                 mark += f" (partial: {m['trajectories']} of {cfg.limit})"
             cells.append(f"{m['GSS_percent']:.1f} % ({m['successes']}/{m['trajectories']}, "
                          f"{lo:.1f}-{hi:.1f}){mark}")
         for n in names[1:]:
             p = r["paired"][n]
-            cells.append("-" if p is None else f"{p['difference_points']:+.1f} pts (+{p['gained']} / "
-                         f"-{p['lost']}, p = {p['mcnemar_p']:.2g})")
+            cells.append("-" if p is None else f"{p['difference_points']:+.1f} pts on {p['trajectories']} "
+                         f"(+{p['gained']} / -{p['lost']}, p = {p['mcnemar_p']:.2g})")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def write_table(models: dict[str, str], cfg: SuiteConfig, out: Path) -> str:
     names = list(models)
-    rows = suite_rows(names, cfg, out)
+    rows = suite_rows(models, cfg, out)
     md = suite_markdown(names, rows, cfg)
     atomic_write_text(Path(out) / "suite.md", md)
     atomic_write_text(Path(out) / "suite.json", json.dumps(
-        {"suite": asdict(cfg), "models": models, "rows": rows}, indent=1) + "\n")
+        {"suite": asdict(cfg), "rows": rows,
+         "models": {n: {"path": p, "model_sha256": file_sha256(p)} for n, p in models.items()}},
+        indent=1) + "\n")
     return md
 
 

@@ -111,7 +111,12 @@ def test_two_trajectory_oracle_run_and_scene_reuse():
     pytest.importorskip("pybullet")
     from lyrn_train.closed_loop import Evaluator, evaluate_closed_loop
 
-    out = evaluate_closed_loop(None, True, PROTOCOLS["table3"], workers=1, limit=2, progress=False)
+    first = evaluate_closed_loop(None, True, PROTOCOLS["table3"], workers=1, limit=1, progress=False)
+    out = evaluate_closed_loop(None, True, PROTOCOLS["table3"], workers=1, limit=2, progress=False,
+                               reuse=first["trajectories"])  # runs trajectory 1 only
+    assert out["reused"] == 1 and out["complete"] and out["model_sha256"] is None
+    assert [r["index"] for r in out["trajectories"]] == [0, 1]
+    assert out["trajectories"][0] == first["trajectories"][0] and out["trajectories"][1]["scene_seed"] > 0
     assert len(out["trajectories"]) == 2
     assert all(r["success"] for r in out["trajectories"]), out["trajectories"]
     assert out["summary"]["overall"]["GSS_percent"] == 100.0
@@ -291,9 +296,20 @@ def test_resume_reuses_only_results_of_the_same_evaluation(tmp_path, monkeypatch
     res = run(cl.closed_loop_cmd, base + ["--limit", "6", "--resume"])
     assert res.exit_code != 0 and "model_sha256" in res.output
     assert len(calls) == 2  # the refusals ran nothing
-    js.write_text("{not json")
-    res = run(cl.closed_loop_cmd, base + ["--resume"])
-    assert res.exit_code != 0 and "is not an evaluation's JSON" in res.output
+    model.write_bytes(b"model bytes")
+    res = run(cl.closed_loop_cmd, base + ["--limit", "3", "--resume"])  # would drop trajectories 3 and 4
+    assert res.exit_code != 0 and "2 trajectories past --limit 3" in res.output and "--limit 5" in res.output
+    assert len(calls) == 2
+    for bad in ("{not json", '{"trajectories": {"a": 1}}', '{"trajectories": [1, 2]}', "[]"):
+        js.write_text(bad)
+        res = run(cl.closed_loop_cmd, base + ["--resume"])
+        assert res.exit_code != 0 and "is not an evaluation's JSON" in res.output, (bad, res.output)
+    # a result of another scene seed under the same index is not reused
+    trs = cl.trajectories(cl.PROTOCOLS["table3"])[:2]
+    rs = [{"index": t.index, "scene": t.scene, "start": t.start, "n_mugs": t.n_mugs,
+           "scene_seed": t.scene_seed} for t in trs]
+    assert sorted(cl._reusable(trs, rs)) == [0, 1]
+    assert sorted(cl._reusable(trs, [rs[0], {**rs[1], "scene_seed": rs[1]["scene_seed"] + 1}])) == [0]
     # a run's own output header resumes itself; one without the model's digest does not
     out = json.loads(json.dumps(fake_evaluate(str(model), False, cl.PROTOCOLS["table3"], limit=1)))
     assert cl.resume_mismatches(out, out) == []

@@ -41,4 +41,4 @@ def test_frames_command_reports_every_kind(tmp_path):
     for r in kinds.values():
         assert r["steps"] == 6 and r["streams"] == 2
         assert 0.0 <= r["no_target_percent"] <= 100.0 and r["moved_percent"] in (0.0, 50.0, 100.0)
-    assert "lookalikes" in res.output
+    assert "lookalikes" in res.output and 2 <= kinds["lookalikes"]["lookalikes_placed"] <= 6

@@ -60,7 +60,7 @@ def test_suite_runs_resumes_and_pairs(tmp_path, fake_eval):
     p = rows[1]["paired"]["new"]
     assert (p["trajectories"], p["gained"], p["lost"], p["difference_points"]) == (4, 1, 0, 25.0)
     md = (out / "suite.md").read_text()
-    assert "75.0 % (3/4" in md and "(missed)" in md and "+25.0 pts (+1 / -0" in md
+    assert "75.0 % (3/4" in md and "(missed)" in md and "+25.0 pts on 4 (+1 / -0" in md
     # a longer suite reuses the shorter one's trajectories
     fake_eval.clear()
     assert CliRunner().invoke(suite_cmd, args + ["--limit", "6"]).exit_code == 0
@@ -69,24 +69,42 @@ def test_suite_runs_resumes_and_pairs(tmp_path, fake_eval):
     js = out / "new" / "table3-empty-6.json"
     d = json.loads(js.read_text())
     js.write_text(json.dumps({**d, "trajectories": d["trajectories"][:3]}))
-    CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"])
+    assert CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"]).exit_code == 0
     assert "(partial: 3 of 6)" in (out / "suite.md").read_text()
+    # files of different evaluations are not paired; a file of another model file is marked stale
+    d = json.loads((out / "old" / "table3-colour-6.json").read_text())
+    d["control"]["k_dwell"] += 1
+    (out / "old" / "table3-colour-6.json").write_text(json.dumps(d))
+    b_file = json.loads((out / "new" / "table3-colour-6.json").read_text())
+    (out / "new" / "table3-colour-6.json").write_text(json.dumps({**b_file, "model_sha256": "0" * 64}))
+    CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"])
+    row = json.loads((out / "suite.json").read_text())["rows"][1]
+    assert row["paired"]["new"] is None
+    assert row["models"]["new"]["stale"] and not row["models"]["old"]["stale"]
+    assert "(stale: another model file)" in (out / "suite.md").read_text()
+    (out / "new" / "table3-colour-6.json").write_text(json.dumps(b_file))
     # --table-only runs nothing; a model whose file is missing is refused before anything runs
     fake_eval.clear()
     assert CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"]).exit_code == 0
     assert fake_eval == []
     res = CliRunner().invoke(suite_cmd, ["--model", str(tmp_path / "none.onnx"), "--out", str(out)])
     assert res.exit_code != 0 and "no file" in res.output
-    # another model under an existing name: its results are refused, not mixed in
+    # another model under an existing name: refused before anything runs (not hours into the suite)
     b.write_bytes(b"B2")
-    res = CliRunner().invoke(suite_cmd, args + ["--limit", "6"])
-    assert res.exit_code != 0 and "model_sha256" in res.output
+    fake_eval.clear()
+    res = CliRunner().invoke(suite_cmd, args + ["--limit", "8"])
+    assert res.exit_code != 0 and "suite, model 'new', shift 'empty'" in res.output
+    assert "model_sha256" in res.output and fake_eval == []
 
 
 def test_suite_options_are_validated(tmp_path):
     m = tmp_path / "m.onnx"
     m.write_bytes(b"m")
     assert parse_models([str(m), f"x={m}"]) == {"m": str(m), "x": str(m)}
+    odd = tmp_path / "lr=1e-3"
+    odd.mkdir()
+    (odd / "m.onnx").write_bytes(b"m")
+    assert parse_models([str(odd / "m.onnx")]) == {"m": str(odd / "m.onnx")}  # a path holding "="
     for bad in ([f"x={m}", f"x={m}"], [f"a/b={m}"], []):
         with pytest.raises(click.UsageError):
             parse_models(bad)
