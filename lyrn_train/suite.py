@@ -125,8 +125,12 @@ def _load(path: Path) -> dict | None:
     return d if d["trajectories"] else None
 
 
-def _key(t: dict) -> tuple:
-    return (t.get("scene"), t.get("start"), t.get("n_mugs"), t.get("scene_seed"))
+def _same_trajectory(a: dict, b: dict) -> bool:
+    """Two results of one trajectory: the same scene, start and mug count, and the same scene seed where
+    both record it."""
+    if (a.get("scene"), a.get("start"), a.get("n_mugs")) != (b.get("scene"), b.get("start"), b.get("n_mugs")):
+        return False
+    return a.get("scene_seed") is None or b.get("scene_seed") is None or a["scene_seed"] == b["scene_seed"]
 
 
 def suite_rows(models: dict[str, str], cfg: SuiteConfig, out: Path) -> list[dict]:
@@ -168,7 +172,7 @@ def _paired(a: dict | None, b: dict | None) -> dict | None:
     ta = {int(t["index"]): t for t in a["trajectories"]}
     tb = {int(t["index"]): t for t in b["trajectories"]}
     common = sorted(set(ta) & set(tb))
-    if not common or any(_key(ta[i]) != _key(tb[i]) for i in common):
+    if not common or not all(_same_trajectory(ta[i], tb[i]) for i in common):
         return None
     c = mcnemar([bool(ta[i]["success"]) for i in common], [bool(tb[i]["success"]) for i in common])
     return {"trajectories": c.n, "difference_points": c.difference_points, "gained": c.b_only,
