@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -126,11 +127,31 @@ def _entry_key(payload: bytes) -> str | None:
 
 
 def file_sha256(path) -> str:
-    """sha256 (hex) of a file's bytes, read in 1 MiB chunks: the identity of a model file in results."""
+    """sha256 (hex) of a file's bytes, read in 1 MiB chunks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
+    return h.hexdigest()
+
+
+def content_sha256(path) -> str:
+    """The identity of a model in evaluation results: sha256 (hex) of every top-level field of the
+    serialized ``ModelProto`` but the header (producer, version, description: what ``lyrn models stamp``
+    rewrites) and the ``lyrn.model_sha256`` entry, in file order: the graph with its weights, opsets and
+    the metadata the runtime reads. A re-stamped file keeps it; any change to what the model computes
+    does not. For a file that is not a serialized ModelProto: the sha256 of its bytes."""
+    data = Path(path).read_bytes()
+    h = hashlib.sha256()
+    try:
+        for number, wt, start, a, end in _fields(data):
+            if number in _HEADER_FIELDS:
+                continue
+            if number == _METADATA_FIELD and wt == _LEN and _entry_key(data[a:end]) == DIGEST_KEY:
+                continue
+            h.update(data[start:end])
+    except (ValueError, IndexError, UnicodeDecodeError):
+        return hashlib.sha256(data).hexdigest()
     return h.hexdigest()
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.control import ControlConfig
-from lyrn_runtime.model_meta import file_sha256
+from lyrn_runtime.model_meta import content_sha256
 from lyrn_train.evaluator import (  # noqa: F401  (re-exported)
     MRE_EPS,
     Episode,
@@ -93,8 +93,8 @@ def evaluate_closed_loop(
     done = _reusable(trs, reuse or [])
     n_total = len(trs)
     trs = [t for t in trs if t.index not in done]
-    sha = None if model is None or oracle else file_sha256(model)
-    run = {**run, "model_sha256": sha, "reused": len(done)}
+    sha = None if model is None or oracle else content_sha256(model)
+    run = {**run, "model_content_sha256": sha, "reused": len(done)}
     args = (model, oracle, asdict(protocol), 1, u_source, control)
     t0 = time.monotonic()
     results = list(done.values())
@@ -137,14 +137,15 @@ def _reusable(trs: list[Trajectory], reuse: list[dict]) -> dict[int, dict]:
     return out
 
 
-#: what must match for results to be reused (the shift's parameters, with its seed stream under this protocol)
-RESUME_KEYS = ("protocol", "shift", "mode", "model_sha256", "u_source", "control")
+#: what must match for results to be reused (the shift's parameters, with its seed stream under this protocol;
+#: the model by ``model_meta.content_sha256``: its graph, weights and metadata, not its header)
+RESUME_KEYS = ("protocol", "shift", "mode", "model_content_sha256", "u_source", "control")
 
 
 def resume_mismatches(previous: dict, current: dict) -> list[str]:
     """Why the results in ``previous`` (an earlier output) cannot stand in for a run described by
     ``current`` (this run's output header): one line per differing field of ``RESUME_KEYS``; empty when
-    they can. A missing ``model_sha256`` counts as different: the model's content must be known. Of a
+    they can. A missing ``model_content_sha256`` counts as different: the model must be known. Of a
     shift's seed streams (``purposes``) only this protocol's counts: adding a stream for another
     protocol changes no scene of this one."""
     out = []
@@ -153,7 +154,7 @@ def resume_mismatches(previous: dict, current: dict) -> list[str]:
         a, b = previous.get(k), current.get(k)
         if k == "shift":
             a, b = _stream_of(a, name), _stream_of(b, name)
-        if a != b or (k == "model_sha256" and current.get("mode") == "network" and not a):
+        if a != b or (k == "model_content_sha256" and current.get("mode") == "network" and not a):
             out.append(f"{k}: {_short(a)} in the file, {_short(b)} in this run")
     return out
 
@@ -186,7 +187,7 @@ def _resume_from(json_path, model, oracle, protocol, u_source, control, limit=No
         current = {
             "protocol": asdict(protocol), "shift": _shift_record(protocol),
             "mode": "oracle" if oracle else "network",
-            "model_sha256": None if model is None or oracle else file_sha256(model),
+            "model_content_sha256": None if model is None or oracle else content_sha256(model),
             "u_source": None if oracle else u_source, "control": None if oracle else _control_dict(control),
         }
         # JSON round trip: tuples in the protocol become lists, as in the file

@@ -18,7 +18,7 @@ from pathlib import Path
 import click
 
 from lyrn_runtime.atomic import atomic_write_text
-from lyrn_runtime.model_meta import file_sha256
+from lyrn_runtime.model_meta import content_sha256
 from lyrn_train.closed_loop import _resume_from, evaluate_closed_loop, resume_mismatches
 from lyrn_train.executor import executor_from_options, executor_options
 from lyrn_train.protocols import PROTOCOLS
@@ -139,7 +139,7 @@ def suite_rows(models: dict[str, str], cfg: SuiteConfig, out: Path) -> list[dict
     names) and every model after the first paired against the first on the trajectories both ran (None
     where the two files are not the same evaluation apart from the model)."""
     names = list(models)
-    shas = {n: file_sha256(p) if Path(p).is_file() else None for n, p in models.items()}
+    shas = {n: content_sha256(p) if Path(p).is_file() else None for n, p in models.items()}
     rows = []
     for shift in cfg.shifts:
         res = {n: _load(cfg.path(out, n, shift)) for n in names}
@@ -150,9 +150,10 @@ def suite_rows(models: dict[str, str], cfg: SuiteConfig, out: Path) -> list[dict
                 row["models"][n] = None
                 continue
             k, total = sum(bool(t["success"]) for t in d["trajectories"]), len(d["trajectories"])
+            sha = d.get("model_content_sha256")
             row["models"][n] = {"successes": k, "trajectories": total, "GSS_percent": 100.0 * k / total,
-                                "GSS_ci95": wilson_interval(k, total), "model_sha256": d.get("model_sha256"),
-                                "stale": shas[n] is not None and d.get("model_sha256") != shas[n]}
+                                "GSS_ci95": wilson_interval(k, total), "model_content_sha256": sha,
+                                "stale": shas[n] is not None and sha != shas[n]}
         base = res[names[0]]
         for n in names[1:]:
             row["paired"][n] = _paired(base, res[n])
@@ -166,8 +167,8 @@ def _paired(a: dict | None, b: dict | None) -> dict | None:
     in what a common index is (scene, start, mug count, seed)."""
     if a is None or b is None:
         return None
-    differ = resume_mismatches(a, {**b, "model_sha256": a.get("model_sha256")})
-    if [m for m in differ if not m.startswith("model_sha256")]:
+    differ = resume_mismatches(a, {**b, "model_content_sha256": a.get("model_content_sha256")})
+    if [m for m in differ if not m.startswith("model_content_sha256")]:
         return None
     ta = {int(t["index"]): t for t in a["trajectories"]}
     tb = {int(t["index"]): t for t in b["trajectories"]}
@@ -214,7 +215,7 @@ def write_table(models: dict[str, str], cfg: SuiteConfig, out: Path) -> str:
     atomic_write_text(Path(out) / "suite.md", md)
     atomic_write_text(Path(out) / "suite.json", json.dumps(
         {"suite": asdict(cfg), "rows": rows,
-         "models": {n: {"path": p, "model_sha256": file_sha256(p)} for n, p in models.items()}},
+         "models": {n: {"path": p, "model_content_sha256": content_sha256(p)} for n, p in models.items()}},
         indent=1) + "\n")
     return md
 

@@ -68,6 +68,29 @@ def test_stamp_writes_the_header_and_keeps_everything_else(model_file):
     Policy.load(model_file, threads=1)  # the re-stamped digest verifies
 
 
+def test_content_digest_ignores_the_header_and_follows_the_content(model_file, tmp_path):
+    """Results name a model by ``content_sha256``: a re-stamped file keeps it, another weight changes it."""
+    import hashlib
+
+    from lyrn_runtime.model_meta import content_sha256, file_sha256
+
+    data = model_file.read_bytes()
+    stamped = tmp_path / "stamped.onnx"
+    stamped.write_bytes(stamp(data, ModelInfo(description="another header", model_version=9)))
+    assert content_sha256(stamped) == content_sha256(model_file)
+    assert file_sha256(stamped) != file_sha256(model_file) == hashlib.sha256(data).hexdigest()
+    assert content_sha256(model_file) == hashlib.sha256(b"".join(_body(data))).hexdigest()
+    onnx = pytest.importorskip("onnx")
+    m = onnx.load_from_string(data)
+    m.metadata_props.add(key="lyrn.extra", value="1")  # what the runtime reads is content
+    other = tmp_path / "other.onnx"
+    other.write_bytes(m.SerializeToString())
+    assert content_sha256(other) != content_sha256(model_file)
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"\xff\xff\xff not a model")
+    assert content_sha256(junk) == hashlib.sha256(junk.read_bytes()).hexdigest()
+
+
 def test_read_props_matches_onnxruntime(model_file):
     import onnxruntime as ort
 

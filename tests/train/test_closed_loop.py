@@ -114,7 +114,7 @@ def test_two_trajectory_oracle_run_and_scene_reuse():
     first = evaluate_closed_loop(None, True, PROTOCOLS["table3"], workers=1, limit=1, progress=False)
     out = evaluate_closed_loop(None, True, PROTOCOLS["table3"], workers=1, limit=2, progress=False,
                                reuse=first["trajectories"])  # runs trajectory 1 only
-    assert out["reused"] == 1 and out["complete"] and out["model_sha256"] is None
+    assert out["reused"] == 1 and out["complete"] and out["model_content_sha256"] is None
     assert [r["index"] for r in out["trajectories"]] == [0, 1]
     assert out["trajectories"][0] == first["trajectories"][0] and out["trajectories"][1]["scene_seed"] > 0
     assert len(out["trajectories"]) == 2
@@ -272,7 +272,8 @@ def test_resume_reuses_only_results_of_the_same_evaluation(tmp_path, monkeypatch
         results = list(done.values()) + [
             {"index": t.index, "scene": t.scene, "start": t.start, "n_mugs": t.n_mugs, **new}
             for t in trs if t.index not in done]
-        return {"protocol": asdict(protocol), "mode": "network", "model_sha256": cl.file_sha256(model),
+        return {"protocol": asdict(protocol), "mode": "network",
+                "model_content_sha256": cl.content_sha256(model),
                 "u_source": "network", "control": cl._control_dict(kw.get("control")),
                 "shift": cl._shift_record(protocol),
                 "wall_s": 0.0, "summary": cl.aggregate(results), "trajectories": results}
@@ -294,7 +295,7 @@ def test_resume_reuses_only_results_of_the_same_evaluation(tmp_path, monkeypatch
     assert res.exit_code != 0 and "protocol" in res.output
     model.write_bytes(b"other model bytes")
     res = run(cl.closed_loop_cmd, base + ["--limit", "6", "--resume"])
-    assert res.exit_code != 0 and "model_sha256" in res.output
+    assert res.exit_code != 0 and "model_content_sha256" in res.output
     assert len(calls) == 2  # the refusals ran nothing
     model.write_bytes(b"model bytes")
     res = run(cl.closed_loop_cmd, base + ["--limit", "3", "--resume"])  # would drop trajectories 3 and 4
@@ -313,7 +314,7 @@ def test_resume_reuses_only_results_of_the_same_evaluation(tmp_path, monkeypatch
     # a run's own output header resumes itself; one without the model's digest does not
     out = json.loads(json.dumps(fake_evaluate(str(model), False, cl.PROTOCOLS["table3"], limit=1)))
     assert cl.resume_mismatches(out, out) == []
-    assert cl.resume_mismatches({**out, "model_sha256": None}, out) != []
+    assert cl.resume_mismatches({**out, "model_content_sha256": None}, out) != []
     shifted = json.loads(json.dumps(fake_evaluate(str(model), False, cl.PROTOCOLS["table3"], limit=1)))
     shifted["protocol"]["shift"], shifted["shift"] = "colour", cl._shift_record(replace(
         cl.PROTOCOLS["table3"], shift="colour"))

@@ -34,7 +34,7 @@ def fake_eval(monkeypatch):
         results = sorted(list(done.values()) + [_result(t, ok(t.index)) for t in todo],
                          key=lambda r: r["index"])
         return {"protocol": json.loads(json.dumps(cl.asdict(protocol))), "shift": cl._shift_record(protocol),
-                "mode": "network", "model_sha256": cl.file_sha256(model), "u_source": "network",
+                "mode": "network", "model_content_sha256": cl.content_sha256(model), "u_source": "network",
                 "control": cl._control_dict({}), "summary": cl.aggregate(results), "trajectories": results}
 
     monkeypatch.setattr(suite, "evaluate_closed_loop", fake)
@@ -81,7 +81,8 @@ def test_suite_runs_resumes_and_pairs(tmp_path, fake_eval):
     d["control"]["k_dwell"] += 1
     (out / "old" / "table3-colour-6.json").write_text(json.dumps(d))
     b_file = json.loads((out / "new" / "table3-colour-6.json").read_text())
-    (out / "new" / "table3-colour-6.json").write_text(json.dumps({**b_file, "model_sha256": "0" * 64}))
+    stale = {**b_file, "model_content_sha256": "0" * 64}
+    (out / "new" / "table3-colour-6.json").write_text(json.dumps(stale))
     CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"])
     row = json.loads((out / "suite.json").read_text())["rows"][1]
     assert row["paired"]["new"] is None
@@ -99,7 +100,7 @@ def test_suite_runs_resumes_and_pairs(tmp_path, fake_eval):
     fake_eval.clear()
     res = CliRunner().invoke(suite_cmd, args + ["--limit", "8"])
     assert res.exit_code != 0 and "suite, model 'new', shift 'empty'" in res.output
-    assert "model_sha256" in res.output and fake_eval == []
+    assert "model_content_sha256" in res.output and fake_eval == []
 
 
 def test_suite_options_are_validated(tmp_path):
