@@ -17,20 +17,20 @@ from pathlib import Path
 #: column -> (results folder, file of each row kind); the LyRN column is the shipped model's default settings
 COLUMNS = {
     "LyRN edge (`lyrn-edge.onnx`)": (
-        "edge-dagger4",
+        "edge-iocconv1",
         {
-            "table3": "table3-v2-progress50-dwell75.json",
-            "dynamic": "dynamic-v2-progress50-dwell75.json",
-            "bench": "../pbvs-pose/bench-side-by-side.json",
+            "table3": "table3.json",
+            "dynamic": "dynamic.json",
+            "bench": "bench.json",
             "model": "exports/lyrn-edge.onnx",
         },
-    ),  # one bench run
+    ),  # one bench run for both columns
     "PBVS (`pbvs-pose.onnx`)": (
         "pbvs-pose",
         {
             "table3": "table3-v2.json",
             "dynamic": "dynamic-v2.json",
-            "bench": "bench-side-by-side.json",
+            "bench": "../edge-iocconv1/bench.json",
             "pose": "pose.json",
             "model": "exports/pbvs-pose.onnx",
         },
@@ -42,6 +42,22 @@ SHIFTS = ("empty", "lookalikes", "camera-error", "colour", "occlusion", "far")
 
 def _load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _first(d: dict | None, n: int) -> dict | None:
+    """An evaluation's first ``n`` trajectories (indices below ``n``) as an evaluation with its summary."""
+    if d is None:
+        return None
+    from lyrn_train.report import aggregate
+
+    trs = [t for t in d["trajectories"] if t["index"] < n]
+    return {**d, "trajectories": trs, "summary": aggregate(trs)} if len(trs) == n else None
+
+
+def _shift40(folder: Path, shift: str) -> dict | None:
+    """The first 40 trajectories of a shift: its 40 file, else the first 40 of its suite file (80)."""
+    d = _load(folder / f"table3-{shift}-40.json")
+    return d if d is not None else _first(_load(folder / f"table3-{shift}-80.json"), 40)
 
 
 def _gss(d: dict | None, key: str | None = None) -> str:
@@ -82,7 +98,7 @@ def table(results: Path, root: Path) -> str:
         what = "success: no motion" if s == "empty" else "grasp success"
         row(
             f"shift `{s}`, first 40 ({what})",
-            [_gss(_load(d / f"table3-{s}-40.json")) for d, _f in files.values()],
+            [_gss(_shift40(d, s)) for d, _f in files.values()],
         )
     pose = {c: _load(d / f["pose"]) if "pose" in f else None for c, (d, f) in files.items()}
     row(
