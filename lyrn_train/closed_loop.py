@@ -93,8 +93,8 @@ def evaluate_closed_loop(
     done = _reusable(trs, reuse or [])
     n_total = len(trs)
     trs = [t for t in trs if t.index not in done]
-    sha = None if model is None or oracle else content_sha256(model)
-    run = {**run, "model_content_sha256": sha, "reused": len(done)}
+    identity = _identity(protocol, oracle, model, u_source, control)
+    run = {**run, "reused": len(done)}
     args = (model, oracle, asdict(protocol), 1, u_source, control)
     t0 = time.monotonic()
     results = list(done.values())
@@ -103,7 +103,7 @@ def evaluate_closed_loop(
     if done and progress:
         click.echo(f"resuming: {len(done)} of {n_total} trajectories reused, {len(trs)} to run", err=True)
     if not trs:  # everything reused: no worker to start
-        return _output(results, protocol, oracle, model, limit, u_source, run, t0, n_total, control)
+        return _output(results, identity, model, limit, run, t0, n_total, control)
     with click.progressbar(length=len(trs), label=f"closed loop ({label})", file=sink, show_pos=True) as bar:
         files = () if model is None else (model,)
         with run_unordered(executor, _init, args, _run_one, [asdict(t) for t in trs], files) as it:
@@ -112,14 +112,13 @@ def evaluate_closed_loop(
                 results.append(r)
                 bar.update(1)
                 if on_result is not None:
-                    on_result(_output(results, protocol, oracle, model, limit, u_source, run, t0,
-                                      n_total, control))
+                    on_result(_output(results, identity, model, limit, run, t0, n_total, control))
                 if quiet_tty:  # a log file gets one line per trajectory instead of a progress bar
                     ok = sum(x["success"] for x in results)
                     gss = 100 * ok / len(results)
                     print(f"[{len(results)}/{n_total}] #{r['index']} mugs {r['n_mugs']} {r['status']} "
                           f"success={r['success']} t={r['time_s']:.1f}s  running GSS {gss:.1f}%", flush=True)
-    return _output(results, protocol, oracle, model, limit, u_source, run, t0, n_total, control)
+    return _output(results, identity, model, limit, run, t0, n_total, control)
 
 
 def _reusable(trs: list[Trajectory], reuse: list[dict]) -> dict[int, dict]:
@@ -184,14 +183,9 @@ def _resume_from(json_path, model, oracle, protocol, u_source, control, limit=No
         if not isinstance(previous, dict) or not isinstance(reuse, list) or not all(
                 isinstance(r, dict) and isinstance(r.get("index"), int) for r in reuse):
             raise TypeError("'trajectories' is not a list of results with an index")
-        current = {
-            "protocol": asdict(protocol), "shift": _shift_record(protocol),
-            "mode": "oracle" if oracle else "network",
-            "model_content_sha256": None if model is None or oracle else content_sha256(model),
-            "u_source": None if oracle else u_source, "control": None if oracle else _control_dict(control),
-        }
         # JSON round trip: tuples in the protocol become lists, as in the file
-        bad = resume_mismatches(previous, json.loads(json.dumps(current)))
+        current = json.loads(json.dumps(_identity(protocol, oracle, model, u_source, control)))
+        bad = resume_mismatches(previous, current)
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise click.UsageError(f"{what}: {path} is not an evaluation's JSON ({e})") from None
     if bad:
@@ -221,18 +215,27 @@ def _shift_record(protocol: ProtocolConfig) -> dict | None:
     return get_shift(protocol.shift).record()
 
 
-def _output(results, protocol, oracle, model, limit, u_source, run, t0, n_total, control=None) -> dict:
-    results = sorted(results, key=lambda r: r["index"])
+def _identity(protocol, oracle, model, u_source, control) -> dict:
+    """What an evaluation is, as its output records it (``RESUME_KEYS``): protocol, shift, mode, the
+    model's ``content_sha256``, u source and the effective control settings."""
     return {
         "protocol": asdict(protocol),
         "shift": _shift_record(protocol),
         "mode": "oracle" if oracle else "network",
+        "model_content_sha256": None if model is None or oracle else content_sha256(model),
+        "u_source": None if oracle else u_source,
+        "control": None if oracle else _control_dict(control),
+    }
+
+
+def _output(results, identity, model, limit, run, t0, n_total, control=None) -> dict:
+    results = sorted(results, key=lambda r: r["index"])
+    return {
+        **identity,
         "model": model,
         "limit": limit,
-        "u_source": None if oracle else u_source,
-        "control_overrides": None if oracle else dict(control or {}),
-        "control": None if oracle else _control_dict(control),
-        **run,  # executor, workers, address
+        "control_overrides": None if identity["mode"] == "oracle" else dict(control or {}),
+        **run,  # executor, workers, address, reused
         "complete": len(results) == n_total,
         "wall_s": time.monotonic() - t0,
         "summary": aggregate(results),
@@ -302,8 +305,8 @@ def parse_control_overrides(items) -> dict:
               "(no mug: success = no motion; not the dynamic shapes).")
 @click.option("--resume", is_flag=True,
               help="Reuse the trajectories already in --json (an interrupted run, or a shorter --limit) "
-              "when the file's protocol, model (sha256), u source and control settings are this run's; "
-              "refused otherwise.")
+              "when the file's protocol, shift stream, model content (model_content_sha256), u source and "
+              "control settings are this run's; refused otherwise.")
 def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, u_source, json_path,
                     v_converged, control_kv, shift_name, resume):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
