@@ -121,19 +121,21 @@ def evaluate_closed_loop(
     return _output(results, identity, model, limit, run, t0, n_total, control)
 
 
+def same_trajectory(a: dict, b: dict) -> bool:
+    """Two records (results, or a ``Trajectory`` as a dict) of one trajectory: the same scene, start and
+    mug count, and the same scene seed where both record it (older results do not)."""
+    if (a.get("scene"), a.get("start"), a.get("n_mugs")) != (b.get("scene"), b.get("start"), b.get("n_mugs")):
+        return False
+    return a.get("scene_seed") is None or b.get("scene_seed") is None or int(a["scene_seed"]) == int(
+        b["scene_seed"])
+
+
 def _reusable(trs: list[Trajectory], reuse: list[dict]) -> dict[int, dict]:
-    """The results in ``reuse`` that belong to one of ``trs`` (same index, scene, start and mug count, and
-    the same scene seed where the result records it), by trajectory index."""
-    by_index = {t.index: t for t in trs}
-    out = {}
-    for r in reuse:
-        t = by_index.get(r.get("index"))
-        if t is None or (r.get("scene"), r.get("start"), r.get("n_mugs")) != (t.scene, t.start, t.n_mugs):
-            continue
-        if r.get("scene_seed") is not None and int(r["scene_seed"]) != int(t.scene_seed):
-            continue
-        out[t.index] = r
-    return out
+    """The results in ``reuse`` that belong to one of ``trs`` (same index and ``same_trajectory``), by
+    trajectory index."""
+    by_index = {t.index: asdict(t) for t in trs}
+    return {r["index"]: r for r in reuse
+            if r.get("index") in by_index and same_trajectory(r, by_index[r["index"]])}
 
 
 #: what must match for results to be reused (the shift's parameters, with its seed stream under this protocol;

@@ -19,7 +19,7 @@ import click
 
 from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.model_meta import content_sha256
-from lyrn_train.closed_loop import _resume_from, evaluate_closed_loop, resume_mismatches
+from lyrn_train.closed_loop import _resume_from, evaluate_closed_loop, resume_mismatches, same_trajectory
 from lyrn_train.executor import executor_from_options, executor_options
 from lyrn_train.protocols import PROTOCOLS
 from lyrn_train.report import markdown_table
@@ -125,21 +125,18 @@ def _load(path: Path) -> dict | None:
     return d if d["trajectories"] else None
 
 
-def _same_trajectory(a: dict, b: dict) -> bool:
-    """Two results of one trajectory: the same scene, start and mug count, and the same scene seed where
-    both record it."""
-    if (a.get("scene"), a.get("start"), a.get("n_mugs")) != (b.get("scene"), b.get("start"), b.get("n_mugs")):
-        return False
-    return a.get("scene_seed") is None or b.get("scene_seed") is None or a["scene_seed"] == b["scene_seed"]
+def model_shas(models: dict[str, str]) -> dict[str, str | None]:
+    """Each model's ``content_sha256`` (None where its file is missing)."""
+    return {n: content_sha256(p) if Path(p).is_file() else None for n, p in models.items()}
 
 
-def suite_rows(models: dict[str, str], cfg: SuiteConfig, out: Path) -> list[dict]:
+def suite_rows(models: dict[str, str], cfg: SuiteConfig, out: Path, shas: dict | None = None) -> list[dict]:
     """One record per shift: each model's successes / trajectories (percent, Wilson 95 % interval; None
     where its file is missing; ``stale`` where the file was made by another model file than ``models``
     names) and every model after the first paired against the first on the trajectories both ran (None
     where the two files are not the same evaluation apart from the model)."""
     names = list(models)
-    shas = {n: content_sha256(p) if Path(p).is_file() else None for n, p in models.items()}
+    shas = model_shas(models) if shas is None else shas
     rows = []
     for shift in cfg.shifts:
         res = {n: _load(cfg.path(out, n, shift)) for n in names}
@@ -173,7 +170,7 @@ def _paired(a: dict | None, b: dict | None) -> dict | None:
     ta = {int(t["index"]): t for t in a["trajectories"]}
     tb = {int(t["index"]): t for t in b["trajectories"]}
     common = sorted(set(ta) & set(tb))
-    if not common or not all(_same_trajectory(ta[i], tb[i]) for i in common):
+    if not common or not all(same_trajectory(ta[i], tb[i]) for i in common):
         return None
     c = mcnemar([bool(ta[i]["success"]) for i in common], [bool(tb[i]["success"]) for i in common])
     return {"trajectories": c.n, "difference_points": c.difference_points, "gained": c.b_only,
@@ -210,12 +207,13 @@ def suite_markdown(names: list[str], rows: list[dict], cfg: SuiteConfig) -> str:
 
 def write_table(models: dict[str, str], cfg: SuiteConfig, out: Path) -> str:
     names = list(models)
-    rows = suite_rows(models, cfg, out)
+    shas = model_shas(models)
+    rows = suite_rows(models, cfg, out, shas)
     md = suite_markdown(names, rows, cfg)
     atomic_write_text(Path(out) / "suite.md", md)
     atomic_write_text(Path(out) / "suite.json", json.dumps(
         {"suite": asdict(cfg), "rows": rows,
-         "models": {n: {"path": p, "model_content_sha256": content_sha256(p)} for n, p in models.items()}},
+         "models": {n: {"path": p, "model_content_sha256": shas[n]} for n, p in models.items()}},
         indent=1) + "\n")
     return md
 

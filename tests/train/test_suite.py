@@ -72,10 +72,10 @@ def test_suite_runs_resumes_and_pairs(tmp_path, fake_eval):
     assert CliRunner().invoke(suite_cmd, args + ["--limit", "6", "--table-only"]).exit_code == 0
     assert "(partial: 3 of 6)" in (out / "suite.md").read_text()
     # a result without the scene seed (an older file) pairs with one that records it; another seed does not
-    from lyrn_train.suite import _same_trajectory
-
     r = {"scene": 1, "start": 0, "n_mugs": 2, "scene_seed": 7}
-    assert _same_trajectory(r, {**r, "scene_seed": None}) and not _same_trajectory(r, {**r, "scene_seed": 8})
+    assert cl.same_trajectory(r, {**r, "scene_seed": None})
+    assert not cl.same_trajectory(r, {**r, "scene_seed": 8})
+    assert not cl.same_trajectory(r, {**r, "start": 1})
     # files of different evaluations are not paired; a file of another model file is marked stale
     d = json.loads((out / "old" / "table3-colour-6.json").read_text())
     d["control"]["k_dwell"] += 1
