@@ -11,8 +11,10 @@ What one scene does (seeded by ``scene_seed(seed, index, PURPOSE_DAGGER)``, a st
 offline data and from every evaluation protocol): ``mugs`` (1-3 by default) and clutter from the
 simulator's scene sampler; ``starts_per_scene`` start poses from the data generator's sampler; from each,
 the ONNX ``Policy`` is run closed loop at ``1 / dt`` Hz on the rendered camera frames (the frame through
-the runtime's own preprocessing is what is stored) and its command is integrated kinematically, ``q += dt
-* qd`` (the data generator's rollout model). Every ``record_every`` frames the state is recorded, unless
+the runtime's own preprocessing is what is stored) by the evaluation's ``LoopRunner``, on a
+``lyrn_runtime.sim.kinematic_arm.KinematicArm`` that integrates the command exactly, ``q += dt * qd`` (the
+data generator's rollout model; a command into collision is refused and ends the trajectory). Every
+``record_every`` frames the state is recorded, unless
 the arm has moved less than ``min_dq`` rad (any joint) since the last record; the last state of a
 trajectory (converged, stopped, in collision next, or the time limit) is always recorded, because a false
 convergence is the state that most needs a label. Labels are ``datagen.instance_labels`` for every
@@ -209,53 +211,65 @@ class DaggerSampler:
         return (self.scene.mug_goals(), *ioc_and_owner(boxes, p.input_size, p.grid))
 
     def trajectory(self, q0, index, n_mugs, cr, move: dict | None = None, record: dict | None = None) -> list:
-        """Run the policy from ``q0``; the recorded samples (see the module doc for the rule). ``move``:
-        ``{"t": s, "rng": Generator}`` moves the followed mug at time t (``done`` is set once moved);
-        ``record``: the scene's optional per-sample keys (``setup_scene``), added to every sample."""
-        cfg = self.cfg
-        self.policy.reset()
-        goals, ioc, owner = self._labels(cr)
-        q, q_last = np.array(q0, float), None
-        k = None  # the instance followed on the previous frame
+        """Run the policy from ``q0`` through ``LoopRunner`` on a ``KinematicArm``; the recorded samples
+        (see the module doc for the rule). ``move``: ``{"t": s, "rng": Generator}`` moves the followed mug
+        at time t (``done`` is set once moved); ``record``: the scene's optional per-sample keys
+        (``setup_scene``), added to every sample."""
+        from lyrn_runtime.loop import LoopConfig, LoopRunner
+        from lyrn_runtime.sim.kinematic_arm import KinematicArm
+
+        cfg, scene = self.cfg, self.scene
         n_frames = int(round(cfg.max_time / cfg.dt))
-        out, end = [], "timeout"
-        for f in range(n_frames):
-            self.scene.set_q(q)
-            if move is not None and not move.get("done") and f * cfg.dt >= move["t"]:
-                if k is not None and free_spot(self.scene, k, move["rng"], cfg.move_distance) is not None:
-                    move["done"] = True
-                    goals, ioc, owner = self._labels(cr)
-                    self.stats["moves"] = self.stats.get("moves", 0) + 1
-            frame = self.scene.camera.network_frame(cr, self.crop_only)
-            cmd = self.policy.step(frame, q, cfg.dt)
-            q_next = q + cfg.dt * np.asarray(cmd.qd, float)
-            final = f == n_frames - 1 or cmd.status in ("converged", "stopped")
-            collided = not final and self._collides(q_next)
-            final = final or collided
-            moved = q_last is None or float(np.max(np.abs(q - q_last))) >= cfg.min_dq
-            k = majority_owner(cmd, owner)
-            if final or (f % cfg.record_every == 0 and moved):
-                s = instance_labels(q, goals, cfg.k_max)
-                s.update(
-                    image=preprocess(frame, cr),
-                    q=q.astype(np.float32),
-                    n_instances=np.int8(n_mugs),
-                    ioc=ioc,
-                    owner=owner,
-                    JtQJ=jtqj(q).astype(np.float32),
-                    followed=np.int8(followed_instance(k, s["V"]) if n_mugs else -1),
-                    scene_id=np.int64(index),
-                    split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
-                    **(record or {}),
-                )
-                out.append(s)
-                q_last = q.copy()
-            self.stats["frames"] += 1
-            if final:
-                end = "collision" if collided else (cmd.status if cmd.status != "tracking" else "timeout")
-                break
-            q = q_next
+        lab = dict(zip(("goals", "ioc", "owner"), self._labels(cr), strict=True))
+        st = {"f": 0, "q_last": None, "pending": None, "cmd": None}
+        out: list = []
+
+        def sample(q, frame, k):
+            s = instance_labels(q, lab["goals"], cfg.k_max)
+            s.update(
+                image=preprocess(frame, cr), q=q.astype(np.float32), n_instances=np.int8(n_mugs),
+                ioc=lab["ioc"], owner=lab["owner"], JtQJ=jtqj(q).astype(np.float32),
+                followed=np.int8(followed_instance(k, s["V"]) if n_mugs else -1),
+                scene_id=np.int64(index), split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
+                **(record or {}),
+            )
+            out.append(s)
+            st["q_last"] = q.copy()
+
+        def on_frame(frame, cmd, q, t):
+            f, st["f"], st["cmd"] = st["f"], st["f"] + 1, cmd
+            k = majority_owner(cmd, lab["owner"])
+            moved = st["q_last"] is None or float(np.max(np.abs(q - st["q_last"]))) >= cfg.min_dq
+            st["pending"] = None
+            if f % cfg.record_every == 0 and moved:
+                sample(q, frame, k)
+            else:  # recorded only if it is the trajectory's last state
+                st["pending"] = (q.copy(), frame.copy(), k)
+            if (move is not None and not move.get("done") and (f + 1) * cfg.dt >= move["t"] and k is not None
+                    and free_spot(scene, k, move["rng"], cfg.move_distance) is not None):
+                move["done"] = True  # the next frame sees the mug at its new place
+                lab.update(zip(("goals", "ioc", "owner"), self._labels(cr), strict=True))
+                self.stats["moves"] = self.stats.get("moves", 0) + 1
+
+        scene.set_q(q0)
+        arm = KinematicArm(scene, cfg.dt)
+        fps, scene.camera.fps = scene.camera.fps, 1.0 / cfg.dt  # a frame every period
+        scene.camera.set_network_view(cr, self.crop_only)
+        loop = LoopConfig(period=cfg.dt, max_time=(n_frames - 0.5) * cfg.dt, grasp=False)
+        try:
+            with LoopRunner(arm, arm, scene.camera, self.policy, config=loop, clock=lambda: scene.time,
+                            on_frame=on_frame) as runner:
+                res = runner.run()
+        finally:
+            scene.camera.fps = fps
+        if res.status == "error":
+            raise RuntimeError(f"closed loop failed: {res.reason}")
+        if st["pending"] is not None:
+            sample(*st["pending"])
+        status = "" if st["cmd"] is None else str(st["cmd"].status)
+        end = "collision" if arm.collided else (status if status not in ("tracking", "") else "timeout")
         self.stats["trajectories"] += 1
+        self.stats["frames"] += st["f"]
         self.stats["records"] += len(out)
         self.stats["ends"][end] = self.stats["ends"].get(end, 0) + 1
         return out
