@@ -5,7 +5,7 @@ cards, installed with the package as the data package ``lyrn_models`` (an editab
 ``path(name)`` is the file to give ``Policy.load`` (``DEFAULT_MODEL`` is the one to deploy);
 ``shipped()`` describes every model (size, ONNX header, ``lyrn.model_sha256`` digest and whether the file
 still matches it, model card). ``lyrn models`` prints that list, ``lyrn models path NAME`` one file, and
-``lyrn models stamp FILE`` writes a model's header (``model_meta.ModelInfo``) and re-stamps its digest.
+``lyrn models stamp FILE`` writes a model's header (``model_file.ModelInfo``) and re-stamps its digest.
 Files are read on the protobuf wire format (``model_meta``): listing needs neither onnx nor a session.
 """
 

@@ -139,7 +139,7 @@ def _reusable(trs: list[Trajectory], reuse: list[dict]) -> dict[int, dict]:
 
 
 #: what must match for results to be reused (the shift's parameters, with its seed stream under this protocol;
-#: the model by ``model_meta.content_sha256``: its graph, weights and metadata, not its header)
+#: the model by ``model_file.content_sha256``: its graph, weights and metadata, not its header)
 RESUME_KEYS = ("protocol", "shift", "mode", "model_content_sha256", "u_source", "control")
 
 

@@ -7,7 +7,7 @@
   difference of every output is printed and must be below 1e-4, else nothing is written.
 - ``metadata_props``: the keys of docs/DESIGN.md (``lyrn_runtime.policy.REQUIRED_KEYS``); crop and full
   size come from the checkpoint's dataset config, else from the default calibration file.
-- The header (``lyrn_runtime.model_meta.ModelInfo``): producer lyrn and its version, ``--model-version``
+- The header (``lyrn_runtime.model_file.ModelInfo``): producer lyrn and its version, ``--model-version``
   and a one-line ``--description`` (by default what the network maps, from the metadata).
 - ``--int8``: onnxruntime static quantisation (``lyrn_train.quantize``: QDQ, per-channel, s8 weights / u8
   activations, the backbone's convolutions) calibrated on dataset images; the accuracy (Table I style, on

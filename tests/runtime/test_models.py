@@ -13,11 +13,11 @@ from click.testing import CliRunner
 
 from lyrn_runtime import __version__, models
 from lyrn_runtime.cli import main
+from lyrn_runtime.model_file import _fields
 from lyrn_runtime.model_meta import (
     DIGEST_KEY,
     ModelInfo,
     PolicyLoadError,
-    _fields,
     model_digest,
     read_header,
     read_props,
