@@ -163,6 +163,28 @@ def build_model(cfg: TrainConfig) -> LyrnNet:
     return model
 
 
+def load_teacher(path: str | os.PathLike, model: LyrnNet) -> LyrnNet:
+    """The frozen teacher of ``TrainConfig.distill`` (a checkpoint, or an exported .onnx): eval mode, no
+    gradients, of ``model``'s input size and grid (its IoC head may differ); a ``CheckpointError`` names
+    the file otherwise."""
+    if str(path).endswith(".onnx"):
+        from lyrn_train.onnx_import import OnnxImportError, model_from_onnx
+
+        try:
+            teacher = model_from_onnx(path)
+        except OnnxImportError as e:
+            raise CheckpointError(str(e)) from None
+    else:
+        teacher = load_model(path)[0]
+    if _body(teacher.preset.to_dict()) != _body(model.preset.to_dict()):
+        raise CheckpointError(f"--distill {path} holds a {teacher.preset.name!r} model whose preset differs "
+                              f"from the trained one ({teacher.preset.to_dict()} against "
+                              f"{model.preset.to_dict()})")
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    return teacher.eval()
+
+
 def _body(preset: dict) -> dict:
     """A preset dict without its IoC head kind (what an init must match)."""
     return {k: v for k, v in preset.items() if k != "ioc_head"}

@@ -13,6 +13,11 @@ divides by the global batch's counts (``counts``), so the ranks' losses add up t
   as object cells. In eq. 4 the no-object mean runs over some 20 times more cells than the object mean,
   at a tenth of the weight, so a dozen false-positive cells on a look-alike cost ~1e-4 of a loss near 0.1:
   two epochs with a tenth of the scenes empty left the IoC head firing on mug-less scenes.
+- ``L_distill = lambda_distill / N_obj sum_obj (lambda_V |V - V_T| + lambda_u/6 sum_j |u_j - u_Tj|)`` (not in
+  the paper; off by default): V and u pulled towards a frozen teacher's (``V_T``, ``u_T``) on the same
+  augmented image, so a fine-tune that trains the trunk for the IoC (look-alikes, empty scenes) keeps the
+  teacher's control field. Full fine-tunes on robust data lost the near-goal precision within two epochs
+  (edge-robust2, edge-full1 in docs/experiments.md: dev camera-error 92.5 -> 82.5 %).
 - ``L_diff = lambda_diff / (6 N_obj) sum_obj sum_i |e_i^T JtQJ u^ + (V^(q + d e_i) - V^(q)) / d|``:
   the Siamese pass of paper Fig. 2: the head re-evaluated at the six perturbed joint vectors on the SAME
   image features (one batched head call of 6B rows); gradients flow through both branches.
@@ -48,9 +53,11 @@ class LossConfig:
     lambda_diff: float = 0.1
     lambda_hardneg: float = 0.0  # the hard-negative term (module docstring); 0: the paper's eq. 4
     hardneg_margin: float = 0.3  # IoC above which a no-object cell counts as a hard negative
+    lambda_distill: float = 0.0  # the teacher term (module docstring); 0: none
 
     def __post_init__(self):
-        for name in ("lambda_V", "lambda_u", "lambda_obj", "lambda_noobj", "lambda_diff", "lambda_hardneg"):
+        for name in ("lambda_V", "lambda_u", "lambda_obj", "lambda_noobj", "lambda_diff", "lambda_hardneg",
+                     "lambda_distill"):
             v = getattr(self, name)
             if not (v >= 0.0 and v < float("inf")):
                 raise ValueError(f"LossConfig.{name} must be finite and >= 0, got {v}")
@@ -156,16 +163,29 @@ def diff_term(out: dict, batch: dict, delta: float, counts: torch.Tensor | None 
     return (obj[..., None] * r.abs()).sum() / (6.0 * n_obj)
 
 
+def distill_terms(out: dict, teacher: dict, batch: dict, counts: torch.Tensor | None = None) -> dict:
+    """Unweighted means of |V - V_T| and |u - u_T| (over the 6 joints) on the object cells (``batch["ioc"]
+    > 0``); ``teacher``: the frozen teacher's ``{"V": (B, S, S), "u": (B, S, S, 6)}`` on the same batch."""
+    obj = (batch["ioc"] > 0).to(out["V"].dtype)
+    n_obj = (obj.sum() if counts is None else counts[0].to(obj.dtype)).clamp(min=1.0)
+    return {
+        "distill_V": (obj * (teacher["V"] - out["V"]).abs()).sum() / n_obj,
+        "distill_u": (obj[..., None] * (teacher["u"] - out["u"]).abs()).sum() / (6.0 * n_obj),
+    }
+
+
 def lyrn_loss(
     out: dict,
     batch: dict,
     cfg: LossConfig = LossConfig(),
     delta: float | None = None,
     counts: torch.Tensor | None = None,
+    teacher: dict | None = None,
 ):
-    """(total, terms): ``terms`` holds the unweighted ``V, u, obj, noobj, hardneg, diff`` means and the
-    weighted ``reg`` and ``total`` (all detached). ``out`` comes from ``TrainStep``; ``V_perturbed`` (and
-    ``delta``) are needed only when ``cfg.lambda_diff > 0``. ``counts``: see ``reg_terms``."""
+    """(total, terms): ``terms`` holds the unweighted ``V, u, obj, noobj, hardneg, diff`` (and with a
+    teacher ``distill_V, distill_u``) means and the weighted ``reg`` and ``total`` (all detached). ``out``
+    comes from ``TrainStep``; ``V_perturbed`` (and ``delta``) are needed only when ``cfg.lambda_diff > 0``,
+    ``teacher`` (``distill_terms``) only when ``cfg.lambda_distill > 0``. ``counts``: see ``reg_terms``."""
     t = reg_terms(out, batch, counts, cfg.hardneg_margin)
     reg = (
         cfg.lambda_V * t["V"]
@@ -175,6 +195,11 @@ def lyrn_loss(
     )
     if cfg.lambda_hardneg > 0:
         reg = reg + cfg.lambda_hardneg * t["hardneg"]
+    if cfg.lambda_distill > 0:
+        if teacher is None:
+            raise ValueError("lambda_distill > 0 needs the teacher's outputs (teacher={'V': ..., 'u': ...})")
+        t.update(distill_terms(out, teacher, batch, counts))
+        reg = reg + cfg.lambda_distill * (cfg.lambda_V * t["distill_V"] + cfg.lambda_u * t["distill_u"])
     total = reg
     if cfg.lambda_diff > 0:
         if delta is None or "V_perturbed" not in out:

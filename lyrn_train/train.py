@@ -77,6 +77,21 @@ def _default(name: str):
     f"[default: {_default('lambda_hardneg')}].",
 )
 @click.option(
+    "--distill",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="A frozen teacher (checkpoint or exported .onnx) whose V and u the object cells are pulled "
+    "towards (needs --lambda-distill > 0): a fine-tune that trains the trunk for the IoC keeps the "
+    "teacher's control field.",
+)
+@click.option(
+    "--lambda-distill",
+    type=click.FloatRange(0),
+    default=None,
+    help=f"Weight of the teacher term (x lambda_V and lambda_u; lyrn_train.loss) "
+    f"[default: {_default('lambda_distill')}].",
+)
+@click.option(
     "--trainable",
     type=click.Choice(TRAINABLE),
     default=None,

@@ -29,6 +29,10 @@ class TrainConfig:
     lambda_diff: float = LossConfig.lambda_diff  # 0: vanilla regression baseline
     lambda_hardneg: float = LossConfig.lambda_hardneg  # false-positive IoC cells (lyrn_train.loss); 0: paper
     trainable: str = "all"  # one of TRAINABLE
+    # A frozen teacher (checkpoint or exported .onnx) whose V and u the object cells are pulled towards,
+    # with weight lambda_distill (lyrn_train.loss, L_distill); None: no teacher.
+    distill: str | None = None
+    lambda_distill: float = LossConfig.lambda_distill
     ioc_head: str | None = None  # presets.IOC_HEADS: the IoC head to train (None: the preset's or init's)
     seed: int = 0
     threads: int = 2  # torch CPU threads
@@ -79,6 +83,12 @@ class TrainConfig:
         if self.trainable != "all" and not self.init:
             raise ValueError("TrainConfig.trainable='ioc' trains the IoC branch of a trained model: "
                              "give init")
+        if (self.lambda_distill > 0) != bool(self.distill):
+            raise ValueError("TrainConfig: distill (a teacher model) and lambda_distill > 0 go together, got "
+                             f"distill={self.distill!r}, lambda_distill={self.lambda_distill}")
+        if self.distill and self.trainable != "all":
+            raise ValueError("TrainConfig: a teacher keeps V and u of a run that trains them "
+                             "(trainable='all'); an IoC-only run keeps them exactly without one")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         self.loss_config()  # validates the loss weights
@@ -86,7 +96,8 @@ class TrainConfig:
     def loss_config(self) -> LossConfig:
         """The loss; an IoC-only fine-tune skips the Siamese pass (none of its gradient reaches the IoC)."""
         lambda_diff = self.lambda_diff if self.trainable == "all" else 0.0
-        return LossConfig(lambda_diff=lambda_diff, lambda_hardneg=self.lambda_hardneg)
+        return LossConfig(lambda_diff=lambda_diff, lambda_hardneg=self.lambda_hardneg,
+                          lambda_distill=self.lambda_distill)
 
     def lr_at(self, epoch: int) -> float:
         return self.lr * self.lr_gamma ** (epoch // self.lr_step_epochs)

@@ -29,7 +29,14 @@ import click
 import numpy as np
 import torch
 
-from lyrn_train.checkpoints import RESUME_KEYS, build_model, load_weights, make_checkpoint, read_checkpoint
+from lyrn_train.checkpoints import (
+    RESUME_KEYS,
+    build_model,
+    load_teacher,
+    load_weights,
+    make_checkpoint,
+    read_checkpoint,
+)
 from lyrn_train.dataset import Augment, LyrnDataset
 from lyrn_train.distributed import Dist
 from lyrn_train.evaluate import offline_metrics
@@ -58,11 +65,17 @@ def epoch_batches(cfg: TrainConfig, n: int, epoch: int, world: int = 1):
     return [b for b in batches if len(b) >= max(2, world)], rng
 
 
-def _step(step_fn, opt, batch: dict, loss_cfg: LossConfig, delta: float, dist: Dist) -> dict:
-    """One optimiser step on this rank's part of a global batch; the global batch's loss terms."""
+def _step(step_fn, opt, batch: dict, loss_cfg: LossConfig, delta: float, dist: Dist, teacher=None) -> dict:
+    """One optimiser step on this rank's part of a global batch; the global batch's loss terms.
+    ``teacher``: the frozen model of ``TrainConfig.distill`` (None without one)."""
     out = step_fn(batch["image"], batch["q"], delta if loss_cfg.lambda_diff > 0 else None, batch["ioc"] > 0)
+    t_out = None
+    if teacher is not None:
+        with torch.no_grad():
+            _, V_t, u_t = teacher(batch["image"], batch["q"])
+        t_out = {"V": V_t, "u": u_t}
     counts = None if dist.world == 1 else dist.all_sum(cell_counts(batch))
-    total, terms = lyrn_loss(out, batch, loss_cfg, delta, counts)
+    total, terms = lyrn_loss(out, batch, loss_cfg, delta, counts, teacher=t_out)
     opt.zero_grad(set_to_none=True)
     (total if dist.world == 1 else total * dist.world).backward()  # DDP averages the ranks' gradients
     opt.step()
@@ -72,7 +85,8 @@ def _step(step_fn, opt, batch: dict, loss_cfg: LossConfig, delta: float, dist: D
     return dict(zip(terms, summed, strict=True))
 
 
-def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dist: Dist, show: bool):
+def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dist: Dist, show: bool,
+                teacher=None):
     """One pass; returns (mean loss terms, optimiser steps done, samples seen by all ranks)."""
     batches, rng = epoch_batches(cfg, len(ds), epoch, dist.world)
     loss_cfg, delta = cfg.loss_config(), delta_schedule(epoch)
@@ -84,7 +98,7 @@ def train_epoch(step_fn, opt, ds: LyrnDataset, cfg: TrainConfig, epoch: int, dis
             rows = dist.rank_rows(len(idx))
             draw = None if aug is None else aug.draw(rng, len(idx), ds.input_size).take(rows)
             batch = ds.batch(idx[rows], augment=aug, device=dist.device, draw=draw)
-            terms = _step(step_fn, opt, batch, loss_cfg, delta, dist)
+            terms = _step(step_fn, opt, batch, loss_cfg, delta, dist, teacher)
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
             status[0] = " ".join(f"{k} {float(v):.4f}" for k, v in terms.items())
@@ -156,6 +170,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
     if cfg.init and str(cfg.init).endswith(".onnx") and not resume and cfg.trainable == "all":
         _recalibrate_from_data(model, train_ds, cfg, dist.device)  # a frozen model keeps the file's exactly
     step_fn = dist.wrap(TrainStep(model, cfg.autocast_dtype(dist.device)))
+    teacher = load_teacher(cfg.distill, model).to(dist.device) if cfg.distill else None
     rows = []
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.monotonic()
@@ -163,7 +178,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
             g["lr"] = cfg.lr_at(epoch)
         set_train_mode(model, cfg.trainable)
         terms, n_steps, n_samples = train_epoch(
-            step_fn, opt, train_ds, cfg, epoch, dist, show_progress and dist.main
+            step_fn, opt, train_ds, cfg, epoch, dist, show_progress and dist.main, teacher
         )
         step += n_steps
         t_train = time.monotonic() - t0
@@ -184,6 +199,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
                 "delta": delta_schedule(epoch),
                 "lambda_diff": cfg.lambda_diff,
                 "lambda_hardneg": cfg.lambda_hardneg,
+                "lambda_distill": cfg.lambda_distill,
                 "train": terms,
                 "val": metrics,
                 "best": best_now,

@@ -224,3 +224,27 @@ def test_hard_negative_gradient_reaches_only_no_object_cells_above_the_margin():
 def test_hard_negative_options_are_validated(bad):
     with pytest.raises(ValueError, match="hardneg"):
         LossConfig(**bad)
+
+
+def test_distill_term_equals_hand_computation_and_needs_a_teacher():
+    out, batch = hand_batch(4)
+    t_out = {k: torch.tensor(v) for k, v in out.items()}
+    t_batch = {k: torch.tensor(v) for k, v in batch.items()}
+    rng = np.random.default_rng(5)
+    teacher = {"V": t_out["V"] + torch.tensor(rng.normal(0, 0.1, out["V"].shape)),
+               "u": t_out["u"] + torch.tensor(rng.normal(0, 0.1, out["u"].shape))}
+    obj = batch["ioc"] > 0
+    want_V = np.abs(teacher["V"].numpy() - out["V"])[obj].mean()
+    want_u = np.abs(teacher["u"].numpy() - out["u"])[obj].mean()  # mean over the cells and 6 joints
+    base = lyrn_loss(t_out, t_batch, LossConfig(lambda_diff=0.0))[0]
+    cfg = LossConfig(lambda_diff=0.0, lambda_distill=2.0)
+    total, terms = lyrn_loss(t_out, t_batch, cfg, teacher=teacher)
+    assert float(terms["distill_V"]) == pytest.approx(want_V, rel=1e-6)
+    assert float(terms["distill_u"]) == pytest.approx(want_u, rel=1e-6)
+    assert float(total - base) == pytest.approx(2.0 * (cfg.lambda_V * want_V + cfg.lambda_u * want_u), rel=1e-5)
+    same = lyrn_loss(t_out, t_batch, cfg, teacher={"V": t_out["V"], "u": t_out["u"]})[1]
+    assert float(same["distill_V"]) == 0.0 and float(same["distill_u"]) == 0.0
+    with pytest.raises(ValueError, match="teacher"):
+        lyrn_loss(t_out, t_batch, cfg)
+    with pytest.raises(ValueError, match="lambda_distill"):
+        LossConfig(lambda_distill=-1.0)

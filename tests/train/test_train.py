@@ -263,3 +263,33 @@ def test_ioc_only_fine_tune_changes_the_ioc_branch_alone(tiny_data, tmp_path):
     r = CliRunner().invoke(train_cmd, ["--out", str(tmp_path / "b"), "--resume", "--trainable", "all",
                                        "--epochs", "2"])
     assert r.exit_code == 2 and "trains 'ioc'" in r.output
+
+
+def test_distill_starts_at_zero_from_its_own_teacher_and_is_validated(tiny_data, tmp_path):
+    """A run whose teacher is its init starts with the teacher term at zero (the same function on the same
+    augmented batch: the term measures drift, not a data error); it logs the term; the options go together."""
+    train(_cfg(tiny_data, tmp_path / "a", epochs=1), show_progress=False)
+    init = str(tmp_path / "a" / "last.pt")
+    model = build_model(_cfg(tiny_data, tmp_path / "x", init=init)).eval()
+    from lyrn_train.checkpoints import load_teacher
+    from lyrn_train.loss import distill_terms
+
+    teacher = load_teacher(init, model)
+    assert not any(p.requires_grad for p in teacher.parameters())
+    ds = LyrnDataset(tiny_data, "train")
+    batch = ds.batch(np.arange(8), augment=Augment(), rng=np.random.default_rng(0))
+    with torch.no_grad():
+        _, V, u = model(batch["image"], batch["q"])
+        _, V_t, u_t = teacher(batch["image"], batch["q"])
+    d = distill_terms({"V": V, "u": u}, {"V": V_t, "u": u_t}, batch)
+    assert float(d["distill_V"]) == 0.0 and float(d["distill_u"]) == 0.0
+    rows = train(_cfg(tiny_data, tmp_path / "b", epochs=1, init=init, distill=init, lambda_distill=1.0,
+                      lr=3e-3), show_progress=False)
+    assert rows[0]["lambda_distill"] == 1.0 and rows[0]["train"]["distill_V"] > 0.0  # it drifted, and it shows
+    for bad, msg in ((dict(distill=init), "go together"), (dict(lambda_distill=1.0), "go together"),
+                     (dict(distill=init, lambda_distill=1.0, trainable="ioc"), "trainable")):
+        with pytest.raises(ValueError, match=msg):
+            _cfg(tiny_data, tmp_path / "c", init=init, **bad)
+    r = CliRunner().invoke(train_cmd, ["--data", str(tiny_data), "--out", str(tmp_path / "d"), "--preset",
+                                       "tiny", "--distill", str(tmp_path / "nope.pt"), "--lambda-distill", "1"])
+    assert r.exit_code == 2 and "nope.pt" in r.output
