@@ -241,7 +241,8 @@ def test_distill_term_equals_hand_computation_and_needs_a_teacher():
     total, terms = lyrn_loss(t_out, t_batch, cfg, teacher=teacher)
     assert float(terms["distill_V"]) == pytest.approx(want_V, rel=1e-6)
     assert float(terms["distill_u"]) == pytest.approx(want_u, rel=1e-6)
-    assert float(total - base) == pytest.approx(2.0 * (cfg.lambda_V * want_V + cfg.lambda_u * want_u), rel=1e-5)
+    want = 2.0 * (cfg.lambda_V * want_V + cfg.lambda_u * want_u)
+    assert float(total - base) == pytest.approx(want, rel=1e-5)
     same = lyrn_loss(t_out, t_batch, cfg, teacher={"V": t_out["V"], "u": t_out["u"]})[1]
     assert float(same["distill_V"]) == 0.0 and float(same["distill_u"]) == 0.0
     with pytest.raises(ValueError, match="teacher"):

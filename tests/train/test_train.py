@@ -285,11 +285,13 @@ def test_distill_starts_at_zero_from_its_own_teacher_and_is_validated(tiny_data,
     assert float(d["distill_V"]) == 0.0 and float(d["distill_u"]) == 0.0
     rows = train(_cfg(tiny_data, tmp_path / "b", epochs=1, init=init, distill=init, lambda_distill=1.0,
                       lr=3e-3), show_progress=False)
-    assert rows[0]["lambda_distill"] == 1.0 and rows[0]["train"]["distill_V"] > 0.0  # it drifted, and it shows
+    assert rows[0]["lambda_distill"] == 1.0
+    assert rows[0]["train"]["distill_V"] > 0.0  # the run drifted from its teacher, and the log shows it
     for bad, msg in ((dict(distill=init), "go together"), (dict(lambda_distill=1.0), "go together"),
                      (dict(distill=init, lambda_distill=1.0, trainable="ioc"), "trainable")):
         with pytest.raises(ValueError, match=msg):
             _cfg(tiny_data, tmp_path / "c", init=init, **bad)
-    r = CliRunner().invoke(train_cmd, ["--data", str(tiny_data), "--out", str(tmp_path / "d"), "--preset",
-                                       "tiny", "--distill", str(tmp_path / "nope.pt"), "--lambda-distill", "1"])
+    args = ["--data", str(tiny_data), "--out", str(tmp_path / "d"), "--preset", "tiny",
+            "--distill", str(tmp_path / "nope.pt"), "--lambda-distill", "1"]
+    r = CliRunner().invoke(train_cmd, args)
     assert r.exit_code == 2 and "nope.pt" in r.output
