@@ -45,10 +45,12 @@ def _strip(panels: list[np.ndarray]) -> np.ndarray:
 @click.argument("model", type=click.Path(exists=True, dir_okay=False))
 @click.argument("index", type=int)
 @click.option("--protocol", type=click.Choice(sorted(cl.PROTOCOLS)), default="dynamic", show_default=True)
+@click.option("--shift", "shift_name", default=None, help="a shift of lyrn_train.shifts (its own scenes)")
 @click.option("--control", "control_kv", multiple=True, metavar="FIELD=VALUE")
+@click.option("--every", default=25, show_default=True, help="print every N-th frame (50 Hz)")
 @click.option("--png", type=click.Path(dir_okay=False), default=None, help="write a strip of frames here")
 @click.option("--at", default="", help="comma-separated robot times (s) of the strip's frames")
-def main(model, index, protocol, control_kv, png, at):
+def main(model, index, protocol, shift_name, control_kv, every, png, at):
     import cv2
 
     from lyrn_runtime.run import VideoOverlay
@@ -57,7 +59,12 @@ def main(model, index, protocol, control_kv, png, at):
     if png and not times:
         raise click.UsageError("--png needs --at T1,T2,...")
     control = cl.parse_control_overrides(control_kv) or None
-    ev = cl.Evaluator(model, False, cl.PROTOCOLS[protocol], control=control)
+    cfg = cl.PROTOCOLS[protocol]
+    if shift_name is not None:
+        from lyrn_train.shifts import get_shift
+
+        cfg = get_shift(shift_name).protocol(cfg)
+    ev = cl.Evaluator(model, False, cfg, control=control)
     tcp = ev.policy.T_flange_tcp
     cal = ev.scene.camera.calib
     overlay = VideoOverlay(ev.policy.crop_resize.crop, cal.image_size, ev.policy.meta.grid)
@@ -84,10 +91,10 @@ def main(model, index, protocol, control_kv, png, at):
             pending.pop(0)
             overlay(sc.camera.render(scale=PNG_SCALE), cmd, q, sc.time)
 
-    r = ev.run(cl.trajectories(cl.PROTOCOLS[protocol])[index], on_frame=on_frame)
+    r = ev.run(cl.trajectories(cfg)[index], on_frame=on_frame)
     click.echo(f"trajectory {index} ({protocol}): success={r.success} status={r.status} "
                f"error={r.pos_error_m} m, {r.recoveries} recoveries")
-    for row in rows[::25]:
+    for row in rows[::every]:
         click.echo({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
     if png and overlay.frames:
         Path(png).parent.mkdir(parents=True, exist_ok=True)

@@ -338,16 +338,19 @@ def command(
 ) -> tuple[np.ndarray, np.ndarray]:
     """One control step: ``(qd (6,) rad/s to send, u_bar (6,) new momentum state)``.
 
-    ``u_hat = None`` (no target): the momentum state decays (``decay``) and so does the command.
+    ``u_hat = None`` (no target): the momentum state and the command decay by ``decay`` per step, each
+    on its own: the command falls from the last one sent (``qd_prev``, within the acceleration clamp) and
+    never grows. Decaying the momentum alone would not do: while an acceleration-clamped command lags a
+    larger momentum state, the decayed state still lies above it and the command kept rising for a frame
+    or two after the target was lost (an empty scene's phantom target: 0.9 -> 1.18 rad/s).
     The acceleration clamp uses ``dt`` (s since the previous step; ``cfg.dt`` when None).
     """
     dt = cfg.dt if dt is None else float(dt)
+    qd_prev = np.asarray(qd_prev, float)
     if u_hat is None:
         u_bar = decay(u_bar_prev, cfg.decay, cfg.zero_below / cfg.gain)
-    else:
-        u_bar = momentum(u_bar_prev, u_hat, MOMENTUM_ETA if cfg.eta is None else cfg.eta)
+        qd = clamp_acceleration(cfg.decay * qd_prev, qd_prev, cfg.qdd_max, dt)
+        return (np.zeros(6) if float(np.max(np.abs(qd))) < cfg.zero_below else qd), u_bar
+    u_bar = momentum(u_bar_prev, u_hat, MOMENTUM_ETA if cfg.eta is None else cfg.eta)
     qd = clamp_velocity(apply_gain(u_bar, cfg.gain), cfg.qd_max)
-    qd = clamp_acceleration(qd, qd_prev, cfg.qdd_max, dt)
-    if u_hat is None and float(np.max(np.abs(qd))) < cfg.zero_below:
-        qd = np.zeros(6)
-    return qd, u_bar
+    return clamp_acceleration(qd, qd_prev, cfg.qdd_max, dt), u_bar

@@ -31,7 +31,6 @@ class ControlState:
         self.target = None  # (2,) grid-cell centroid of the cluster followed last (target hysteresis)
         self.motion = MotionWindow(self.control)  # blocked-motion and progress tests (recovery.py)
         self.evident = 0  # consecutive frames with an evident target (ControlConfig.confirm_frames)
-        self.confirmed = False  # motion started on a confirmed target (until it is lost)
         self.lift_left = 0  # frames of lifting left
         self.hover_left = 0  # frames of no-descent tracking left after the lift
 
@@ -47,17 +46,14 @@ class ControlState:
     def advance(self, u_hat: np.ndarray | None, clf: float | None, dt: float | None,
                 why_none: str = "no cell above the IoC threshold", **kw) -> Command:
         """One control-law step towards ``u_hat`` (or a decay without a target, ``why_none`` saying why).
-        A target is followed only once it has been evident for ``confirm_frames`` frames in a row."""
+        An arm at rest (the last command exactly zero) starts only on a target evident for
+        ``confirm_frames`` frames in a row; a moving arm follows its target at once."""
         cfg = self.control
         self.evident = self.evident + 1 if u_hat is not None else 0
-        if u_hat is not None and not self.confirmed:
-            if self.evident < cfg.confirm_frames:
-                u_hat = None
-                why_none = f"target not confirmed yet ({self.evident}/{cfg.confirm_frames} frames)"
-            else:
-                self.confirmed = True
+        if u_hat is not None and self.evident < cfg.confirm_frames and not np.any(self.qd_prev):
+            u_hat = None
+            why_none = f"target not confirmed yet ({self.evident}/{cfg.confirm_frames} frames)"
         if u_hat is None:
-            self.confirmed = self.confirmed and self.evident > 0
             self.n_below = self.n_settled = 0
             self.dwell.clear()
             qd, self.u_bar = command(None, self.u_bar, self.qd_prev, cfg, dt)

@@ -99,6 +99,7 @@ def judge_no_motion(res: LoopResult, commands, config: NoMotionConfig | None = N
     from the start of the reach; the frames' statuses come from ``res.trace_t`` / ``res.trace_status``.
     Returns ``success``, ``max_speed`` (rad/s, largest |qd| joint after the grace), ``moving_commands``
     and ``target_frames`` (commands above the bound, frames not ``no_target``, after the grace),
+    ``longest_target_run`` (the most consecutive frames not ``no_target``, from the start),
     ``first_motion_s`` (time of the first such command or None), ``frames_judged``, ``status`` (the loop's),
     ``failures`` (``JudgeFailure`` values) and ``config``."""
     cfg = config or NoMotionConfig()
@@ -108,6 +109,10 @@ def judge_no_motion(res: LoopResult, commands, config: NoMotionConfig | None = N
               and np.max(np.abs(np.nan_to_num(np.asarray(qd, float)))) > cfg.max_speed]
     judged = [s for t, s in zip(res.trace_t, res.trace_status, strict=True) if t >= cfg.grace]
     target = sum(str(s) != "no_target" for s in judged)
+    run = longest = 0  # the longest stretch of consecutive frames with a target, grace included
+    for s in res.trace_status:
+        run = run + 1 if str(s) != "no_target" else 0
+        longest = max(longest, run)
     failures = []
     if moving or res.grasped:
         failures.append(JudgeFailure.MOVED)
@@ -119,6 +124,7 @@ def judge_no_motion(res: LoopResult, commands, config: NoMotionConfig | None = N
         "moving_commands": len(moving),
         "first_motion_s": min(moving) if moving else None,
         "target_frames": int(target),
+        "longest_target_run": int(longest),
         "frames_judged": len(judged),
         "status": str(res.status),
         "failures": [str(f) for f in failures],
