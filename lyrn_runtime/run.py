@@ -32,36 +32,10 @@ from lyrn_runtime.errors import LyrnError
 from lyrn_runtime.gripper import GripperError, GripperKind, RobotiqConfig, open_robotiq
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
 from lyrn_runtime.overlay import PALETTE, VideoOverlay  # noqa: F401  (re-exported: the run's video overlay)
+from lyrn_runtime.sim.episode import sim_judge, sim_reach_probe  # noqa: F401  (re-exported)
 
 #: The oracle's V is exact, so it may wait for a tighter convergence than the network's default.
 ORACLE_CONTROL = dict(v_converged=2e-5, k_converged=3, v_settle=0.0)  # the exact cLf never stalls
-
-
-def sim_reach_probe(scene, tcp: np.ndarray):
-    """``on_reach_end``: the nearest mug and the tcp's position / axis error to its goal at the reach end."""
-    from lyrn_runtime.kinematics import forward_kinematics
-
-    def probe(res: LoopResult) -> dict:
-        goals = scene.mug_goals()
-        if not res.q_final or not goals:
-            return {}
-        T = forward_kinematics(np.asarray(res.q_final), tcp)
-        d = [float(np.linalg.norm(T[:3, 3] - G[:3, 3])) for G in goals]
-        i = int(np.argmin(d))
-        ang = float(np.degrees(np.arccos(np.clip(T[:3, 2] @ goals[i][:3, 2], -1.0, 1.0))))
-        return {"mug": i, "pos_error_m": d[i], "axis_error_deg": ang}
-
-    return probe
-
-
-def sim_judge(scene, table_height: float, config=None):
-    """``judge(result)``: the simulator's grasp judge (``lyrn_runtime.sim.judge.judge_grasp``): success =
-    converged, grasped, and over the judge's hold window the followed mug lifted, touched by both fingers
-    and upright, by the thresholds of ``config`` (a ``JudgeConfig``; its defaults when None); the reach
-    errors come from ``sim_reach_probe``."""
-    from lyrn_runtime.sim.judge import grasp_judge
-
-    return grasp_judge(scene, table_height, config)
 
 
 def run_sim(
@@ -83,6 +57,7 @@ def run_sim(
     from lyrn_runtime.policy import OraclePolicy
     from lyrn_runtime.pose_model import load_policy
     from lyrn_runtime.preprocess import CropResize
+    from lyrn_runtime.sim.episode import sim_runner
     from lyrn_runtime.sim.oracle import random_start
     from lyrn_runtime.sim.rtde import connect_sim
     from lyrn_runtime.sim.scene import SimScene
@@ -119,20 +94,8 @@ def run_sim(
 
             overlay = VideoOverlay(crop, calib.image_size, grid, overview=view, keep=2)  # 25 fps
         cfg = LoopConfig(period=conn.sim.period, max_time=max_time)
-        tcp = policy.T_flange_tcp
-        with LoopRunner(
-            conn.control,
-            conn.receive,
-            scene.camera,
-            policy,
-            gripper=conn.gripper,
-            config=cfg,
-            clock=lambda: scene.time,
-            on_frame=overlay,
-            judge=sim_judge(scene, calib.table_height),
-            tcp=tcp,
-            on_reach_end=sim_reach_probe(scene, tcp),
-        ) as runner:
+        with sim_runner(scene, conn.control, conn.receive, policy, cfg, gripper=conn.gripper,
+                        on_frame=overlay) as runner:
             res = runner.run()
         if overlay is not None:
             overlay.write(video)

@@ -123,9 +123,10 @@ class DaggerConfig(ShardedConfig):
             )
         if not (1 <= self.mugs[0] <= self.mugs[1] <= 4):
             raise ValueError(f"mugs must be (lo, hi) with 1 <= lo <= hi <= 4, got {self.mugs}")
-        if not (0 < self.dt <= 0.2) or self.max_time < self.dt:
-            raise ValueError(
-                f"need 0 < dt <= 0.2 s and max_time >= dt, got dt={self.dt}, max_time={self.max_time}"
+        if not (1e-3 <= self.dt <= 0.1) or not (self.dt <= self.max_time <= 3600.0):
+            raise ValueError(  # the closed loop's period and time limit (lyrn_runtime.loop.LoopConfig)
+                f"need 1e-3 <= dt <= 0.1 s and dt <= max_time <= 3600 s, got dt={self.dt}, "
+                f"max_time={self.max_time}"
             )
         for name in ("move_prob", "empty_fraction", "lookalike_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
@@ -156,13 +157,15 @@ class DaggerSampler:
     """One worker's simulator and policy; ``scene_samples(index)`` runs that scene's trajectories."""
 
     def __init__(self, cfg: DaggerConfig, scene=None, policy=None):
+        from lyrn_runtime.control import ControlConfig
         from lyrn_runtime.policy import Policy
         from lyrn_runtime.sim.scene import SimScene
 
         self.cfg = cfg
         self.preset = get_preset(cfg.preset)
         self.scene = scene if scene is not None else SimScene(config=cfg.scene)
-        self.policy = policy if policy is not None else Policy.load(cfg.model, threads=cfg.threads)
+        self.policy = policy if policy is not None else Policy.load(
+            cfg.model, threads=cfg.threads, control=ControlConfig(dt=cfg.dt))  # the clamps' first period
         if (self.policy.meta.input_size, self.policy.meta.grid) != (self.preset.input_size, self.preset.grid):
             raise ValueError(
                 f"model {cfg.model} has input {self.policy.meta.input_size}, grid {self.policy.meta.grid}; "
@@ -221,14 +224,14 @@ class DaggerSampler:
         cfg, scene = self.cfg, self.scene
         n_frames = int(round(cfg.max_time / cfg.dt))
         lab = dict(zip(("goals", "ioc", "owner"), self._labels(cr), strict=True))
-        st = {"f": 0, "q_last": None, "pending": None, "cmd": None}
+        st = {"f": 0, "k": None, "q_last": None, "pending": None, "cmd": None, "error": None}
         out: list = []
 
-        def sample(q, frame, k):
-            s = instance_labels(q, lab["goals"], cfg.k_max)
+        def sample(q, frame, k, labels):
+            s = instance_labels(q, labels["goals"], cfg.k_max)
             s.update(
                 image=preprocess(frame, cr), q=q.astype(np.float32), n_instances=np.int8(n_mugs),
-                ioc=lab["ioc"], owner=lab["owner"], JtQJ=jtqj(q).astype(np.float32),
+                ioc=labels["ioc"], owner=labels["owner"], JtQJ=jtqj(q).astype(np.float32),
                 followed=np.int8(followed_instance(k, s["V"]) if n_mugs else -1),
                 scene_id=np.int64(index), split=np.uint8(index % cfg.val_every == cfg.val_every - 1),
                 **(record or {}),
@@ -236,43 +239,78 @@ class DaggerSampler:
             out.append(s)
             st["q_last"] = q.copy()
 
-        def on_frame(frame, cmd, q, t):
-            f, st["f"], st["cmd"] = st["f"], st["f"] + 1, cmd
-            k = majority_owner(cmd, lab["owner"])
-            moved = st["q_last"] is None or float(np.max(np.abs(q - st["q_last"]))) >= cfg.min_dq
-            st["pending"] = None
-            if f % cfg.record_every == 0 and moved:
-                sample(q, frame, k)
-            else:  # recorded only if it is the trajectory's last state
-                st["pending"] = (q.copy(), frame.copy(), k)
-            if (move is not None and not move.get("done") and (f + 1) * cfg.dt >= move["t"] and k is not None
-                    and free_spot(scene, k, move["rng"], cfg.move_distance) is not None):
-                move["done"] = True  # the next frame sees the mug at its new place
-                lab.update(zip(("goals", "ioc", "owner"), self._labels(cr), strict=True))
-                self.stats["moves"] = self.stats.get("moves", 0) + 1
+        def before_frame():
+            """The move, at the start of the first frame at or after its time on which the previous frame
+            followed a mug (the arm already at this frame's q; the frame then renders the new place)."""
+            if (move is None or move.get("done") or st["k"] is None or st["f"] * cfg.dt < move["t"]
+                    or free_spot(scene, st["k"], move["rng"], cfg.move_distance) is None):
+                return
+            move["done"] = True
+            lab.update(zip(("goals", "ioc", "owner"), self._labels(cr), strict=True))
+            self.stats["moves"] = self.stats.get("moves", 0) + 1
 
+        def on_frame(frame, cmd, q, t):
+            try:
+                f, st["f"], st["cmd"] = st["f"], st["f"] + 1, cmd
+                k = st["k"] = majority_owner(cmd, lab["owner"])
+                moved = st["q_last"] is None or float(np.max(np.abs(q - st["q_last"]))) >= cfg.min_dq
+                st["pending"] = None
+                if f % cfg.record_every == 0 and moved:
+                    sample(q, frame, k, lab)
+                else:  # recorded only if it is the trajectory's last state
+                    st["pending"] = (q.copy(), frame.copy(), k, dict(lab))
+            except Exception as e:  # LoopRunner stops the arm on it; re-raised below with its traceback
+                st["error"] = e
+                raise
+
+        loop = LoopConfig(period=cfg.dt, max_time=(n_frames - 0.5) * cfg.dt, grasp=False)
         scene.set_q(q0)
         arm = KinematicArm(scene, cfg.dt)
-        fps, scene.camera.fps = scene.camera.fps, 1.0 / cfg.dt  # a frame every period
-        scene.camera.set_network_view(cr, self.crop_only)
-        loop = LoopConfig(period=cfg.dt, max_time=(n_frames - 0.5) * cfg.dt, grasp=False)
+        fps = scene.camera.fps
         try:
-            with LoopRunner(arm, arm, scene.camera, self.policy, config=loop, clock=lambda: scene.time,
+            scene.camera.fps = 1.0 / cfg.dt  # a frame every period
+            scene.camera.set_network_view(cr, self.crop_only)
+            camera = _BeforeRead(scene.camera, before_frame)
+            with LoopRunner(arm, arm, camera, self.policy, config=loop, clock=lambda: scene.time,
                             on_frame=on_frame) as runner:
                 res = runner.run()
         finally:
             scene.camera.fps = fps
+        if st["error"] is not None:
+            raise RuntimeError(f"closed-loop collection failed: {res.reason}") from st["error"]
         if res.status == "error":
-            raise RuntimeError(f"closed loop failed: {res.reason}")
+            raise RuntimeError(f"closed-loop collection failed: {res.reason}")
         if st["pending"] is not None:
             sample(*st["pending"])
-        status = "" if st["cmd"] is None else str(st["cmd"].status)
-        end = "collision" if arm.collided else (status if status not in ("tracking", "") else "timeout")
         self.stats["trajectories"] += 1
         self.stats["frames"] += st["f"]
         self.stats["records"] += len(out)
+        end = _end_label(res, arm.collided and st["f"] < n_frames, st["cmd"])
         self.stats["ends"][end] = self.stats["ends"].get(end, 0) + 1
         return out
+
+
+class _BeforeRead:
+    """A camera whose ``read()`` first calls ``before()`` (the scene's change before the next frame)."""
+
+    def __init__(self, inner, before):
+        self.inner, self.before = inner, before
+
+    def read(self):
+        self.before()
+        return self.inner.read()
+
+
+def _end_label(res, collided: bool, cmd) -> str:
+    """How a trajectory ended, for the collection's stats: ``collision`` (a command into collision before
+    the last frame), the last command's status when it is not ``tracking`` (``converged``, ``stopped``,
+    ``no_target``), the loop's own stop (``stopped``), else ``timeout``."""
+    if collided:
+        return "collision"
+    status = "" if cmd is None else str(cmd.status)
+    if status not in ("tracking", ""):
+        return status
+    return "stopped" if res.status == "stopped" else "timeout"
 
 
 def collect(

@@ -170,8 +170,8 @@ class Evaluator:
         given, is an object whose ``wrap(episode)`` returns the ``Episode`` the loop runs on (the interfaces
         it wants to replace, e.g. ``lyrn_train.faults``' injected faults) and whose ``result(res, episode)``
         returns a dict stored as ``TrajectoryResult.perturbation``."""
-        from lyrn_runtime.loop import LoopConfig, LoopRunner
-        from lyrn_runtime.run import sim_judge, sim_reach_probe
+        from lyrn_runtime.loop import LoopConfig
+        from lyrn_runtime.sim.episode import sim_runner
         from lyrn_runtime.sim.rtde import connect_sim
 
         if self._scene_used:  # a fresh simulator: no state carried over from the trajectories before
@@ -233,19 +233,8 @@ class Evaluator:
         if perturb is not None:
             ep = perturb.wrap(ep)
         t0 = time.monotonic()
-        with LoopRunner(
-            ep.control,
-            ep.receive,
-            ep.camera,
-            ep.policy,
-            gripper=ep.gripper,
-            config=ep.config,
-            clock=lambda: scene.time,
-            on_frame=record,
-            judge=ep.judge if ep.judge is not None else sim_judge(scene, table),
-            tcp=tcp,
-            on_reach_end=sim_reach_probe(scene, tcp),
-        ) as runner:
+        with sim_runner(scene, ep.control, ep.receive, ep.policy, ep.config, camera=ep.camera,
+                        gripper=ep.gripper, on_frame=record, judge=ep.judge) as runner:
             res = runner.run()
         j = res.judge or {}
         return TrajectoryResult(

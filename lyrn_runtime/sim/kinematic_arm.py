@@ -5,10 +5,10 @@
 (``speedJ``, ``speedStop``, ``initPeriod``, ``waitPeriod``, ``setWatchdog``, ``kickWatchdog``;
 ``getActualQ``, ``getTimestamp``), so closed-loop collection (``lyrn_train.dagger``) runs the same loop as
 the evaluation on the physics twins of ``lyrn_runtime.sim.rtde``. Time is ``periods * period`` s from the
-construction (set on ``scene.time``, the scene camera's clock), not a running sum, so a camera at
-``1 / period`` fps serves a new frame on every period. A command whose next state puts the arm in
-collision (``scene.in_collision``) is refused like a protective stop: ``speedJ`` returns False, the arm
-stays where it was, ``collided`` is set, and every later ``speedJ`` is refused too.
+construction (set on ``scene.time``, the scene camera's clock, whose cached frame is dropped), not a running
+sum, so a camera at ``1 / period`` fps serves a new frame on every period. A command whose next state puts
+the arm in collision (``scene.in_collision``) is refused like a protective stop: ``speedJ`` returns False,
+the arm stays where it was, ``collided`` is set, and every later ``speedJ`` is refused too.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ class KinematicArm:
         self.periods = 0
         self.collided = False
         scene.time = 0.0
+        scene.camera.reset()  # a frame cached at a later time would be served (then stale) otherwise
 
     # control
     def speedJ(self, qd, acceleration: float = 0.5, time: float = 0.0) -> bool:

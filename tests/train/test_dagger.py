@@ -267,3 +267,101 @@ def test_cli_profile_and_overrides_reach_the_manifest(tiny_model, tmp_path):
     c = json.loads((tmp_path / "d" / "manifest.json").read_text())["config"]
     assert c["profile"] == "robust" and c["empty_fraction"] == 1.0 and c["lookalike_prob"] == 0.0
     assert c["ioc_view"] == "render" and c["scene"]["noise_textures"] is True
+
+
+def _reference_trajectory(s: DaggerSampler, q0, cr, move):
+    """The collection loop written out by hand (the rule of the module doc): frame f at q_f, the move at
+    the start of the first frame at or after its time after a frame that followed a mug, q_{f+1} = q_f +
+    dt qd unless that collides; returns the recorded (q, goal of instance 0, ioc) and the end."""
+    from lyrn_runtime.preprocess import preprocess
+    from lyrn_train.evaluator import majority_owner
+    from lyrn_train.protocols import free_spot
+
+    cfg = s.cfg
+    s.policy.reset()
+    goals, ioc, owner = s._labels(cr)
+    q, q_last, k, out = np.array(q0, float), None, None, []
+    n = int(round(cfg.max_time / cfg.dt))
+    for f in range(n):
+        s.scene.set_q(q)
+        if move is not None and not move.get("done") and f * cfg.dt >= move["t"] and k is not None:
+            if free_spot(s.scene, k, move["rng"], cfg.move_distance) is not None:
+                move["done"] = True
+                goals, ioc, owner = s._labels(cr)
+        frame = s.scene.camera.network_frame(cr, True)
+        cmd = s.policy.step(frame, q, cfg.dt)
+        q_next = q + cfg.dt * np.asarray(cmd.qd, float)
+        final = f == n - 1 or cmd.status in ("converged", "stopped")
+        collided = not final and s._collides(q_next)
+        final = final or collided
+        moved = q_last is None or float(np.max(np.abs(q - q_last))) >= cfg.min_dq
+        k = majority_owner(cmd, owner)
+        if final or (f % cfg.record_every == 0 and moved):
+            out.append((q.copy(), goals[0].copy(), ioc.copy(), preprocess(frame, cr)))
+            q_last = q.copy()
+        if final:
+            return out, "collision" if collided else (cmd.status if cmd.status != "tracking" else "timeout")
+        q = q_next
+
+
+class _ConvergeAtPolicy(_ConstantPolicy):
+    """Follows every cell (the mug with most cells) at a constant command, converged at frame ``at``."""
+
+    def __init__(self, meta, qd, at):
+        super().__init__(meta, qd)
+        self.at, self.n = at, 0
+
+    def reset(self):
+        self.n = 0
+
+    def step(self, frame, q, dt):
+        from lyrn_runtime.policy import Command
+
+        S, self.n = self.meta.grid, self.n + 1
+        cells = np.stack(np.meshgrid(np.arange(S), np.arange(S), indexing="ij"), -1).reshape(-1, 2)
+        status = "converged" if self.n == self.at else "tracking"
+        return Command(qd=self.qd.copy() if status == "tracking" else np.zeros(6), clf=0.1, status=status,
+                       chosen=0, cells=cells, labels=np.zeros(len(cells), np.int64))
+
+
+@pytest.mark.parametrize("at", [7, 8, 1000])  # converged on the frame before the move (frame 7), on it, never
+def test_collection_equals_the_hand_written_loop(tiny_model, at):
+    """Records (joint angles, goals, IoC maps and images) and the end match the rule written out by hand,
+    with a move at 0.13 s: before it, on its frame and after it; a move due on the last frame never
+    happens, so the last state keeps the labels its image shows."""
+    from lyrn_runtime.policy import Policy
+    from lyrn_runtime.preprocess import CropResize
+
+    cfg = _cfg(tiny_model, scenes=1, mugs=(1, 1), max_time=0.4, record_every=3, move_prob=1.0,
+               move_time=(0.13, 0.13))
+    qd = np.array([0.2, -0.1, 0.1, 0.0, 0.3, -0.2])
+    s = DaggerSampler(cfg, policy=_ConvergeAtPolicy(Policy.load(tiny_model, threads=1).meta, qd, at))
+    try:
+        seed = scene_seed(cfg.seed, 0, PURPOSE_DAGGER)
+        rng = np.random.default_rng(seed)
+        n_mugs = int(rng.integers(cfg.mugs[0], cfg.mugs[1] + 1))
+        calib = s.scene.camera.calib
+        cr = CropResize(calib.crop, calib.image_size, s.preset.input_size)
+        from lyrn_train.scene_sampler import setup_scene
+
+        sc = setup_scene(s.scene, cfg, seed, n_mugs, cr, s.preset)
+        s._T_view = sc["T_view"]
+        home = s.scene.mug_poses()
+        from lyrn_runtime.kinematics import Q_HOME
+
+        q0 = Q_HOME + np.array([0.0, 0.1, -0.1, 0.0, 0.0, 0.0])
+        move_a = {"t": 0.13, "rng": np.random.default_rng(1)}
+        got = s.trajectory(q0, index=0, n_mugs=sc["n_mugs"], cr=cr, move=move_a, record=None)
+        for i, T in enumerate(home):
+            s.scene.move_mug(i, T)
+        move_b = {"t": 0.13, "rng": np.random.default_rng(1)}
+        want, end = _reference_trajectory(s, q0, cr, move_b)
+    finally:
+        s.scene.close()
+    assert len(got) == len(want) and s.stats["ends"] == {end: 1}
+    assert bool(move_a.get("done")) == bool(move_b.get("done")) == (at > 7)
+    for g, (q, goal, ioc, image) in zip(got, want, strict=True):
+        np.testing.assert_allclose(g["q"], q, atol=1e-6)
+        np.testing.assert_allclose(g["T_base_goal"][0], goal, atol=1e-6)
+        np.testing.assert_array_equal(g["ioc"], ioc)
+        np.testing.assert_array_equal(g["image"], image)
