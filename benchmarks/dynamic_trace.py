@@ -27,6 +27,7 @@ from lyrn_runtime.kinematics import forward_kinematics
 from lyrn_runtime.lyapunov import clf_control
 from lyrn_runtime.policy import recovery_phase
 from lyrn_train import closed_loop as cl
+from lyrn_train.shifts import SHIFTS, get_shift
 
 PNG_SCALE = 0.4  # of the calibrated camera size, for the strip
 
@@ -45,9 +46,11 @@ def _strip(panels: list[np.ndarray]) -> np.ndarray:
 @click.argument("model", type=click.Path(exists=True, dir_okay=False))
 @click.argument("index", type=int)
 @click.option("--protocol", type=click.Choice(sorted(cl.PROTOCOLS)), default="dynamic", show_default=True)
-@click.option("--shift", "shift_name", default=None, help="a shift of lyrn_train.shifts (its own scenes)")
+@click.option("--shift", "shift_name", type=click.Choice(sorted(SHIFTS)), default=None,
+              help="a shift of lyrn_train.shifts (its own scenes)")
 @click.option("--control", "control_kv", multiple=True, metavar="FIELD=VALUE")
-@click.option("--every", default=25, show_default=True, help="print every N-th frame (50 Hz)")
+@click.option("--every", type=click.IntRange(1), default=25, show_default=True,
+              help="print every N-th frame (50 Hz)")
 @click.option("--png", type=click.Path(dir_okay=False), default=None, help="write a strip of frames here")
 @click.option("--at", default="", help="comma-separated robot times (s) of the strip's frames")
 def main(model, index, protocol, shift_name, control_kv, every, png, at):
@@ -61,9 +64,10 @@ def main(model, index, protocol, shift_name, control_kv, every, png, at):
     control = cl.parse_control_overrides(control_kv) or None
     cfg = cl.PROTOCOLS[protocol]
     if shift_name is not None:
-        from lyrn_train.shifts import get_shift
-
-        cfg = get_shift(shift_name).protocol(cfg)
+        try:
+            cfg = get_shift(shift_name).protocol(cfg)
+        except ValueError as e:
+            raise click.UsageError(f"--shift: {e}") from None
     ev = cl.Evaluator(model, False, cfg, control=control)
     tcp = ev.policy.T_flange_tcp
     cal = ev.scene.camera.calib
@@ -92,7 +96,8 @@ def main(model, index, protocol, shift_name, control_kv, every, png, at):
             overlay(sc.camera.render(scale=PNG_SCALE), cmd, q, sc.time)
 
     r = ev.run(cl.trajectories(cfg)[index], on_frame=on_frame)
-    click.echo(f"trajectory {index} ({protocol}): success={r.success} status={r.status} "
+    where = protocol if shift_name is None else f"{protocol}, shift {shift_name}"
+    click.echo(f"trajectory {index} ({where}): success={r.success} status={r.status} "
                f"error={r.pos_error_m} m, {r.recoveries} recoveries")
     for row in rows[::every]:
         click.echo({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})

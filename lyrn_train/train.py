@@ -215,6 +215,8 @@ def train_cmd(out, resume, overwrite, no_augment, **opts):
             )
         try:
             cfg = TrainConfig(**{**ck["config"]["train"], **given, "out": out})
+        except ValueError as e:
+            raise click.UsageError(str(e)) from None
         except TypeError as e:  # a field this lyrn's TrainConfig lacks
             raise CheckpointError(
                 f"--resume: the training config in {last} (lyrn {ck.get('version', '?')}) does not fit this "
@@ -223,7 +225,10 @@ def train_cmd(out, resume, overwrite, no_augment, **opts):
     else:
         if "data" not in given:
             raise click.UsageError("--data is required (unless --resume)")
-        cfg = TrainConfig(**given, out=out)
+        try:
+            cfg = TrainConfig(**given, out=out)
+        except ValueError as e:
+            raise click.UsageError(str(e)) from None
     Path(out).mkdir(parents=True, exist_ok=True)
     if overwrite:
         for p in held:

@@ -33,6 +33,7 @@ class TrainConfig:
     # with weight lambda_distill (lyrn_train.loss, L_distill); None: no teacher.
     distill: str | None = None
     lambda_distill: float = LossConfig.lambda_distill
+    distill_sha256: str = ""  # the teacher file's sha256, pinned by the first run; a resume checks it
     ioc_head: str | None = None  # presets.IOC_HEADS: the IoC head to train (None: the preset's or init's)
     seed: int = 0
     threads: int = 2  # torch CPU threads

@@ -143,6 +143,20 @@ def set_train_mode(model, trainable: str) -> None:
         model.eval()
 
 
+def _teacher(cfg: TrainConfig, model, device):
+    """The frozen teacher of ``cfg.distill``, its file pinned by ``cfg.distill_sha256`` (set on the first
+    run, checked on a resume: a teacher that changed under a run is refused)."""
+    from lyrn_runtime.model_meta import file_sha256
+    from lyrn_train.checkpoints import CheckpointError
+
+    digest = file_sha256(cfg.distill)
+    if cfg.distill_sha256 and digest != cfg.distill_sha256:
+        raise CheckpointError(f"--distill {cfg.distill}: the teacher changed since the run began (sha256 "
+                              f"{digest[:12]}..., the run's {cfg.distill_sha256[:12]}...)")
+    cfg.distill_sha256 = digest
+    return load_teacher(cfg.distill, model).to(device)
+
+
 # ----------------------------------------------------------------------------- the run
 def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) -> list[dict]:
     """Train (or resume) to ``cfg.epochs`` or the time limit; returns this invocation's log rows."""
@@ -170,7 +184,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
     if cfg.init and str(cfg.init).endswith(".onnx") and not resume and cfg.trainable == "all":
         _recalibrate_from_data(model, train_ds, cfg, dist.device)  # a frozen model keeps the file's exactly
     step_fn = dist.wrap(TrainStep(model, cfg.autocast_dtype(dist.device)))
-    teacher = load_teacher(cfg.distill, model).to(dist.device) if cfg.distill else None
+    teacher = _teacher(cfg, model, dist.device) if cfg.distill else None
     rows = []
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.monotonic()

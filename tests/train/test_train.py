@@ -295,3 +295,25 @@ def test_distill_starts_at_zero_from_its_own_teacher_and_is_validated(tiny_data,
             "--distill", str(tmp_path / "nope.pt"), "--lambda-distill", "1"]
     r = CliRunner().invoke(train_cmd, args)
     assert r.exit_code == 2 and "nope.pt" in r.output
+
+
+def test_distill_teacher_is_pinned_across_a_resume_and_cli_errors_are_one_line(tiny_data, tmp_path):
+    import shutil
+
+    train(_cfg(tiny_data, tmp_path / "a", epochs=1), show_progress=False)
+    teacher = tmp_path / "teacher.pt"
+    shutil.copy(tmp_path / "a" / "last.pt", teacher)
+    run = tmp_path / "b"
+    train(_cfg(tiny_data, run, epochs=1, init=str(teacher), distill=str(teacher), lambda_distill=1.0),
+          show_progress=False)
+    pinned = torch.load(run / "last.pt", weights_only=True)["config"]["train"]["distill_sha256"]
+    from lyrn_runtime.model_meta import file_sha256
+
+    assert pinned == file_sha256(teacher)
+    train(_cfg(tiny_data, tmp_path / "c", epochs=1), show_progress=False)
+    shutil.copy(tmp_path / "c" / "last.pt", teacher)  # the teacher file changes under the run
+    r = CliRunner().invoke(train_cmd, ["--out", str(run), "--resume", "--epochs", "2"])
+    assert isinstance(r.exception, CheckpointError) and "teacher changed" in str(r.exception)
+    r = CliRunner().invoke(train_cmd, ["--data", str(tiny_data), "--out", str(tmp_path / "d"), "--preset",
+                                       "tiny", "--distill", str(teacher)])
+    assert r.exit_code == 2 and "go together" in r.output and "Traceback" not in r.output
