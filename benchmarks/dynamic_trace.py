@@ -78,7 +78,7 @@ def main(model, index, protocol, shift_name, control_kv, every, png, at):
     def on_frame(follow, cmd, k, q, t):
         sc = follow.scene
         row = {"t": round(sc.time, 2), "k": k, "status": cmd.status, "V_hat": cmd.clf,
-               "qd": float(np.abs(cmd.qd).max()), "clusters": cmd.clusters}
+               "qd": float(np.abs(cmd.qd).max()), "clusters": cmd.clusters, "cells": cmd.n_cells}
         if k is not None:
             goal = sc.mug_goals()[k]
             V, u = clf_control(q, goal, tcp=tcp)

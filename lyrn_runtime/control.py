@@ -3,8 +3,9 @@
 Per frame: ``u_hat`` (6,) rad/s (the chosen cluster's mean u) -> momentum
 ``u_bar_t = eta * u_bar_(t-1) + (1 - eta) * u_hat_t`` (paper, section V, eta = 0.6) -> gain ->
 per-joint velocity clamp ``|qd_i| <= qd_max_i`` -> per-joint acceleration clamp
-``|qd_i - qd_prev_i| <= qdd_max_i * dt``. Without a target the command decays to zero
-(``u_hat = 0`` through the momentum, then ``decay``). Every function returns a new array.
+``|qd_i - qd_prev_i| <= qdd_max_i * dt``. Without a target the command decays to zero by ``decay`` per
+step from the last command sent, and the momentum state by the same factor (``command``). Every function
+returns a new array.
 """
 
 from __future__ import annotations
@@ -112,12 +113,15 @@ class ControlConfig:
     # On by default with the dwell rule above: table3 (400) 96.2 -> 97.8 %, timeouts 15 -> 8; dynamic
     # 77.5 -> 87.5 %. progress_frames = 0 turns it off.
     # No motion without evidence: the followed cluster counts as a target only when it holds at least
-    # evidence_cells cells with IoC >= evidence_ioc, and motion starts only after confirm_frames consecutive
-    # frames with such a target (from rest or after losing it). Measured on the shipped model: the followed
+    # evidence_cells cells with IoC >= evidence_ioc, and an arm at rest (last command exactly zero) starts
+    # only after confirm_frames consecutive frames with such a target (a moving arm follows at once). Measured on the shipped model: the followed
     # cluster on simulator frames with mugs holds a median 9 cells above 0.9 (5th percentile 2); on frames
     # of the same scenes without mugs 0 (95th percentile 2) and on uniform-noise frames 0 (95th 1), while
     # 29 noise cells pass IoC > 0.6. With 3 cells and 5 frames (`lyrn evaluate frames`): noise 0 -> 100 %
     # no_target, mug-less frames 55.0 -> 91.6 %. evidence_cells = 0 and confirm_frames = 1: the paper's rule.
+    # confirm_frames = 15 (0.3 s) on the shipped model's table3 `empty` shift (80): the same 4 failures, whose
+    # phantoms (1-6 cells: a clutter object under the gripper, an object that rolled) persist while the arm
+    # is at rest and vanish once it moves, so the default stays 1.
     evidence_cells: int = 0  # cells
     evidence_ioc: float = 0.9
     confirm_frames: int = 1  # frames
