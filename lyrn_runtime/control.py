@@ -115,7 +115,8 @@ class ControlConfig:
     # No motion without evidence: the followed cluster counts as a target only when it holds at least
     # evidence_cells cells with IoC >= evidence_ioc, and an arm at rest (last command exactly zero) starts
     # only after confirm_frames consecutive frames with such a target (a moving arm follows at once).
-    # Measured on edge-dagger4: the followed cluster on simulator frames with mugs holds a median 9 cells above 0.9 (5th percentile 2); on frames
+    # Measured on edge-dagger4: the followed cluster on simulator frames
+    # with mugs holds a median 9 cells above 0.9 (5th percentile 2); on frames
     # of the same scenes without mugs 0 (95th percentile 2) and on uniform-noise frames 0 (95th 1), while
     # 29 noise cells pass IoC > 0.6. With 3 cells and 5 frames (`lyrn evaluate frames`): noise 0 -> 100 %
     # no_target, mug-less frames 55.0 -> 91.6 %. evidence_cells = 0 and confirm_frames = 1: the paper's rule.
