@@ -194,18 +194,39 @@ def test_inspect_writes_a_picture(dataset, tmp_path):
     assert r.exit_code == 1 and "out of range" in r.output
 
 
-#: sha1 of CFG's arrays (keys in sorted order, shards concatenated) and CFG's config digest: the options
-#: that are off by default (empty scenes, look-alikes, camera perturbation, textures, image degradation)
-#: leave the default generator's output and its digest as they are
-GOLDEN = ("cca2be138905ae8ab5582e7b2617e93c4b65e737", "810834eb78977105")
+#: CFG's output (shards concatenated) and its config digest: the integer arrays by sha1, the images and
+#: float arrays by mean and standard deviation (NaN as 0). The options that are off by default (empty
+#: scenes, look-alikes, camera perturbation, textures, image degradation) leave the default generator's
+#: output and its digest as they are; any change of what is drawn or rendered moves these. Means, not
+#: bytes: numpy and OpenCV take other SIMD paths on CPUs with and without AVX-512, which move floats by an
+#: ulp and a resized pixel by a grey level (the bytes' hash differed between two CI machines).
+GOLDEN_DIGEST = "810834eb78977105"
+GOLDEN = {
+    "JtQJ": (0.6165516858726848, 1.178424174275877),
+    "T_base_goal": (-0.013300606817074368, 0.4319724529829522),
+    "V": (0.022523196357887562, 0.035180246898579334),
+    "followed": "81a9ee00c51ee8fc76238b9c9ea5ad7d66d4af05",
+    "image": (73.28679606119792, 39.114658654007734),
+    "ioc": (0.10581043048414358, 0.25525613276255665),
+    "n_instances": "eb7b477eb86bf4f41c762832c2b8a476db3f0fd6",
+    "owner": "da1013072c929c4ebf863df02cf742a3168c04e0",
+    "q": (-0.25307083651423457, 1.568115906820596),
+    "scene_id": "1f1ad2868ec06652dbefb10e808ea3086aea082e",
+    "split": "4e00f057017b9b751b7a280f0f8eb8be22260484",
+    "u": (-0.015002961348277161, 0.31614892824864077),
+}
 
 
-def test_default_output_is_bit_identical_to_the_golden_hash(dataset):
+def test_default_output_matches_the_golden_record(dataset):
     import hashlib
 
     m, a = _load_all(dataset)
-    h = hashlib.sha1()
-    for k in sorted(a):
-        h.update(k.encode())
-        h.update(np.ascontiguousarray(a[k]).tobytes())
-    assert (h.hexdigest(), m["config_digest"]) == GOLDEN
+    assert m["config_digest"] == GOLDEN_DIGEST and sorted(a) == sorted(GOLDEN)
+    for k, want in GOLDEN.items():
+        x = a[k]
+        if isinstance(want, str):
+            assert hashlib.sha1(np.ascontiguousarray(x).tobytes()).hexdigest() == want, k
+        else:
+            f = np.nan_to_num(x.astype(np.float64), nan=0.0)
+            tol = 0.02 if k == "image" else 1e-6  # grey levels; label units (float32 storage)
+            assert abs(f.mean() - want[0]) <= tol and abs(f.std() - want[1]) <= tol, (k, f.mean(), f.std())
