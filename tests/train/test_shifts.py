@@ -223,6 +223,12 @@ def test_no_motion_judge():
     res.trace_status[-1] = "tracking"
     assert judge_no_motion(res, still)["failures"] == ["target_reported"]
     assert judge_no_motion(res, still, NoMotionConfig(grace=0.35))["success"]
+    # the longest stretch of target frames counts from the start, grace included
+    res.trace_t, res.trace_status = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5], [
+        "tracking", "tracking", "no_target", "tracking", "tracking", "tracking"]
+    assert judge_no_motion(res, still)["longest_target_run"] == 3
+    res.trace_status = ["no_target"] * 6
+    assert judge_no_motion(res, still)["longest_target_run"] == 0
 
 
 def test_cli_rejects_a_shift_the_protocol_does_not_take(tmp_path):
