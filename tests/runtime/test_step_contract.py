@@ -229,3 +229,27 @@ def test_invalid_metadata_is_refused(const_model, key, value, match):
     props[key] = value
     with pytest.raises(PolicyLoadError, match=match):
         Policy.load(const_model(ioc, V, u, props=props), threads=1)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(st.tuples(st.integers(0, 3), st.floats(-3.0, 3.0), st.sampled_from([Q, Q + 0.02, Q - 0.05])),
+             min_size=1, max_size=60),
+    st.integers(1, 6), st.sampled_from([0, 2]), st.floats(0.0, 0.95), st.sampled_from([0, 5]),
+)
+def test_without_a_target_no_joint_speeds_up_under_any_settings(stream, confirm, evidence, eta, stall):
+    """Whatever the momentum, the confirmation, the evidence rule and the lift recovery (a short stall
+    window that fires on a still q): a ``no_target`` command is never faster than the last one on any joint,
+    never reverses it, and the stream keeps the contract."""
+    pol, sess = fake_policy(confirm_frames=confirm, evidence_cells=evidence, evidence_ioc=0.5, eta=eta,
+                            stall_frames=stall, progress_frames=0)
+    cmds, prev = [], np.zeros(6)
+    for n, scale, q in stream:
+        sess.out = grids(scale, False, n)  # n = 0: no cell, no target
+        c = pol.step(FRAME, q, 0.02)
+        if c.status == Status.NO_TARGET:
+            assert np.all(np.abs(c.qd) <= np.abs(prev) + 1e-12), (c.qd, prev)
+            assert np.all(c.qd * prev >= 0.0)
+        cmds.append(c)
+        prev = np.asarray(c.qd, float)
+    check_contract(cmds, pol.control)
