@@ -67,3 +67,17 @@ def test_period_is_validated(scene):
 
     with pytest.raises(ValueError, match="period"):
         KinematicArm(scene, 0.0)
+
+
+def test_the_clock_restarts_with_a_fresh_camera_frame(scene):
+    """A frame cached at a later time is dropped: the first read after construction is stamped 0 s."""
+    from lyrn_runtime.sim.kinematic_arm import KinematicArm
+
+    scene.time = 5.0
+    _, t_old = scene.camera.read()
+    assert t_old == 5.0
+    arm = KinematicArm(scene, 0.02)
+    _, t = scene.camera.read()
+    assert t == 0.0 and arm.getTimestamp() == 0.0
+    arm.waitPeriod(arm.initPeriod())
+    assert scene.camera.read()[1] == 0.02
