@@ -118,6 +118,9 @@ def test_bad_config_and_corrupt_model_give_clear_errors(tmp_path):
         DaggerConfig(model="m.onnx", preset="edge", record_every=0)
     with pytest.raises(ValueError, match="unknown preset"):
         DaggerConfig(model="m.onnx", preset="huge")
+    for dt, max_time in ((0.15, 10.0), (0.02, 4000.0), (0.02, 0.01)):  # outside the closed loop's bounds
+        with pytest.raises(ValueError, match="dt <= 0.1 s"):
+            DaggerConfig(model="m.onnx", preset="edge", dt=dt, max_time=max_time)
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not a model")
     r = CliRunner().invoke(dagger_cmd, ["--model", str(bad), "--out", str(tmp_path / "d")])
