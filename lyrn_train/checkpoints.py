@@ -124,12 +124,7 @@ def build_model(cfg: TrainConfig) -> LyrnNet:
         preset = replace(preset, ioc_head=cfg.ioc_head)
     model = LyrnNet(preset)
     if cfg.init and str(cfg.init).endswith(".onnx"):
-        from lyrn_train.onnx_import import OnnxImportError, model_from_onnx
-
-        try:
-            imported = model_from_onnx(cfg.init)
-        except OnnxImportError as e:
-            raise CheckpointError(str(e)) from None
+        imported = _import_onnx(cfg.init)
         if _body(imported.preset.to_dict()) != _body(model.preset.to_dict()):
             raise CheckpointError(
                 f"--init {cfg.init} holds a {imported.preset.name!r} model, not {cfg.preset!r}"
@@ -167,15 +162,7 @@ def load_teacher(path: str | os.PathLike, model: LyrnNet) -> LyrnNet:
     """The frozen teacher of ``TrainConfig.distill`` (a checkpoint, or an exported .onnx): eval mode, no
     gradients, of ``model``'s input size and grid (its IoC head may differ); a ``CheckpointError`` names
     the file otherwise."""
-    if str(path).endswith(".onnx"):
-        from lyrn_train.onnx_import import OnnxImportError, model_from_onnx
-
-        try:
-            teacher = model_from_onnx(path)
-        except OnnxImportError as e:
-            raise CheckpointError(str(e)) from None
-    else:
-        teacher = load_model(path)[0]
+    teacher = _import_onnx(path) if str(path).endswith(".onnx") else load_model(path)[0]
     if _body(teacher.preset.to_dict()) != _body(model.preset.to_dict()):
         raise CheckpointError(f"--distill {path} holds a {teacher.preset.name!r} model whose preset differs "
                               f"from the trained one ({teacher.preset.to_dict()} against "
@@ -183,6 +170,16 @@ def load_teacher(path: str | os.PathLike, model: LyrnNet) -> LyrnNet:
     for p in teacher.parameters():
         p.requires_grad_(False)
     return teacher.eval()
+
+
+def _import_onnx(path) -> LyrnNet:
+    """The network of an exported model (``onnx_import.model_from_onnx``); a ``CheckpointError`` otherwise."""
+    from lyrn_train.onnx_import import OnnxImportError, model_from_onnx
+
+    try:
+        return model_from_onnx(path)
+    except OnnxImportError as e:
+        raise CheckpointError(str(e)) from None
 
 
 def _body(preset: dict) -> dict:

@@ -29,8 +29,10 @@ import click
 import numpy as np
 import torch
 
+from lyrn_runtime.model_meta import file_sha256
 from lyrn_train.checkpoints import (
     RESUME_KEYS,
+    CheckpointError,
     build_model,
     load_teacher,
     load_weights,
@@ -146,9 +148,6 @@ def set_train_mode(model, trainable: str) -> None:
 def _teacher(cfg: TrainConfig, model, device):
     """The frozen teacher of ``cfg.distill``, its file pinned by ``cfg.distill_sha256`` (set on the first
     run, checked on a resume: a teacher that changed under a run is refused)."""
-    from lyrn_runtime.model_meta import file_sha256
-    from lyrn_train.checkpoints import CheckpointError
-
     digest = file_sha256(cfg.distill)
     if cfg.distill_sha256 and digest != cfg.distill_sha256:
         raise CheckpointError(f"--distill {cfg.distill}: the teacher changed since the run began (sha256 "
