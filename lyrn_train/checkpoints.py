@@ -188,10 +188,12 @@ def _body(preset: dict) -> dict:
 
 
 def _transplant(model: LyrnNet, state: dict, source) -> None:
-    """Every weight of ``state`` but the IoC branch's into ``model`` (whose IoC head is of another kind)."""
-    body = {k: v for k, v in state.items() if not k.startswith("ioc_branch.")}
+    """Every weight of ``state`` but the IoC head's (branch and tower) into ``model`` (whose IoC head is
+    of another kind)."""
+    head = ("ioc_branch.", "ioc_tower.")
+    body = {k: v for k, v in state.items() if not k.startswith(head)}
     missing, unexpected = model.load_state_dict(body, strict=False)
-    missing = [k for k in missing if not k.startswith("ioc_branch.")]
+    missing = [k for k in missing if not k.startswith(head)]
     if missing or unexpected:
         raise CheckpointError(f"--init {source}: weights do not fit (missing {missing[:4]}, unexpected "
                               f"{unexpected[:4]})")

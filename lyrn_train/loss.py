@@ -104,18 +104,24 @@ class TrainStep(nn.Module):
     shipped edge model at d = 3 mrad the finite difference is off by 60 % of its size with the whole
     forward in bfloat16 and by 0.9 % with the image path only (``benchmarks/precision_check.py``)."""
 
-    def __init__(self, model, autocast_dtype: torch.dtype | None = None):
+    def __init__(self, model, autocast_dtype: torch.dtype | None = None, ioc_only: bool = False):
         super().__init__()
         self.model = model
         self.autocast_dtype = autocast_dtype
+        self.ioc_only = ioc_only  # an IoC-only fine-tune: only ``{"ioc"}``, where the head allows it
 
     def forward(self, image, q, delta: float | None = None, cells: torch.Tensor | None = None) -> dict:
+        if self.ioc_only:
+            ioc = self.model.ioc_only(image)
+            if ioc is not None:
+                return {"ioc": ioc}
         if self.autocast_dtype is None:
-            emb = self.model.embed(self.model.features(image))  # (B, H, S, S)
+            emb, ioc_t = self.model.image_path(image)  # (B, H, S, S), (B, S, S) or None
         else:
             with torch.autocast(image.device.type, dtype=self.autocast_dtype):
-                emb = self.model.embed(self.model.features(image)).float()
-        ioc, V, u = self.model.head_embedded(emb, q)
+                emb, ioc_t = self.model.image_path(image)
+            emb, ioc_t = emb.float(), None if ioc_t is None else ioc_t.float()
+        ioc, V, u = self.model.head_embedded(emb, q, ioc=ioc_t)
         out = {"ioc": ioc, "V": V, "u": u}
         if delta is not None:
             out["V_perturbed"] = siamese_values(self.model, emb, q, delta, cells)
@@ -141,18 +147,20 @@ def reg_terms(
     hardneg_margin: float = LossConfig.hardneg_margin,
 ) -> dict:
     """Unweighted per-term means of eq. 4 and of the hard-negative term (tensors); ``counts`` (2,)
-    divide the sums (default: this batch's ``cell_counts``)."""
-    obj = (batch["ioc"] > 0).to(out["V"].dtype)  # (B, S, S)
+    divide the sums (default: this batch's ``cell_counts``). An ``out`` without ``V`` (an IoC-only
+    ``TrainStep``) gives the IoC terms only."""
+    obj = (batch["ioc"] > 0).to(out["ioc"].dtype)  # (B, S, S)
     noobj = 1.0 - obj
     n_obj, n_noobj = (cell_counts(batch) if counts is None else counts).to(obj.dtype).clamp(min=1.0)
     c_err = (batch["ioc"] - out["ioc"]).abs()
-    return {
-        "V": (obj * (batch["V_cell"] - out["V"]).abs()).sum() / n_obj,
-        "u": (obj[..., None] * (batch["u_cell"] - out["u"]).abs()).sum() / (6.0 * n_obj),
-        "obj": (obj * c_err).sum() / n_obj,
-        "noobj": (noobj * c_err).sum() / n_noobj,
-        "hardneg": (noobj * (out["ioc"] - hardneg_margin).clamp(min=0.0)).sum() / n_obj,
-    }
+    terms = {}
+    if "V" in out:
+        terms["V"] = (obj * (batch["V_cell"] - out["V"]).abs()).sum() / n_obj
+        terms["u"] = (obj[..., None] * (batch["u_cell"] - out["u"]).abs()).sum() / (6.0 * n_obj)
+    terms["obj"] = (obj * c_err).sum() / n_obj
+    terms["noobj"] = (noobj * c_err).sum() / n_noobj
+    terms["hardneg"] = (noobj * (out["ioc"] - hardneg_margin).clamp(min=0.0)).sum() / n_obj
+    return terms
 
 
 def diff_term(out: dict, batch: dict, delta: float, counts: torch.Tensor | None = None) -> torch.Tensor:
@@ -187,12 +195,9 @@ def lyrn_loss(
     comes from ``TrainStep``; ``V_perturbed`` (and ``delta``) are needed only when ``cfg.lambda_diff > 0``,
     ``teacher`` (``distill_terms``) only when ``cfg.lambda_distill > 0``. ``counts``: see ``reg_terms``."""
     t = reg_terms(out, batch, counts, cfg.hardneg_margin)
-    reg = (
-        cfg.lambda_V * t["V"]
-        + cfg.lambda_u * t["u"]
-        + cfg.lambda_obj * t["obj"]
-        + cfg.lambda_noobj * t["noobj"]
-    )
+    reg = cfg.lambda_obj * t["obj"] + cfg.lambda_noobj * t["noobj"]
+    if "V" in t:  # the paper's order of the sum
+        reg = cfg.lambda_V * t["V"] + cfg.lambda_u * t["u"] + cfg.lambda_obj * t["obj"] + cfg.lambda_noobj * t["noobj"]
     if cfg.lambda_hardneg > 0:
         reg = reg + cfg.lambda_hardneg * t["hardneg"]
     if cfg.lambda_distill > 0:

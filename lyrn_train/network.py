@@ -84,12 +84,17 @@ class ResNet18(nn.Module):
         self.layer3 = _layer(w[1], w[2], 2)
         self.layer4 = _layer(w[2], w[3], 2)
 
-    def forward(self, x):  # (B, 3, S_in, S_in) normalised
-        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
-        c3 = self.layer2(self.layer1(x))  # (B, w1, S_in/8, S_in/8)
+    def stem(self, x):  # (B, 3, S_in, S_in) normalised -> conv2 (B, w0, S_in/4, S_in/4)
+        return self.layer1(self.maxpool(F.relu(self.bn1(self.conv1(x)))))
+
+    def pyramid(self, c2):  # conv2 -> conv3..conv5
+        c3 = self.layer2(c2)  # (B, w1, S_in/8, S_in/8)
         c4 = self.layer3(c3)  # (B, w2, S_in/16, S_in/16)
         c5 = self.layer4(c4)  # (B, w3, S_in/32, S_in/32)
         return c3, c4, c5
+
+    def forward(self, x):  # (B, 3, S_in, S_in) normalised
+        return self.pyramid(self.stem(x))
 
 
 # ----------------------------------------------------------------------------- FPN
@@ -123,6 +128,24 @@ class FPN(nn.Module):
         s = self.out_stride
         x = _to_grid(p3, 8, s) + _to_grid(p4, 16, s) + _to_grid(p5, 32, s)  # (B, C, S, S)
         return self.fuse(x)
+
+
+class IocTower(nn.Module):
+    """The ``tower`` IoC head's own image features (``Preset.ioc_tower_widths``): ResNet layers 2-4 on the
+    shared stem's conv2 output, an FPN to the grid. (B, w0, S_in/4, S_in/4) -> (B, C_t, S, S)."""
+
+    def __init__(self, c_in: int, widths: tuple, out_stride: int):
+        super().__init__()
+        a, b, c, channels = widths
+        self.layer2 = _layer(c_in, a, 2)
+        self.layer3 = _layer(a, b, 2)
+        self.layer4 = _layer(b, c, 2)
+        self.fpn = FPN((a, b, c), channels, out_stride)
+
+    def forward(self, c2):
+        c3 = self.layer2(c2)
+        c4 = self.layer3(c3)
+        return self.fpn(c3, c4, self.layer4(c4))
 
 
 # ----------------------------------------------------------------------------- the network
@@ -159,7 +182,12 @@ class LyrnNet(nn.Module):
             self.register_buffer("coords", cell_coords(S), persistent=False)
             self.embed_coord = nn.Conv2d(2, H, 1, bias=False)
         self.trunk = nn.Sequential(nn.Conv2d(H, H, 1), nn.ReLU(inplace=True))
-        if preset.ioc_head == "conv":  # on the embedding (before the joint angles), see Preset.ioc_head
+        if preset.ioc_head == "tower":  # image features of its own on the shared stem, see Preset.ioc_head
+            self.ioc_tower = IocTower(int(preset.widths[0]), preset.ioc_tower_widths, preset.stride)
+            c_t = preset.ioc_tower_widths[3]
+            self.ioc_branch = nn.Sequential(nn.Conv2d(c_t, H // 2, 3, 1, 1), nn.ReLU(inplace=True),
+                                            nn.Conv2d(H // 2, 1, 1))
+        elif preset.ioc_head == "conv":  # on the embedding (before the joint angles), see Preset.ioc_head
             self.ioc_branch = nn.Sequential(nn.Conv2d(H, H // 2, 3, 1, 1), nn.ReLU(inplace=True),
                                             nn.Conv2d(H // 2, 1, 1))
         else:
@@ -171,6 +199,35 @@ class LyrnNet(nn.Module):
         x = (image - self.mean) / self.std
         return self.fpn(*self.backbone(x))
 
+    def image_path(self, image: torch.Tensor):
+        """(B, 3, S_in, S_in) RGB in [0, 1] -> (the embedding (B, H, S, S), the ``tower`` head's IoC
+        (B, S, S) in (0, 1), or None for the heads that read the embedding): everything that does not
+        depend on the joint angles."""
+        x = (image - self.mean) / self.std
+        c2 = self.backbone.stem(x)
+        emb = self.embed(self.fpn(*self.backbone.pyramid(c2)))
+        if self.preset.ioc_head != "tower":
+            return emb, None
+        return emb, self.tower_ioc(c2)
+
+    def tower_ioc(self, c2: torch.Tensor) -> torch.Tensor:
+        """The ``tower`` head: the stem's conv2 output (B, w0, S_in/4, S_in/4) -> IoC (B, S, S) in (0, 1)."""
+        return torch.sigmoid(self.ioc_branch(self.ioc_tower(c2)))[:, 0]
+
+    def ioc_only(self, image: torch.Tensor) -> torch.Tensor | None:
+        """The IoC (B, S, S) of a ``conv`` or ``tower`` head, with the weights it does not own run without
+        gradients (an IoC-only fine-tune); None for the ``linear`` head, which reads the joint angles."""
+        if self.preset.ioc_head == "linear":
+            return None
+        x = (image - self.mean) / self.std
+        if self.preset.ioc_head == "tower":
+            with torch.no_grad():
+                c2 = self.backbone.stem(x)
+            return self.tower_ioc(c2)
+        with torch.no_grad():
+            emb = self.embed(self.fpn(*self.backbone(x)))
+        return torch.sigmoid(self.ioc_branch(emb))[:, 0]
+
     def embed(self, feats: torch.Tensor) -> torch.Tensor:
         """The joint-independent part of the first head layer: (B, C, S, S) -> (B, H, S, S)."""
         e = self.embed_feat(feats)
@@ -178,9 +235,11 @@ class LyrnNet(nn.Module):
             e = e + self.embed_coord(self.coords)  # (1, H, S, S) broadcast over the batch
         return e
 
-    def head_embedded(self, emb: torch.Tensor, q: torch.Tensor, with_u: bool = True):
+    def head_embedded(self, emb: torch.Tensor, q: torch.Tensor, with_u: bool = True,
+                      ioc: torch.Tensor | None = None):
         """(B, H, S, S), (B, 6) rad -> ioc (B, S, S) in (0, 1), V (B, S, S), u (B, S, S, 6).
-        ``with_u=False`` (V-only passes, the Siamese branch) may return u as None."""
+        ``with_u=False`` (V-only passes, the Siamese branch) may return u as None. ``ioc``: the
+        ``tower`` head's score from ``image_path``, returned as is (None with that head: ioc is None)."""
         if self.preset.kinematic_head:
             feats, M = kinematic_features(q, with_pinv=with_u)  # (B, 24), (B, 6, 6) or None
             e_q = self.embed_kin(feats)
@@ -188,8 +247,9 @@ class LyrnNet(nn.Module):
             e_q = self.embed_q(encode_q(q))
         x = F.relu(emb + e_q[:, :, None, None])  # tiled q: (B, H, 1, 1) broadcast
         x = self.trunk(x)  # (B, H, S, S)
-        ioc_in = emb if self.preset.ioc_head == "conv" else x
-        ioc = torch.sigmoid(self.ioc_branch(ioc_in))[:, 0]  # (B, S, S)
+        if self.preset.ioc_head != "tower":
+            ioc_in = emb if self.preset.ioc_head == "conv" else x
+            ioc = torch.sigmoid(self.ioc_branch(ioc_in))[:, 0]  # (B, S, S)
         reg = self.reg_branch(x).permute(0, 2, 3, 1)  # (B, S, S, 7)
         if not self.preset.kinematic_head:
             return ioc, reg[..., 0], reg[..., 1:]
@@ -200,11 +260,12 @@ class LyrnNet(nn.Module):
         return ioc, reg[..., 0], u
 
     def head(self, feats: torch.Tensor, q: torch.Tensor):
-        """(B, C, S, S), (B, 6) -> (ioc, V, u), see ``head_embedded``."""
+        """(B, C, S, S), (B, 6) -> (ioc, V, u), see ``head_embedded`` (ioc None with the ``tower`` head)."""
         return self.head_embedded(self.embed(feats), q)
 
     def forward(self, image: torch.Tensor, q: torch.Tensor):
-        return self.head(self.features(image), q)
+        emb, ioc = self.image_path(image)
+        return self.head_embedded(emb, q, ioc=ioc)
 
 
 # ----------------------------------------------------------------------------- weights and checkpoints

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-IOC_HEADS = ("linear", "conv")  # Preset.ioc_head
+IOC_HEADS = ("linear", "conv", "tower")  # Preset.ioc_head
 #: the exported model's metadata key of a non-linear IoC head; absent: linear (every earlier model)
 IOC_HEAD_KEY = "lyrn.ioc_head"
 
@@ -41,6 +41,10 @@ class Preset:
     #: convolution (each cell sees its neighbours: a handle, a rim) with ``head_hidden / 2`` channels,
     #: ReLU, 1x1. With ``--trainable ioc`` it learns presence on a frozen model whose V and u stay as
     #: they are; a linear read-out of the trunk could not learn absence (docs/experiments.md, ioc1).
+    #: ``tower``: the same 3x3 head on image features of its own: ResNet layers 2-4 at half the backbone's
+    #: widths and an FPN of half its channels (``ioc_tower_widths``) on the shared stem (conv1 and
+    #: layer1), so presence and look-alikes are learnt by weights that V and u do not depend on
+    #: (a frozen trunk's embedding does not separate look-alikes, docs/experiments.md, iocconv2).
     ioc_head: str = "linear"
 
     def __post_init__(self):
@@ -55,6 +59,12 @@ class Preset:
     @property
     def stride(self) -> int:
         return self.input_size // self.grid
+
+    @property
+    def ioc_tower_widths(self) -> tuple:
+        """(layer2, layer3, layer4, FPN channels) of the ``tower`` IoC head: half the backbone's."""
+        w = tuple(int(v) for v in self.widths)
+        return (max(w[1] // 2, 1), max(w[2] // 2, 1), max(w[3] // 2, 1), max(self.fpn_channels // 2, 1))
 
     def to_dict(self) -> dict:
         """The fields; ``ioc_head`` only when it is not ``linear`` (the dict of every earlier preset)."""

@@ -11,8 +11,8 @@ from lyrn_train.loss import LossConfig
 from lyrn_train.presets import IOC_HEADS, get_preset
 
 PRECISIONS = ("auto", "fp32", "bf16")
-#: ``TrainConfig.trainable``: every weight, or only the IoC branch (``LyrnNet.ioc_branch``, a 1x1 conv on the
-#: shared trunk) with the rest frozen in eval mode, so that V and u stay the init's exactly
+#: ``TrainConfig.trainable``: every weight, or only the IoC head (``LyrnNet.ioc_branch``, and ``ioc_tower``
+#: where the preset has one) with the rest frozen in eval mode, so that V and u stay the init's exactly
 TRAINABLE = ("all", "ioc")
 
 

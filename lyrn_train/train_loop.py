@@ -123,11 +123,17 @@ def _recalibrate_from_data(model, ds: LyrnDataset, cfg: TrainConfig, device) -> 
 def trainable_parameters(model, trainable: str) -> list:
     """The parameters ``trainable`` (``train_config.TRAINABLE``) names; the others get
     ``requires_grad = False``."""
-    keep = list(model.parameters()) if trainable == "all" else list(model.ioc_branch.parameters())
+    keep = list(model.parameters()) if trainable == "all" else ioc_parameters(model)
     ids = {id(p) for p in keep}
     for p in model.parameters():
         p.requires_grad_(id(p) in ids)
     return keep
+
+
+def ioc_parameters(model) -> list:
+    """The IoC head's own weights: its branch, and its tower where it has one (``Preset.ioc_head``)."""
+    tower = getattr(model, "ioc_tower", None)
+    return list(model.ioc_branch.parameters()) + ([] if tower is None else list(tower.parameters()))
 
 
 def best_criterion(metrics: dict, trainable: str) -> float:
@@ -138,11 +144,14 @@ def best_criterion(metrics: dict, trainable: str) -> float:
 
 def set_train_mode(model, trainable: str) -> None:
     """``model.train()``, except that a partial fine-tune keeps the frozen part in eval mode (batch-norm
-    statistics frozen too: the IoC branch has no batch norm, so the whole model runs in eval mode)."""
+    statistics frozen too): the IoC branch has no batch norm; an IoC tower trains its own."""
     if trainable == "all":
         model.train()
     else:
         model.eval()
+        tower = getattr(model, "ioc_tower", None)
+        if tower is not None:
+            tower.train()
 
 
 def _teacher(cfg: TrainConfig, model, device):
@@ -182,7 +191,7 @@ def train(cfg: TrainConfig, resume: bool = False, show_progress: bool = True) ->
     val_ds = LyrnDataset(cfg.data, "val", preset=model.preset, max_samples=cfg.val_max_samples)
     if cfg.init and str(cfg.init).endswith(".onnx") and not resume and cfg.trainable == "all":
         _recalibrate_from_data(model, train_ds, cfg, dist.device)  # a frozen model keeps the file's exactly
-    step_fn = dist.wrap(TrainStep(model, cfg.autocast_dtype(dist.device)))
+    step_fn = dist.wrap(TrainStep(model, cfg.autocast_dtype(dist.device), ioc_only=cfg.trainable == "ioc"))
     teacher = _teacher(cfg, model, dist.device) if cfg.distill else None
     rows = []
     for epoch in range(start_epoch, cfg.epochs):
