@@ -197,7 +197,8 @@ def lyrn_loss(
     t = reg_terms(out, batch, counts, cfg.hardneg_margin)
     reg = cfg.lambda_obj * t["obj"] + cfg.lambda_noobj * t["noobj"]
     if "V" in t:  # the paper's order of the sum
-        reg = cfg.lambda_V * t["V"] + cfg.lambda_u * t["u"] + cfg.lambda_obj * t["obj"] + cfg.lambda_noobj * t["noobj"]
+        reg = (cfg.lambda_V * t["V"] + cfg.lambda_u * t["u"] + cfg.lambda_obj * t["obj"]
+               + cfg.lambda_noobj * t["noobj"])
     if cfg.lambda_hardneg > 0:
         reg = reg + cfg.lambda_hardneg * t["hardneg"]
     if cfg.lambda_distill > 0:

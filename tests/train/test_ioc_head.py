@@ -112,18 +112,15 @@ def test_ioc_only_step_equals_the_full_forward(head):
     trainable_parameters(m, "ioc")
     set_train_mode(m, "ioc")
     x, q = torch.rand(4, 3, 64, 64), torch.rand(4, 6) - 0.5
-    grads = []
+    grads, iocs = [], []
     for ioc_only in (False, True):
-        torch.manual_seed(1)
         out = TrainStep(m, ioc_only=ioc_only)(x, q)
         assert ("V" in out) is not ioc_only
         m.zero_grad(set_to_none=True)
         (out["ioc"] * torch.linspace(0, 1, 64).view(1, 8, 8)).sum().backward()
         grads.append([t.grad.clone() for t in ioc_parameters(m)])
-        if ioc_only:
-            np.testing.assert_allclose(out["ioc"].detach().numpy(), ioc_full, atol=1e-6)
-        else:
-            ioc_full = out["ioc"].detach().numpy()
+        iocs.append(out["ioc"].detach().numpy())
+    np.testing.assert_allclose(iocs[1], iocs[0], atol=1e-6)
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
     assert TrainStep(LyrnNet(get_preset("tiny")), ioc_only=True)(x, q).keys() >= {"V", "u"}  # linear: full
