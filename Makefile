@@ -25,7 +25,7 @@ lint: $(STAMP)
 demo: $(STAMP)  # writes out/demo.mp4, out/demo.png and out/demo.json and prints where they are
 	$(BIN)/python -m lyrn_runtime.demo
 
-tour: $(STAMP)  # the README's quick tour on a fresh clone of HEAD, smoke scale (a few minutes on 2 cores)
+tour: $(STAMP)  # the README's quick tour as written, on a fresh clone of HEAD (timed per command)
 	$(BIN)/python benchmarks/readme_tour.py --json out/tour.json
 
 eval: $(STAMP)

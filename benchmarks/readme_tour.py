@@ -1,7 +1,7 @@
 """Run the README's quick tour top to bottom, on a fresh clone, and time every command.
 
-    python benchmarks/readme_tour.py                      # smoke scale in a fresh clone of HEAD
-    python benchmarks/readme_tour.py --scale full         # the commands as written (hours on 2 cores)
+    python benchmarks/readme_tour.py                      # the commands as written, in a fresh clone of HEAD
+    python benchmarks/readme_tour.py --scale smoke        # the smallest sizes (about 2 min on 2 cores)
     python benchmarks/readme_tour.py --json out/tour.json --keep
 
 The tour is read from README.md's "Quick tour" code block (``tour_commands``), so the commands run are the
@@ -89,8 +89,8 @@ def set_option(argv: list[str], option: str, value: str) -> list[str]:
 
 
 def at_scale(argv: list[str], scale: str) -> list[str]:
-    """``argv`` at ``scale``: ``full`` unchanged, ``smoke`` with the ``SMOKE`` sizes."""
-    if scale == "full":
+    """``argv`` at ``scale``: ``written`` unchanged, ``smoke`` with the ``SMOKE`` sizes."""
+    if scale == "written":
         return list(argv)
     words = _words(argv)
     for prefix, option, value in SMOKE:
@@ -119,8 +119,8 @@ def run_tour(cmds: list[list[str]], cwd: Path, lyrn: str, echo=click.echo, env: 
 
 
 @click.command()
-@click.option("--scale", type=click.Choice(["smoke", "full"]), default="smoke", show_default=True,
-              help="smoke: the README's commands with small sizes (SMOKE); full: as written.")
+@click.option("--scale", type=click.Choice(["written", "smoke"]), default="written", show_default=True,
+              help="written: the README's commands as written; smoke: with the smallest sizes (SMOKE).")
 @click.option("--workdir", type=click.Path(file_okay=False), default=None,
               help="Clone into this new folder [default: a temporary folder].")
 @click.option("--keep", is_flag=True, help="Keep the clone (its out/, data/, runs/) after the run.")

@@ -33,7 +33,7 @@ def test_every_tour_line_is_a_lyrn_command_whose_options_exist_at_both_scales(be
     mod = benchmark_script("readme_tour")
     cmds = mod.tour_commands((ROOT / "README.md").read_text())
     assert len(cmds) >= 15 and cmds[0][:3] == ["lyrn", "sim", "snapshot"]
-    for scale in ("full", "smoke"):
+    for scale in ("written", "smoke"):
         for argv in (mod.at_scale(c, scale) for c in cmds):
             cmd = _resolve(mod._words(argv))
             known = {o for p in cmd.params for o in getattr(p, "opts", [])}
@@ -45,7 +45,7 @@ def test_smoke_scale_changes_only_sizes_and_keeps_datagen_inspect_apart(benchmar
     mod = benchmark_script("readme_tour")
     gen = ["lyrn", "datagen", "--scenes", "4000", "--out", "data/edge"]
     assert mod.at_scale(gen, "smoke") == ["lyrn", "datagen", "--scenes", "10", "--out", "data/edge"]
-    assert mod.at_scale(gen, "full") == gen
+    assert mod.at_scale(gen, "written") == gen
     inspect = ["lyrn", "datagen", "inspect", "data/edge", "--index", "7"]
     assert mod.at_scale(inspect, "smoke") == inspect
     t3 = mod.at_scale(["lyrn", "evaluate", "closed-loop", "--json", "x.json"], "smoke")
