@@ -55,9 +55,9 @@ SMOKE: tuple = (
 
 
 def tour_commands(readme: str) -> list[list[str]]:
-    """The argument vectors of the ``lyrn`` commands in the README's "Quick tour" bash block
-    (continuation lines joined, comments dropped)."""
-    m = re.search(r"^## Quick tour\s*\n+```bash\n(.*?)\n```", readme, re.S | re.M)
+    """The argument vectors of the ``lyrn`` commands in the first bash block of the README's "Quick tour"
+    section (continuation lines joined, comments dropped)."""
+    m = re.search(r"^## Quick tour\s*\n(?:(?!^## ).)*?^```bash\n(.*?)\n```", readme, re.S | re.M)
     if m is None:
         raise ValueError("README.md has no '## Quick tour' section with a ```bash block")
     text = m.group(1).replace("\\\n", " ")

@@ -60,6 +60,10 @@ def test_tour_parser_joins_continuations_and_refuses_other_programs(benchmark_sc
         mod.tour_commands("## Quick tour\n\n```bash\nrm -rf out\n```\n")
     with pytest.raises(ValueError, match="Quick tour"):
         mod.tour_commands("# nothing here\n")
+    prose = "## Quick tour\n\nSome words.\n\n```bash\nlyrn bench\n```\n"
+    assert mod.tour_commands(prose) == [["lyrn", "bench"]]
+    with pytest.raises(ValueError, match="Quick tour"):  # a block in the next section is not the tour's
+        mod.tour_commands("## Quick tour\n\nwords\n\n## Next\n\n```bash\nlyrn bench\n```\n")
 
 
 def test_a_failing_command_stops_the_tour_with_its_output(tmp_path, benchmark_script):
