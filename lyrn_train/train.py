@@ -28,7 +28,7 @@ from lyrn_train.checkpoints import (
 from lyrn_train.loss import LossConfig
 from lyrn_train.presets import IOC_HEADS
 from lyrn_train.train_config import PRECISIONS, TRAINABLE, TrainConfig
-from lyrn_train.train_loop import _step, epoch_batches, train, train_epoch  # noqa: F401 (_step: tests/train/ddp_step.py)
+from lyrn_train.train_loop import _step, best_criterion, epoch_batches, train, train_epoch  # noqa: F401 (_step: tests/train/ddp_step.py)
 
 
 def _default(name: str):
@@ -235,7 +235,7 @@ def train_cmd(out, resume, overwrite, no_augment, **opts):
             p.unlink(missing_ok=True)  # every rank of a distributed run gets here
     rows = train(cfg, resume=resume)
     if int(os.environ.get("RANK", "0")) == 0:
-        click.echo(checkpoint_report(Path(out), rows))
+        click.echo(checkpoint_report(Path(out), rows, cfg.trainable))
 
 
 RUN_FILES = ("log.jsonl", "last.pt", "best.pt")
@@ -246,10 +246,14 @@ def run_files(out: str | os.PathLike) -> list[Path]:
     return [Path(out) / n for n in RUN_FILES if (Path(out) / n).exists()]
 
 
-def checkpoint_report(out: Path, rows: list[dict]) -> str:
-    """Where the checkpoints and the log are, with the epoch and validation score of ``best.pt``."""
+def checkpoint_report(out: Path, rows: list[dict], trainable: str = "all") -> str:
+    """Where the checkpoints and the log are, with the epoch and the validation figure ``best.pt`` was
+    chosen by (``train_loop.best_criterion``: the V and u score, or an IoC-only run's IoC error)."""
     best = [r for r in rows if r.get("best")]
-    about = f" (epoch {best[-1]['epoch']}, val score {best[-1]['val']['score']:.4f})" if best else ""
+    what = "val score" if trainable == "all" else "val IoC MAE"
+    if not best:
+        return f"checkpoints: {out / 'best.pt'}, {out / 'last.pt'}; log: {out / 'log.jsonl'}"
+    about = f" (epoch {best[-1]['epoch']}, {what} {best_criterion(best[-1]['val'], trainable):.4f})"
     return f"checkpoints: {out / 'best.pt'}{about}, {out / 'last.pt'}; log: {out / 'log.jsonl'}"
 
 

@@ -200,3 +200,12 @@ def test_picture_commands_create_missing_output_folders(tmp_path):
     r = invoke("sim", "snapshot", "-o", tmp_path / "scene.unknown-ext")
     assert r.exit_code == 1 and "could not write" in r.output and "Traceback" not in r.output
     assert not list(tmp_path.glob("*scene*"))
+
+
+def test_an_ioc_only_run_reports_the_figure_its_best_checkpoint_was_chosen_by(tmp_path):
+    from lyrn_train.train import checkpoint_report
+
+    rows = [{"epoch": 0, "best": True, "val": {"score": 0.25, "ioc_mae": 0.031}},
+            {"epoch": 1, "best": False, "val": {"score": 0.25, "ioc_mae": 0.04}}]
+    assert "(epoch 0, val IoC MAE 0.0310)" in checkpoint_report(tmp_path, rows, "ioc")
+    assert "(epoch 0, val score 0.2500)" in checkpoint_report(tmp_path, rows)
