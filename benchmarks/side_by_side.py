@@ -37,7 +37,7 @@ COLUMNS = {
     ),
     "oracle (exact cLf)": ("oracle", {"table3": "table3-v2.json", "dynamic": "dynamic-v2.json"}),
 }
-SHIFTS = ("empty", "lookalikes", "camera-error", "colour", "occlusion", "far")
+SHIFTS = ("empty", "lookalikes", "camera-error", "colour", "occlusion", "far", "light", "packed")
 
 
 def _load(path: Path) -> dict | None:
