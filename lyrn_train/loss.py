@@ -111,10 +111,11 @@ class TrainStep(nn.Module):
         self.ioc_only = ioc_only  # an IoC-only fine-tune: only ``{"ioc"}``, where the head allows it
 
     def forward(self, image, q, delta: float | None = None, cells: torch.Tensor | None = None) -> dict:
-        if self.ioc_only:
-            ioc = self.model.ioc_only(image)
-            if ioc is not None:
-                return {"ioc": ioc}
+        if self.ioc_only and self.model.preset.ioc_head != "linear":
+            if self.autocast_dtype is None:
+                return {"ioc": self.model.ioc_only(image)}
+            with torch.autocast(image.device.type, dtype=self.autocast_dtype):
+                return {"ioc": self.model.ioc_only(image).float()}
         if self.autocast_dtype is None:
             emb, ioc_t = self.model.image_path(image)  # (B, H, S, S), (B, S, S) or None
         else:

@@ -95,8 +95,8 @@ def _default(name: str):
     "--trainable",
     type=click.Choice(TRAINABLE),
     default=None,
-    help="What the run trains: every weight, or only the IoC branch of the --init model (the rest frozen "
-    f"in eval mode: V and u stay the init's) [default: {_default('trainable')}].",
+    help="What the run trains: every weight, or only the IoC head (branch and tower) of the --init model "
+    f"(the rest frozen in eval mode: V and u stay the init's) [default: {_default('trainable')}].",
 )
 @click.option(
     "--ioc-head",

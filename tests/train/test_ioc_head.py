@@ -175,3 +175,18 @@ def test_tower_on_an_exported_conv_model_keeps_V_and_u_and_round_trips(tiny_data
         i2, V2, _ = back(x, q)
     np.testing.assert_allclose(i2.numpy(), i1.numpy(), atol=1e-5)
     np.testing.assert_allclose(V2.numpy(), V1.numpy(), atol=1e-5)
+
+
+def test_ioc_only_step_keeps_the_image_path_precision():
+    """Under --precision bf16 the IoC-only pass runs the image path in bfloat16 like the full pass and
+    returns float32."""
+    from lyrn_train.loss import TrainStep
+
+    torch.manual_seed(0)
+    m = LyrnNet(replace(get_preset("tiny"), ioc_head="tower")).eval()
+    x, q = torch.rand(2, 3, 64, 64), torch.rand(2, 6) - 0.5
+    full = TrainStep(m, torch.bfloat16)(x, q)["ioc"]
+    only = TrainStep(m, torch.bfloat16, ioc_only=True)(x, q)["ioc"]
+    assert only.dtype == torch.float32
+    torch.testing.assert_close(only, full)
+    assert (only - TrainStep(m, ioc_only=True)(x, q)["ioc"]).abs().max() < 0.05
