@@ -190,7 +190,7 @@ def _body(preset: dict) -> dict:
 def _transplant(model: LyrnNet, state: dict, source) -> None:
     """Every weight of ``state`` but the IoC head's (branch and tower) into ``model`` (whose IoC head is
     of another kind)."""
-    head = ("ioc_branch.", "ioc_tower.")
+    head = tuple(f"{n}." for n in LyrnNet.IOC_MODULES)
     body = {k: v for k, v in state.items() if not k.startswith(head)}
     missing, unexpected = model.load_state_dict(body, strict=False)
     missing = [k for k in missing if not k.startswith(head)]

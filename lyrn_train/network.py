@@ -162,6 +162,10 @@ def cell_coords(S: int) -> torch.Tensor:
 
 
 class LyrnNet(nn.Module):
+    #: the submodules that make up the IoC head (those a model has): what ``--trainable ioc`` trains and
+    #: what an init with another IoC head kind leaves fresh
+    IOC_MODULES = ("ioc_branch", "ioc_tower")
+
     def __init__(self, preset: Preset):
         super().__init__()
         self.preset = preset
@@ -198,6 +202,10 @@ class LyrnNet(nn.Module):
         """(B, 3, S_in, S_in) RGB in [0, 1] -> fused pyramid features (B, C, S, S)."""
         x = (image - self.mean) / self.std
         return self.fpn(*self.backbone(x))
+
+    def ioc_head_modules(self) -> list:
+        """The IoC head's submodules this model has (``IOC_MODULES``)."""
+        return [getattr(self, n) for n in self.IOC_MODULES if hasattr(self, n)]
 
     def image_path(self, image: torch.Tensor):
         """(B, 3, S_in, S_in) RGB in [0, 1] -> (the embedding (B, H, S, S), the ``tower`` head's IoC

@@ -132,8 +132,7 @@ def trainable_parameters(model, trainable: str) -> list:
 
 def ioc_parameters(model) -> list:
     """The IoC head's own weights: its branch, and its tower where it has one (``Preset.ioc_head``)."""
-    tower = getattr(model, "ioc_tower", None)
-    return list(model.ioc_branch.parameters()) + ([] if tower is None else list(tower.parameters()))
+    return [p for m in model.ioc_head_modules() for p in m.parameters()]
 
 
 def best_criterion(metrics: dict, trainable: str) -> float:
@@ -144,14 +143,13 @@ def best_criterion(metrics: dict, trainable: str) -> float:
 
 def set_train_mode(model, trainable: str) -> None:
     """``model.train()``, except that a partial fine-tune keeps the frozen part in eval mode (batch-norm
-    statistics frozen too): the IoC branch has no batch norm; an IoC tower trains its own."""
+    statistics frozen too) and only the IoC head's modules in train mode (a tower's batch norms learn)."""
     if trainable == "all":
         model.train()
     else:
         model.eval()
-        tower = getattr(model, "ioc_tower", None)
-        if tower is not None:
-            tower.train()
+        for m in model.ioc_head_modules():
+            m.train()
 
 
 def _teacher(cfg: TrainConfig, model, device):
