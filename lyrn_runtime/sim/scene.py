@@ -229,6 +229,7 @@ class SimScene(ScenePlacement, SceneRandomization, AddedObjects):
             self._place(cl.body, T)
         self._randomize(rng)
         self._hide_parked()
+        self._sleep_parked()
         self.set_q(Q_HOME)
         self.gripper.reset_closed()
 

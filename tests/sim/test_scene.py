@@ -179,3 +179,26 @@ def test_each_randomisation_factor_switches_off_on_its_own():
                 {"mug_edge_band": 0.2}, {"mug_max_gap": 0.005}):
         with pytest.raises(ValueError):
             SceneConfig(**bad)
+
+
+def _pushed(scene, body) -> float:
+    """How far (m) ``body`` moves in 0.1 s under a 10 N horizontal push (friction holds a mug below
+    about 2.4 N)."""
+    p, c = scene.p, scene.client
+    x0 = np.array(p.getBasePositionAndOrientation(body, physicsClientId=c)[0])
+    for _ in range(50):
+        p.applyExternalForce(body, -1, [10.0, 0.0, 0.0], x0.tolist(), p.WORLD_FRAME, physicsClientId=c)
+        scene.step(1)
+    return float(np.linalg.norm(np.array(p.getBasePositionAndOrientation(body, physicsClientId=c)[0]) - x0))
+
+
+def test_parked_bodies_sleep_and_the_scene_stays_awake(scene):
+    """Parked mugs and distractors are asleep (the solver skips them) while the scene's mugs stay awake
+    after resting longer than Bullet's 2 s sleep delay, also when a reused pool body changes role."""
+    for seed, n_mugs in ((3, 1), (4, 4), (5, 2)):
+        scene.reset(seed, n_mugs=n_mugs)
+        scene.step(int(3.0 / scene.config.time_step))  # at rest beyond the sleep delay
+        assert _pushed(scene, scene.active_mugs[-1]) > 1e-3
+        active = {cl.body for cl in scene.active_clutter}
+        for body in scene.mug_pool[n_mugs:] + [cl.body for cl in scene.clutter_pool if cl.body not in active]:
+            assert _pushed(scene, body) == 0.0
