@@ -15,11 +15,24 @@
  *   S: bytes-like, n*n float64 in C order, read only: the similarities, with the preference on the
  *      diagonal and the tie-breaking noise already added.
  *   E: writable bytes-like of n bytes: receives the exemplar flags (1/0) of the last iteration.
- * The GIL is released while the loop runs.
+ *
+ * cluster(S, P, labels, exemplars, n, preference, preference_scale, damping, max_iter, convergence_iter)
+ *     -> (converged: bool, n_iter: int, M: int)
+ *   The whole of lyrn_runtime.cluster.affinity_propagation_result after the similarities, in C: the
+ *   median preference, the all-equal case, the tie-breaking noise, the message passing and the final
+ *   assignment with its exemplar refinement. At N = 40 the numpy glue around the loop cost more than
+ *   the loop (about 20 numpy calls).
+ *   S: writable n*n float64, -||x_i - x_j||^2 with a zero diagonal; overwritten.
+ *   P: n*n float64 tie-breaking pattern. labels, exemplars: writable n int64 each; labels receives
+ *   0..M-1 (all -1 when no exemplar was found), exemplars its first M entries (sorted indices).
+ *   preference: NaN for preference_scale * median(S).
+ *
+ * The GIL is released while the loops run.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <float.h>
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -129,6 +142,146 @@ message_passing(const double *S, unsigned char *E, Py_ssize_t n, double keep, in
     return 0;
 }
 
+/* The k-th smallest of a[0..n-1] (0-based), reordering a: Hoare's selection. */
+static double
+select_kth(double *a, Py_ssize_t n, Py_ssize_t k)
+{
+    Py_ssize_t lo = 0, hi = n - 1;
+    while (lo < hi) {
+        const double pivot = a[lo + (hi - lo) / 2];
+        Py_ssize_t i = lo, j = hi;
+        while (i <= j) {
+            while (a[i] < pivot) i++;
+            while (a[j] > pivot) j--;
+            if (i <= j) {
+                const double t = a[i];
+                a[i] = a[j];
+                a[j] = t;
+                i++;
+                j--;
+            }
+        }
+        if (k <= j) {
+            hi = j;
+        } else if (k >= i) {
+            lo = i;
+        } else {
+            break;
+        }
+    }
+    return a[k];
+}
+
+/* numpy's median of the n*n entries of S: the middle one, or the mean of the two middle ones. */
+static int
+median(const double *S, size_t nn, double *out)
+{
+    double *a = (double *)malloc(nn * sizeof(double));
+    if (a == NULL) return -1;
+    memcpy(a, S, nn * sizeof(double));
+    const Py_ssize_t h = (Py_ssize_t)(nn / 2);
+    if (nn % 2) {
+        *out = select_kth(a, (Py_ssize_t)nn, h);
+    } else {
+        const double hi = select_kth(a, (Py_ssize_t)nn, h);
+        double lo = a[0]; /* after the selection, a[0..h-1] <= a[h]: the largest of them */
+        for (Py_ssize_t i = 1; i < h; i++) {
+            if (a[i] > lo) lo = a[i];
+        }
+        *out = (lo + hi) / 2.0;
+    }
+    free(a);
+    return 0;
+}
+
+/* argmax_k S[i, I[k]] for row i, the first of equal maxima (numpy's argmax). */
+static Py_ssize_t
+nearest_exemplar(const double *S, Py_ssize_t n, Py_ssize_t i, const Py_ssize_t *I, Py_ssize_t K)
+{
+    Py_ssize_t best = 0;
+    double v = S[i * n + I[0]];
+    for (Py_ssize_t k = 1; k < K; k++) {
+        if (S[i * n + I[k]] > v) {
+            v = S[i * n + I[k]];
+            best = k;
+        }
+    }
+    return best;
+}
+
+/* scikit-learn's final step (lyrn_runtime.cluster._assign): E the exemplar flags. Returns M, or -1 when
+ * out of memory. */
+static Py_ssize_t
+assign(const double *S, Py_ssize_t n, const unsigned char *E, long long *labels, long long *exemplars)
+{
+    Py_ssize_t K = 0;
+    for (Py_ssize_t k = 0; k < n; k++) K += E[k] != 0;
+    if (K == 0) {
+        for (Py_ssize_t i = 0; i < n; i++) labels[i] = -1;
+        return 0;
+    }
+    Py_ssize_t *I = (Py_ssize_t *)malloc((size_t)K * sizeof(Py_ssize_t));
+    Py_ssize_t *c = (Py_ssize_t *)malloc((size_t)n * sizeof(Py_ssize_t));
+    double *score = (double *)malloc((size_t)n * sizeof(double));
+    unsigned char *seen = (unsigned char *)calloc((size_t)n, 1);
+    if (I == NULL || c == NULL || score == NULL || seen == NULL) {
+        free(I);
+        free(c);
+        free(score);
+        free(seen);
+        return -1;
+    }
+    K = 0;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        if (E[k]) I[K++] = k;
+    }
+    for (int pass = 0; pass < 2; pass++) {
+        for (Py_ssize_t i = 0; i < n; i++) c[i] = nearest_exemplar(S, n, i, I, K);
+        for (Py_ssize_t k = 0; k < K; k++) c[I[k]] = k;
+        if (pass == 1) break;
+        /* refine: the member j maximising the sum over members i of S[i, j], summed in row order (as
+         * scikit-learn's np.sum(axis=0)) */
+        for (Py_ssize_t k = 0; k < K; k++) {
+            for (Py_ssize_t j = 0; j < n; j++) score[j] = 0.0;
+            Py_ssize_t first = -1;
+            for (Py_ssize_t i = 0; i < n; i++) {
+                if (c[i] != k) continue;
+                const double *s = S + i * n;
+                if (first < 0) {
+                    first = i;
+                    for (Py_ssize_t j = 0; j < n; j++) score[j] = s[j];
+                } else {
+                    for (Py_ssize_t j = 0; j < n; j++) score[j] += s[j];
+                }
+            }
+            Py_ssize_t best = -1;
+            double v = -INFINITY;
+            for (Py_ssize_t j = 0; j < n; j++) {
+                if (c[j] == k && (best < 0 || score[j] > v)) {
+                    v = score[j];
+                    best = j;
+                }
+            }
+            I[k] = best;
+        }
+    }
+    /* labels: the rank of each point's exemplar I[c[i]] among the sorted distinct exemplars */
+    for (Py_ssize_t i = 0; i < n; i++) seen[I[c[i]]] = 1;
+    Py_ssize_t M = 0;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        if (seen[j]) {
+            exemplars[M] = (long long)j;
+            score[j] = (double)M++; /* score is free now: the rank of exemplar j */
+        }
+    }
+    for (Py_ssize_t i = 0; i < n; i++) labels[i] = (long long)score[I[c[i]]];
+    free(score);
+    free(seen);
+    free(I);
+    free(c);
+    return M;
+}
+
 static PyObject *
 iterate(PyObject *self, PyObject *args)
 {
@@ -163,7 +316,100 @@ iterate(PyObject *self, PyObject *args)
     return result;
 }
 
+static int
+cluster_all(double *S, const double *P, Py_ssize_t n, double preference, double scale, double damping,
+            int max_iter, int convergence_iter, long long *labels, long long *exemplars, int *converged,
+            int *n_iter, Py_ssize_t *M)
+{
+    const size_t nn = (size_t)n * (size_t)n;
+    double pref = preference;
+    if (isnan(preference)) {
+        double med;
+        if (median(S, nn, &med) != 0) return -1;
+        pref = scale * med;
+    }
+    /* every off-diagonal similarity equal (N = 1 included): scikit-learn's rule, without iterating */
+    int equal = 1;
+    const double off0 = n > 1 ? S[1] : 0.0;
+    for (Py_ssize_t i = 0; i < n && equal; i++) {
+        for (Py_ssize_t k = 0; k < n; k++) {
+            if (k != i && S[i * n + k] != off0) {
+                equal = 0;
+                break;
+            }
+        }
+    }
+    if (equal) {
+        const int own = n > 1 && pref > off0; /* every point its own exemplar */
+        for (Py_ssize_t i = 0; i < n; i++) labels[i] = own ? (long long)i : 0;
+        for (Py_ssize_t i = 0; i < (own ? n : 1); i++) exemplars[i] = own ? (long long)i : 0;
+        *M = own ? n : 1;
+        *converged = 1;
+        *n_iter = 0;
+        return 0;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) S[i * n + i] = pref;
+    const double tiny100 = DBL_MIN * 100.0;
+    for (size_t e = 0; e < nn; e++) {
+        const double s = S[e];
+        S[e] = s + (DBL_EPSILON * s + tiny100) * P[e];
+    }
+    unsigned char *E = (unsigned char *)calloc((size_t)n, 1);
+    if (E == NULL) return -1;
+    if (message_passing(S, E, n, damping, max_iter, convergence_iter, converged, n_iter) != 0) {
+        free(E);
+        return -1;
+    }
+    *M = assign(S, n, E, labels, exemplars);
+    free(E);
+    return *M < 0 ? -1 : 0;
+}
+
+static PyObject *
+cluster(PyObject *self, PyObject *args)
+{
+    Py_buffer S, P, L, X;
+    Py_ssize_t n;
+    double preference, scale, damping;
+    int max_iter, convergence_iter;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "w*y*w*w*ndddii", &S, &P, &L, &X, &n, &preference, &scale, &damping,
+                          &max_iter, &convergence_iter)) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    const Py_ssize_t nn8 = n * n * (Py_ssize_t)sizeof(double), n8 = n * (Py_ssize_t)sizeof(long long);
+    if (n < 1 || S.len != nn8 || P.len != nn8 || L.len != n8 || X.len != n8) {
+        PyErr_Format(PyExc_ValueError, "need S and P of %zd x %zd float64 (%zd bytes; got %zd and %zd) and "
+                     "labels and exemplars of %zd int64 (got %zd and %zd bytes)", n, n, nn8, S.len, P.len, n,
+                     L.len, X.len);
+    } else if (!(damping >= 0.5 && damping < 1.0) || max_iter < 1 || convergence_iter < 1) {
+        PyErr_SetString(PyExc_ValueError, "need 0.5 <= damping < 1, max_iter >= 1, convergence_iter >= 1");
+    } else {
+        int converged = 0, n_iter = 0, rc;
+        Py_ssize_t M = 0;
+        Py_BEGIN_ALLOW_THREADS
+        rc = cluster_all((double *)S.buf, (const double *)P.buf, n, preference, scale, damping, max_iter,
+                         convergence_iter, (long long *)L.buf, (long long *)X.buf, &converged, &n_iter, &M);
+        Py_END_ALLOW_THREADS
+        if (rc != 0) {
+            PyErr_NoMemory();
+        } else {
+            result = Py_BuildValue("(Oin)", converged ? Py_True : Py_False, n_iter, M);
+        }
+    }
+    PyBuffer_Release(&S);
+    PyBuffer_Release(&P);
+    PyBuffer_Release(&L);
+    PyBuffer_Release(&X);
+    return result;
+}
+
 static PyMethodDef methods[] = {
+    {"cluster", cluster, METH_VARARGS,
+     "cluster(S, P, labels, exemplars, n, preference, preference_scale, damping, max_iter, "
+     "convergence_iter) -> (converged, n_iter, M): affinity propagation from the (n, n) similarities S "
+     "(overwritten) with tie-breaking pattern P; see the file's header."},
     {"iterate", iterate, METH_VARARGS,
      "iterate(S, E, n, damping, max_iter, convergence_iter) -> (converged, n_iter): affinity "
      "propagation's message passing on the (n, n) float64 similarities S; E (n bytes) receives the "

@@ -21,11 +21,13 @@ Differences, all deliberate:
   the same and warns); if there are none, ``labels`` are all -1 and ``exemplars`` is empty (as
   scikit-learn). ``affinity_propagation_result`` also reports ``converged`` and ``n_iter``; no warnings.
 
-The message passing runs in C (``lyrn_runtime/_ap.c``, built by ``pip install``; the same arithmetic in
-the same order) when that module is importable, else in numpy: 17 numpy calls per iteration on (N, N)
-arrays with preallocated buffers (``_iterate_numpy``). ``BACKEND`` says which one is in use; both give
-the same exemplars, iteration counts and labels (tested). The numpy loop costs ~20 us per iteration at
-any N <= 50, the C loop from about 1 us (N = 5) to 8 us (N = 50).
+Everything after the similarities (the preference, the all-equal case, the noise, the message passing and
+the final assignment) runs in one C call (``lyrn_runtime/_ap.c``, built by ``pip install``; the same
+arithmetic in the same order) when that module is importable, else in numpy: 17 numpy calls per
+iteration on (N, N) arrays with preallocated buffers (``_iterate_numpy``). ``BACKEND`` says which one
+is in use; both give the same exemplars, iteration counts and labels (tested). The numpy loop costs ~20 us
+per iteration at any N <= 50, the C loop from about 1 us (N = 5) to 8 us (N = 50); at N = 40 the C call
+is 2.4x faster than the C loop with the numpy steps around it (interleaved, measured).
 """
 
 from __future__ import annotations
@@ -123,6 +125,8 @@ def affinity_propagation_result(
     if not np.all(np.isfinite(X)):
         raise ValueError("X contains NaN or inf")
     S = neg_sq_euclidean(X)
+    if backend == "c":
+        return _cluster_c(S, preference, preference_scale, damping, max_iter, convergence_iter)
     pref = preference_scale * float(np.median(S)) if preference is None else float(preference)
     eq = _equal_case(S, pref)
     if eq is not None:
@@ -162,6 +166,18 @@ def _iterate_c(S: np.ndarray, damping: float, max_iter: int, convergence_iter: i
     converged, n_iter = _ap_c.iterate(np.ascontiguousarray(S, dtype=np.float64), E, n, damping, max_iter,
                                       convergence_iter)
     return E.view(bool), converged, n_iter
+
+
+def _cluster_c(S: np.ndarray, preference: float | None, preference_scale: float, damping: float,
+               max_iter: int, convergence_iter: int) -> APResult:
+    """Everything after the similarities ``S`` (N, N) (overwritten) in one C call: the same preference,
+    all-equal case, noise, message passing and assignment as the numpy path, in the same arithmetic."""
+    n = S.shape[0]
+    labels, exemplars = np.empty(n, np.int64), np.empty(n, np.int64)
+    pref = np.nan if preference is None else float(preference)
+    converged, n_iter, m = _ap_c.cluster(S, _tie_break_pattern(n), labels, exemplars, n, pref,
+                                         float(preference_scale), damping, max_iter, convergence_iter)
+    return APResult(labels, exemplars[:m], bool(converged), n_iter)
 
 
 def _iterate_numpy(S: np.ndarray, damping: float, max_iter: int, convergence_iter: int):
@@ -235,7 +251,9 @@ def _assign(S: np.ndarray, I: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     c = S[:, I].argmax(axis=1)
     c[I] = np.arange(K)
     onehot = c[None, :] == np.arange(K)[:, None]  # (K, N): member j of cluster k
-    score = onehot.astype(np.float64) @ S  # (K, N): sum over members i of S[i, j]
+    # (K, N): the sum over members i of S[i, j], in row order as scikit-learn's np.sum(axis=0) (a matrix
+    # product sums in another order, and a near tie can then pick another exemplar)
+    score = np.stack([np.add.reduce(S[m], axis=0) for m in onehot])
     score[~onehot] = -np.inf
     I = score.argmax(axis=1)
     c = S[:, I].argmax(axis=1)

@@ -49,6 +49,42 @@ def test_c_and_numpy_loops_agree_exactly():
 
 
 @pytest.mark.skipif(cluster.BACKEND != "c", reason="C loop not built")
+def test_c_and_numpy_paths_agree_exactly():
+    """The one C call (median preference, all-equal case, noise, message passing, assignment) against the
+    numpy path: the same labels, exemplars, convergence flag and iteration count, on clustered, coarsely
+    rounded (tied) and identical points, with and without a given preference or a scaled median."""
+    rng = np.random.default_rng(11)
+    for trial in range(400):
+        n = int(rng.integers(1, 61))
+        k = int(rng.integers(1, 6))
+        X = rng.normal(0, 1, (k, 7))[rng.integers(0, k, n)] + rng.normal(0, rng.choice([0.0, 0.02, 0.3, 1.0]),
+                                                                       (n, 7))
+        if trial % 5 == 0:
+            X = np.round(X, 1)
+        kw = dict(damping=float(rng.choice([0.5, 0.6, 0.9])), max_iter=int(rng.choice([5, 100, 200])),
+                  preference_scale=float(rng.choice([0.5, 1.0, 2.0])),
+                  preference=None if trial % 4 else float(-5 * rng.random()))
+        a = affinity_propagation_result(X, backend="c", **kw)
+        b = affinity_propagation_result(X, backend="numpy", **kw)
+        assert (a.converged, a.n_iter) == (b.converged, b.n_iter), trial
+        assert np.array_equal(a.labels, b.labels) and np.array_equal(a.exemplars, b.exemplars), trial
+        assert a.labels.dtype == b.labels.dtype == np.int64
+
+
+@pytest.mark.skipif(cluster.BACKEND != "c", reason="C loop not built")
+def test_c_cluster_rejects_bad_buffers():
+    S, P, L = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3, np.int64)
+    with pytest.raises(ValueError):
+        cluster._ap_c.cluster(S, P, L, np.zeros(2, np.int64), 3, np.nan, 1.0, 0.5, 10, 5)  # exemplars short
+    with pytest.raises(ValueError):
+        cluster._ap_c.cluster(S, np.zeros((2, 2)), L, L.copy(), 3, np.nan, 1.0, 0.5, 10, 5)  # P too small
+    with pytest.raises(ValueError):
+        cluster._ap_c.cluster(S, P, L, L.copy(), 3, np.nan, 1.0, 1.0, 10, 5)  # damping
+    with pytest.raises(TypeError):
+        cluster._ap_c.cluster(S.tobytes(), P, L, L.copy(), 3, np.nan, 1.0, 0.5, 10, 5)  # S read only
+
+
+@pytest.mark.skipif(cluster.BACKEND != "c", reason="C loop not built")
 def test_c_loop_rejects_bad_buffers():
     S = np.zeros((3, 3))
     with pytest.raises(ValueError):
