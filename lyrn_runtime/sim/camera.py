@@ -36,6 +36,7 @@ import numpy as np
 
 from lyrn_runtime.calibration_file import Calibration
 from lyrn_runtime.preprocess import CropResize
+from lyrn_runtime.sim.backdrop import Backdrop
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -142,6 +143,7 @@ class SimCamera:
     T_base_cam: np.ndarray | None = None  # rendering pose (calibration pose plus jitter); None = calib
     lighting: Lighting = field(default_factory=Lighting)
     crop_view: CropResize | None = None  # set: ``read()`` returns ``crop_frame(crop_view)``, not a full frame
+    backdrop: Backdrop | None = None  # the static bodies drawn once per view (lyrn_runtime.sim.backdrop)
     _last: tuple | None = None
 
     def __post_init__(self):
@@ -198,27 +200,42 @@ class SimCamera:
         T = self.calib.T_base_cam if self.T_base_cam is None else self.T_base_cam
         proj = gl_projection(K, (W, H))
         L = self.lighting
-        _, _, rgba, _, _ = p.getCameraImage(
-            W,
-            H,
-            viewMatrix=gl_view(T).T.reshape(-1).tolist(),
-            projectionMatrix=proj.T.reshape(-1).tolist(),
-            renderer=p.ER_TINY_RENDERER,
-            lightDirection=list(L.direction),
-            lightColor=list(L.color),
-            lightAmbientCoeff=L.ambient,
-            lightDiffuseCoeff=L.diffuse,
-            lightSpecularCoeff=L.specular,
-            shadow=int(L.shadow),
-            flags=p.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=self.client,
-        )
+        view, projection = gl_view(T).T.reshape(-1).tolist(), proj.T.reshape(-1).tolist()
+        light = ([float(v) for v in L.direction], [float(v) for v in L.color], float(L.ambient),
+                 float(L.diffuse), float(L.specular))
+
+        def draw(flags: int) -> tuple:
+            return p.getCameraImage(
+                W,
+                H,
+                viewMatrix=view,
+                projectionMatrix=projection,
+                renderer=p.ER_TINY_RENDERER,
+                lightDirection=light[0],
+                lightColor=light[1],
+                lightAmbientCoeff=light[2],
+                lightDiffuseCoeff=light[3],
+                lightSpecularCoeff=light[4],
+                shadow=int(L.shadow),
+                flags=flags,
+                physicsClientId=self.client,
+            )
+
+        rgba = None
+        if self.backdrop is not None and not L.shadow:  # shadows fall from moving bodies on static ones
+            key = (W, H, tuple(view), tuple(projection), tuple(light[0]), tuple(light[1]), *light[2:])
+            rgba = self.backdrop.render(key, draw)
+        if rgba is None:
+            rgba = draw(p.ER_NO_SEGMENTATION_MASK)[2]
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)
         return np.ascontiguousarray(rgba[:, :, 2::-1])
 
     def reset(self) -> None:
-        """Forget the cached frame (called when the scene's clock restarts)."""
+        """Forget the cached frame and backdrop (called when the scene's clock restarts and its static
+        bodies may change their looks)."""
         self._last = None
+        if self.backdrop is not None:
+            self.backdrop.forget()
 
     def read(self) -> tuple[np.ndarray, float]:
         """The current frame and its (simulated) timestamp in s."""

@@ -50,6 +50,7 @@ from lyrn_runtime.kinematics import Q_HOME
 from lyrn_runtime.objects import mug_goal
 from lyrn_runtime.sim.added_objects import AddedObject, AddedObjects
 from lyrn_runtime.sim.assets import _make_noise_textures, _make_textures, _write_once
+from lyrn_runtime.sim.backdrop import Backdrop
 from lyrn_runtime.sim.camera import SimCamera
 from lyrn_runtime.sim.distractors import OBJECT_KINDS, default_object_size, object_parts
 from lyrn_runtime.sim.gripper import (
@@ -89,7 +90,9 @@ class SimScene(ScenePlacement, SceneRandomization, AddedObjects):
         self._build_static()
         self._build_robot()
         self._build_pools()
-        self.camera = SimCamera(self.calib, pb, self.client, clock=lambda: self.time)
+        static = (self.table_id, self.floor_id, self.wall_id)  # their looks change only in reset
+        self.camera = SimCamera(self.calib, pb, self.client, clock=lambda: self.time,
+                                backdrop=Backdrop(pb, self.client, static))
         self.reset(0)
 
     # --- construction (once) -------------------------------------------------------------------
