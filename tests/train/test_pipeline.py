@@ -33,12 +33,23 @@ def test_edge_recipe_is_the_model_cards_command_list():
                          "--workers 2 --out runs/edge/data")
     assert c["edge-r0"] == ("lyrn train --preset edge --data runs/edge/data --epochs 10 --lr-step 7 "
                             "--lambda-diff 0.1 --seed 0 --threads 2 --out runs/edge/edge-r0")
-    assert [s for s in c if s.startswith("dagger-")] == ["dagger-1", "dagger-2", "dagger-3", "dagger-4"]
+    assert [s for s in c if s.startswith("dagger-")] == ["dagger-1", "dagger-2", "dagger-3", "dagger-4",
+                                                         "dagger-r1", "dagger-r2"]
     assert "--max-time 12 --mugs 1 4 --move-prob 1.0 --seed 3" in c["dagger-4"]
     assert ("--epochs 3 --lr 0.0003 --lr-step 2 --lambda-diff 0.1 --seed 0 --data runs/edge/data "
             "--data runs/edge/dagger-1 --data runs/edge/dagger-2 --data runs/edge/dagger-3 "
             "--data runs/edge/dagger-4 --init runs/edge/edge-dagger3/best.pt") in c["edge-dagger4"]
-    assert c["lyrn-edge"].startswith("lyrn export --int8 --calib-data runs/edge/data")
+    assert c["edge-dagger4-onnx"].startswith("lyrn export --int8 --calib-data runs/edge/data")
+    # the IoC head (edge-iocconv1, the shipped file) trained alone over edge-dagger4's export
+    assert c["edge-iocconv1"] == (
+        "lyrn train --preset edge --init runs/edge/edge-dagger4-onnx/model.onnx --trainable ioc "
+        "--ioc-head conv --lambda-hardneg 0.8 --lr 0.001 --lr-step 2 --epochs 2 --data runs/edge/robust "
+        "--data runs/edge/robust-neg --data runs/edge/dagger-r1 --data runs/edge/dagger-r2 "
+        "--data runs/edge/edge-d --seed 0 --threads 2 --out runs/edge/edge-iocconv1")
+    assert c["dagger-r2"].startswith("lyrn dagger --model runs/edge/edge-robust2-onnx/model.onnx "
+                                     "--profile robust --empty-fraction 0.2 --lookalike-prob 0.8 --scenes 70")
+    assert c["lyrn-edge"].endswith("runs/edge/edge-iocconv1/best.pt")
+    assert "--model runs/edge/lyrn-edge/model.onnx" in c["table3"] and "lyrn-edge/model.onnx" in c["bench"]
     assert c["oracle-table3"].startswith("lyrn evaluate closed-loop --oracle --protocol table3 --workers 2")
     assert list(c)[-5:] == ["table1", "table3", "dynamic", "oracle-table3", "bench"]
     assert not parse_recipe(RECIPES / "edge.toml").requires_gpu
