@@ -24,6 +24,10 @@ render; it is not used. TinyRenderer's cost grows with the pixel count (16,384 p
 full frame's 224x134): a crop-only frame renders in 6.8-8.3 ms against 11.3-12.8 ms, and a closed-loop
 frame, physics and inference included, costs 1.2-1.25x less (benchmarks/eval_throughput.py);
 tests/sim/test_crop_render.py holds the image and network-output tolerances.
+
+Every frame, crop or full, is drawn through ``backdrop`` when the scene gives one (``SimScene`` does): the
+table, floor and wall once per view and reset, the rest each frame, the same pixels as a whole render
+(``lyrn_runtime.sim.backdrop``).
 """
 
 from __future__ import annotations
