@@ -35,6 +35,9 @@ _HIDDEN = 0.0  # alpha of a hidden link
 #: the float32 roundings of PyBullet's depth map can reverse two z-buffer values near depth 1 (the
 #: largest reversal seen was 1.2e-7).
 DEPTH_TIE = 1e-6
+#: Views whose backdrops are kept (a loop that records a full-frame video beside the network's crop
+#: alternates two)
+VIEWS = 4
 
 
 def _link_colours(p, client: int, body: int) -> dict[int, tuple] | None:
@@ -60,14 +63,13 @@ class Backdrop:
 
     def __init__(self, p, client: int, static: Sequence[int]):
         self.p, self.client, self.static = p, client, tuple(static)
-        self._key: tuple | None = None
-        self._rgba: np.ndarray | None = None
-        self._depth: np.ndarray | None = None
+        self._views: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # key -> (rgba, depth), oldest first
         self.composed = self.whole = 0  # frames composed; frames left to a whole render (a depth tie)
+        self.drawn = 0  # backdrops drawn
 
     def forget(self) -> None:
-        """Drop the cached backdrop (the next frame draws it again)."""
-        self._key = self._rgba = self._depth = None
+        """Drop the cached backdrops (the next frame of each view draws its own again)."""
+        self._views.clear()
 
     def _others(self) -> list[int]:
         p, c = self.p, self.client
@@ -84,7 +86,7 @@ class Backdrop:
         if any(s is None for s in static_colours):
             return None
         key = (view_key, tuple(tuple(sorted(s.items())) for s in static_colours))
-        if key != self._key:
+        if key not in self._views:
             others = {b: _link_colours(p, c, b) for b in self._others()}
             if any(v is None for v in others.values()):
                 return None
@@ -95,9 +97,12 @@ class Backdrop:
             finally:
                 for b, cols in others.items():
                     _set_colours(p, c, b, cols, hide=False)
-            self._key = key
-            self._rgba = np.asarray(rgba, np.uint8).reshape(np.shape(depth) + (4,))
-            self._depth = np.asarray(depth, np.float32)
+            if len(self._views) >= VIEWS:
+                del self._views[next(iter(self._views))]
+            self._views[key] = (np.asarray(rgba, np.uint8).reshape(np.shape(depth) + (4,)),
+                                np.asarray(depth, np.float32))
+            self.drawn += 1
+        back_rgba, back_depth = self._views[key]
         for b, cols in zip(self.static, static_colours, strict=True):
             _set_colours(p, c, b, cols, hide=True)
         try:
@@ -105,13 +110,13 @@ class Backdrop:
         finally:
             for b, cols in zip(self.static, static_colours, strict=True):
                 _set_colours(p, c, b, cols, hide=False)
-        rgba = np.asarray(rgba, np.uint8).reshape(self._rgba.shape)
+        rgba = np.asarray(rgba, np.uint8).reshape(back_rgba.shape)
         drawn, depth = np.asarray(seg) >= 0, np.asarray(depth, np.float32)
-        if np.any(drawn & (np.abs(depth - self._depth) <= DEPTH_TIE)):  # order unknown (module doc)
+        if np.any(drawn & (np.abs(depth - back_depth) <= DEPTH_TIE)):  # order unknown (module doc)
             self.whole += 1
             return None
         self.composed += 1
-        front = drawn & (depth < self._depth)
-        out = self._rgba.copy()
+        front = drawn & (depth < back_depth)
+        out = back_rgba.copy()
         out[front] = rgba[front]
         return out

@@ -113,17 +113,20 @@ def test_mixed_colour_links_and_shadows_render_whole():
 
 
 def test_backdrop_is_drawn_once_per_view():
-    """One backdrop per reset and view: frames of one view reuse it, another view or a reset redraws it."""
+    """One backdrop per reset and view: frames of one view reuse it, another view draws its own and both
+    stay (a video beside the network's crop), a reset forgets them."""
     with SimScene() as scene:
         cr = CropResize(scene.calib.crop, scene.calib.image_size, 128)
         scene.reset(1)
         bd = scene.camera.backdrop
         scene.camera.render_crop(cr)
-        key = bd._key
         scene.set_q(Q_HOME + 0.1)
         scene.camera.render_crop(cr)
-        assert bd._key == key
+        assert bd.drawn == 1
         scene.render(0.2)
-        assert bd._key != key
+        scene.camera.render_crop(cr)
+        scene.render(0.2)
+        assert bd.drawn == 2
         scene.reset(2)
-        assert bd._key is None
+        scene.camera.render_crop(cr)
+        assert bd.drawn == 3
