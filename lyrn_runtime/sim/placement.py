@@ -88,9 +88,11 @@ class ScenePlacement:
     def _sleep_parked(self) -> None:
         """Put the parked bodies to sleep and keep the scene's own awake. Parked bodies rest on the park
         platform far from the table; awake, the solver still integrates them and their contacts every step
-        (a Table III scene's step: 400-650 us with the pool awake, 240-350 us with it asleep, measured). A
-        sleeping body sits in its own island, so the scene's bodies move exactly as before. Active bodies
-        never fall asleep (PyBullet's default), since a mug at rest must still react to the fingers."""
+        (a Table III scene's step: 400-650 us with the pool awake, 240-350 us with it asleep, measured). The
+        scene's bodies move as before up to rounding: Bullet solved the pool in the same batch, so contacts
+        round differently (positions differ from the 8th digit; Table III 400 paired with the pool awake:
+        5 gained, 6 lost, p = 1). Active bodies never fall asleep (PyBullet's default), since a mug at rest
+        must still react to the fingers."""
         pb_, c = self.p, self.client
         active = set(self.active_mugs) | {cl.body for cl in self.active_clutter}
         for body in self.mug_pool + [cl.body for cl in self.clutter_pool]:
