@@ -77,6 +77,17 @@ class Backdrop:
         static = set(self.static)
         return [b for b in ids if b not in static]
 
+    def _draw_without(self, hidden: dict[int, dict[int, tuple]], draw: Callable[[int], tuple], flags: int):
+        """``draw(flags)`` with the bodies of ``hidden`` (body -> its link colours) transparent, their colours
+        restored afterwards."""
+        for b, cols in hidden.items():
+            _set_colours(self.p, self.client, b, cols, hide=True)
+        try:
+            return draw(flags)
+        finally:
+            for b, cols in hidden.items():
+                _set_colours(self.p, self.client, b, cols, hide=False)
+
     def render(self, view_key: tuple, draw: Callable[[int], tuple]) -> np.ndarray | None:
         """(H, W, 4) uint8 RGBA of the whole scene, or None when this frame cannot be composed (a link of
         mixed colours, a depth tie with the backdrop; the caller renders it whole). ``view_key``:
@@ -90,26 +101,15 @@ class Backdrop:
             others = {b: _link_colours(p, c, b) for b in self._others()}
             if any(v is None for v in others.values()):
                 return None
-            for b, cols in others.items():
-                _set_colours(p, c, b, cols, hide=True)
-            try:
-                _, _, rgba, depth, _ = draw(p.ER_NO_SEGMENTATION_MASK)
-            finally:
-                for b, cols in others.items():
-                    _set_colours(p, c, b, cols, hide=False)
+            _, _, rgba, depth, _ = self._draw_without(others, draw, p.ER_NO_SEGMENTATION_MASK)
             if len(self._views) >= VIEWS:
                 del self._views[next(iter(self._views))]
             self._views[key] = (np.asarray(rgba, np.uint8).reshape(np.shape(depth) + (4,)),
                                 np.asarray(depth, np.float32))
             self.drawn += 1
         back_rgba, back_depth = self._views[key]
-        for b, cols in zip(self.static, static_colours, strict=True):
-            _set_colours(p, c, b, cols, hide=True)
-        try:
-            _, _, rgba, depth, seg = draw(0)
-        finally:
-            for b, cols in zip(self.static, static_colours, strict=True):
-                _set_colours(p, c, b, cols, hide=False)
+        static = dict(zip(self.static, static_colours, strict=True))
+        _, _, rgba, depth, seg = self._draw_without(static, draw, 0)
         rgba = np.asarray(rgba, np.uint8).reshape(back_rgba.shape)
         drawn, depth = np.asarray(seg) >= 0, np.asarray(depth, np.float32)
         if np.any(drawn & (np.abs(depth - back_depth) <= DEPTH_TIE)):  # order unknown (module doc)
