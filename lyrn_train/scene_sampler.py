@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from lyrn_runtime import kinematics as kin
-from lyrn_runtime.lyapunov import clf_control, jtqj
+from lyrn_runtime.lyapunov import DEFAULT_CLF, clf_control, jtqj
 from lyrn_runtime.objects import mug_goal
 from lyrn_runtime.pose_points import N_POINTS, control_points_input
 from lyrn_runtime.preprocess import CropResize, preprocess
@@ -35,11 +35,42 @@ _LOOKALIKE_TAG = 62  # a training scene's look-alikes (the lookalikes shift draw
 _IMAGE_TAG = 63  # a sample's image degradations: default_rng([scene seed, tag, sample index in the scene])
 MAX_LOOKALIKES = 6  # rows of the lookalike_box record (LookalikeConfig.count's bound)
 
+try:  # the optional C rollout (lyrn_train/_rollout.c): 71 % of a datagen worker's time in numpy
+    from lyrn_train import _rollout as _rollout_c
+except ImportError:  # not built (no C compiler at install time): the numpy loop
+    _rollout_c = None
 
-def rollout(q0: np.ndarray, T_base_goal: np.ndarray, duration: float, cfg: RolloutConfig) -> np.ndarray:
-    """Joint angles after running the cLf controller kinematically for ``duration`` seconds."""
+#: ``"c"`` when the compiled rollout is importable, else ``"numpy"``.
+ROLLOUT_BACKEND = "c" if _rollout_c is not None else "numpy"
+# the constants the C rollout reads: the UR5 DH table, the tcp, DEFAULT_CLF and the joint speed limit
+_C_DH = np.ascontiguousarray(np.concatenate([kin.DH_D, kin.DH_A, kin.DH_ALPHA]), dtype=np.float64)
+_C_TCP = np.ascontiguousarray(kin.T_FLANGE_TCP, dtype=np.float64)
+_C_CLF = np.array([DEFAULT_CLF.sigma_threshold, DEFAULT_CLF.damping_max, DEFAULT_CLF.u_max,
+                   DEFAULT_CLF.w_lateral, DEFAULT_CLF.w_axial], dtype=np.float64)
+_C_QD_MAX = np.ascontiguousarray(kin.QD_MAX, dtype=np.float64)
+
+
+def rollout(
+    q0: np.ndarray, T_base_goal: np.ndarray, duration: float, cfg: RolloutConfig, backend: str | None = None
+) -> np.ndarray:
+    """Joint angles q (6,) rad after running the cLf controller kinematically for ``duration`` seconds:
+    ``q += dt * clip(gain * u(q), -QD_MAX, QD_MAX)`` with ``u`` of ``clf_control`` (the mug's symmetry,
+    ``DEFAULT_CLF``). ``backend``: ``"c"`` (``lyrn_train/_rollout.c``, the default where it is built;
+    equal to the numpy loop to rounding), ``"numpy"`` or None (``ROLLOUT_BACKEND``)."""
+    backend = ROLLOUT_BACKEND if backend is None else backend
+    if backend not in ("c", "numpy"):
+        raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
+    n_steps = int(round(duration / cfg.dt))
+    if backend == "c":
+        if _rollout_c is None:
+            raise RuntimeError("the C rollout (lyrn_train._rollout) is not built; reinstall with a C "
+                               "compiler, or use backend='numpy'")
+        q = np.array(q0, dtype=np.float64)  # a fresh C-contiguous copy, updated in place
+        T = np.ascontiguousarray(T_base_goal, dtype=np.float64)
+        _rollout_c.rollout(q, T, _C_DH, _C_TCP, _C_CLF, _C_QD_MAX, n_steps, float(cfg.dt), float(cfg.gain))
+        return q
     q = np.array(q0, float)
-    for _ in range(int(round(duration / cfg.dt))):
+    for _ in range(n_steps):
         _, u = clf_control(q, T_base_goal)
         qd = np.clip(cfg.gain * u, -kin.QD_MAX, kin.QD_MAX)
         q = q + cfg.dt * qd
@@ -72,6 +103,7 @@ class SceneSampler:
         # resampling of the full frame's, in about half the render time; False renders full frames
         self.crop_only = True
         self.render_scale = network_render_scale(self.preset.input_size, calib.crop[2])  # full frames
+        self.rollout_backend = None  # "c", "numpy" or None (ROLLOUT_BACKEND): equal to rounding
 
     def _collides(self, q) -> bool:
         self.scene.set_q(q)
@@ -91,7 +123,8 @@ class SceneSampler:
                 if q0 is None:
                     continue
                 k = int(rng.integers(n_mugs)) if n_mugs else -1
-                q = rollout(q0, goals[max(k, 0)], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout)
+                q = rollout(q0, goals[max(k, 0)], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout,
+                            self.rollout_backend)
                 if self._collides(q):
                     continue
                 image = preprocess(self.scene.camera.network_frame(self.cr, self.crop_only), self.cr)
