@@ -134,6 +134,30 @@ def bench_frames(meta, frame_scale: float, seed: int = 0) -> tuple[list, np.ndar
 
 STAGES = ("preprocess", "inference", "postprocess", "control", "recovery")
 
+#: x86 flags of the int8 dot-product paths onnxruntime's kernels use, best first
+INT8_DOT_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni")
+
+
+def cpu_int8(cpuinfo: str | None = None) -> dict:
+    """The CPU's model name and int8 dot-product path from ``/proc/cpuinfo`` (or its text): ``int8_dot``
+    is the best of ``INT8_DOT_FLAGS``, ``"avx2"`` (u8 x s8 pairs summed in saturating int16: quantise
+    with 7-bit weights, ``lyrn quantize --reduce-range``) or None where it cannot be read."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return {"model": None, "int8_dot": None}
+    model, flags = None, set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and model is None:
+            model = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    best = next((f for f in INT8_DOT_FLAGS if f in flags), "avx2" if "avx2" in flags else None)
+    return {"model": model, "int8_dot": best}
+
 
 def time_steps(policy, imgs: list, qs: np.ndarray, frames: int) -> tuple[dict, list[int], list[int]]:
     """Per-stage times (s) of ``frames`` policy steps after a 20-step warm-up, the kept cells, and the
@@ -242,6 +266,8 @@ def run_bench(
     W, H = int(round(m.full_size[0] * frame_scale)), int(round(m.full_size[1] * frame_scale))
     return {
         "model": str(model) if label is None else label,
+        "quantization": m.extra.get("lyrn.quantization"),
+        "cpu": cpu_int8(),
         "threads": threads,
         "frames": frames,
         "frame_size": [W, H],

@@ -9,9 +9,12 @@ import click
 
 
 def format_table(res: dict) -> str:
+    cpu = res.get("cpu") or {}
     lines = [
         f"model: {res['model']}  threads {res['threads']}  frames {res['frames']}  frame {res['frame_size']}"
         f"  input {res['input_size']} grid {res['grid']}",
+        f"weights: {res.get('quantization') or 'float32'}; CPU {cpu.get('model') or '?'}, int8 dot product: "
+        f"{cpu.get('int8_dot') or '?'}",
         f"frames from {res['frames_source']}, {res['kept_cells_mean']:.1f} kept cells per frame on average",
         f"{'stage':24s} {'p50 ms':>9s} {'p99 ms':>9s}",
     ]
@@ -55,11 +58,28 @@ def format_tail(t: dict) -> str:
             f"Python garbage collections per generation {t['gc_collections']}")
 
 
+def format_models(results: Sequence[dict]) -> str:
+    """Every model's inference and end-to-end p50 / p99 as a ratio to the first model's (an int8 variant
+    against its float32 source when given as ``--model FP32 --model INT8``). The models run one after the
+    other, so a change of machine load between them enters the ratio."""
+    base = results[0]["stages_ms"]
+    lines = [f"{'against ' + str(results[0]['model']):44s} {'inference p50':>14s} {'p99':>6s} "
+             f"{'end to end p50':>15s} {'p99':>6s}"]
+    for r in results[1:]:
+        s = r["stages_ms"]
+        ratios = [s[k][p] / base[k][p] for k in ("inference", "end_to_end") for p in ("p50", "p99")]
+        lines.append(f"{str(r['model']) + ' (' + (r.get('quantization') or 'float32')[:20] + ')':44s} "
+                     f"{ratios[0]:13.2f}x {ratios[1]:5.2f}x {ratios[2]:14.2f}x {ratios[3]:5.2f}x")
+    return "\n".join(lines)
+
+
 def report(results: Sequence[dict], json_path: str | None) -> None:
     """Print one table per result; write the JSON (one object, or ``{"runs": [...]}`` for several)."""
     from lyrn_runtime.atomic import atomic_write_text
 
     click.echo("\n\n".join(format_table(r) for r in results))
+    if len(results) > 1:
+        click.echo("\n" + format_models(results))
     if json_path:
         out = results[0] if len(results) == 1 else {"runs": list(results)}
         atomic_write_text(json_path, json.dumps(out, indent=2) + "\n")

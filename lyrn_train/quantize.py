@@ -30,6 +30,8 @@ from lyrn_runtime.policy import Policy
 OUTPUTS = ("ioc", "V", "u")
 #: name prefixes of the nodes each scope quantises (None: every op onnxruntime supports)
 SCOPES = {"backbone": ("/backbone/", "/fpn/"), "all": None}
+#: activation-range estimators: onnxruntime's CalibrationMethod and its options
+CALIBRATIONS = {"minmax": ("MinMax", ()), "percentile": ("Percentile", (("CalibPercentile", 99.999),))}
 
 
 def nodes_in_scope(model, scope: str) -> list[str] | None:
@@ -114,12 +116,26 @@ def quantize_int8(
     meta: ModelMeta,
     info: ModelInfo | None = None,
     scope: str = "backbone",
+    reduce_range: bool = False,
+    calibrate: str = "minmax",
 ) -> None:
     """Static QDQ int8 quantisation (per-channel weights) of the nodes in ``scope`` (``SCOPES``),
     calibrated on ``samples``; metadata and the header re-attached (``info``, default ``model_info(meta)``,
-    its description marked int8)."""
+    its description marked int8). ``reduce_range``: 7-bit weights, so that the pairwise u8 x s8 products
+    of AVX2 without VNNI cannot saturate their int16 sums. ``calibrate``: the activation ranges'
+    estimator (``CALIBRATIONS``)."""
     import onnx
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+
+    if calibrate not in CALIBRATIONS:
+        raise ValueError(f"calibrate must be one of {sorted(CALIBRATIONS)}, got {calibrate!r}")
+    method, extra = CALIBRATIONS[calibrate]
 
     from lyrn_runtime.preprocess import to_network_input
 
@@ -147,11 +163,15 @@ def quantize_int8(
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             nodes_to_quantize=nodes_in_scope(onnx.load(str(fp32_path)), scope),
+            reduce_range=reduce_range,
+            calibrate_method=getattr(CalibrationMethod, method),
+            extra_options=dict(extra),
         )
         m = onnx.load(str(tmp))
     del m.metadata_props[:]
     props = meta.to_props()
-    props["lyrn.quantization"] = f"int8 static QDQ per-channel (onnxruntime), scope {scope}"
+    props["lyrn.quantization"] = (f"int8 static QDQ per-channel (onnxruntime), {calibrate} ranges"
+                                  f"{', 7-bit weights' if reduce_range else ''}, scope {scope}")
     for k, v in props.items():
         m.metadata_props.add(key=k, value=v)
     if info is None:
@@ -190,11 +210,15 @@ def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 
               help="Calibration samples.")
 @click.option("--scope", type=click.Choice(sorted(SCOPES)), default="backbone", show_default=True,
               help="backbone: the backbone's and FPN's convolutions only; all: every supported op.")
+@click.option("--reduce-range", is_flag=True,
+              help="7-bit weights: no int16 saturation on AVX2 CPUs without VNNI.")
+@click.option("--calibrate", type=click.Choice(sorted(CALIBRATIONS)), default="minmax", show_default=True,
+              help="Activation ranges: the calibration states' extremes, or their 99.999th percentile.")
 @click.option("-o", "--output", "out", type=click.Path(dir_okay=False), required=True, help="int8 model.")
 @click.option("--threads", type=click.IntRange(1), default=2, show_default=True,
               help="onnxruntime intra-op threads for the latency comparison.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the comparison here.")
-def quantize_cmd(model, calib_data, n_samples, scope, out, threads, json_path):
+def quantize_cmd(model, calib_data, n_samples, scope, reduce_range, calibrate, out, threads, json_path):
     """int8 variant of an exported MODEL (static QDQ), with its accuracy and latency against fp32."""
     data = Path(model).read_bytes()
     meta = Policy.load(model, threads=1).meta  # verifies the digest and the metadata
@@ -207,10 +231,12 @@ def quantize_cmd(model, calib_data, n_samples, scope, out, threads, json_path):
     samples = load_calibration_samples(calib_data, n_samples)
     label = f"quantising ({scope}, {samples['image'].shape[0]} samples)"
     with click.progressbar(length=1, label=label) as bar:
-        quantize_int8(model, out, samples, meta, info, scope=scope)
+        quantize_int8(model, out, samples, meta, info, scope=scope, reduce_range=reduce_range,
+                      calibrate=calibrate)
         bar.update(1)
     r = int8_report(Path(model), Path(out), samples, threads)
-    r.update(path=str(out), source=str(model), scope=scope, calib_data=str(calib_data))
+    r.update(path=str(out), source=str(model), scope=scope, reduce_range=reduce_range, calibrate=calibrate,
+             calib_data=str(calib_data))
     click.echo(f"wrote {out}; on {r['n_samples']} calibration samples:")
     click.echo(f"  {'':6s} {'mae_V':>8s} {'mae_u':>8s} {'ioc_acc':>8s} {'p50 ms':>8s} {'p99 ms':>8s}")
     for k in ("fp32", "int8"):

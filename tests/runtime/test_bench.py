@@ -65,6 +65,33 @@ def test_bench_cmd_models_and_json(two_cluster_model, tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output + repr(r.exception)
     runs = json.loads(two.read_text())["runs"]
     assert [x["model"] for x in runs] == [m, m]
+    assert all(x["quantization"] is None and set(x["cpu"]) == {"model", "int8_dot"} for x in runs)
+    assert "weights: float32" in r.output and f"against {m}" in r.output  # the second model's ratios
+
+
+def test_cpu_int8_reads_the_best_dot_product_path():
+    def info(flags):
+        return f"processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t: sse\n"
+
+    assert bench.cpu_int8(info("fpu sse avx2 fma")) == {"model": "Some CPU", "int8_dot": "avx2"}
+    assert bench.cpu_int8(info("avx2 avx512f avx512_vnni"))["int8_dot"] == "avx512_vnni"
+    assert bench.cpu_int8(info("avx2 avx_vnni amx_int8 avx512_vnni"))["int8_dot"] == "amx_int8"
+    assert bench.cpu_int8(info("sse sse2")) == {"model": "Some CPU", "int8_dot": None}
+    assert bench.cpu_int8("") == {"model": None, "int8_dot": None}
+
+
+def test_format_models_states_each_models_ratio_to_the_first():
+    from lyrn_runtime.bench_report import format_models
+
+    def run(name, inf, e2e, quant=None):
+        return {"model": name, "quantization": quant,
+                "stages_ms": {"inference": {"p50": inf, "p99": 2 * inf},
+                              "end_to_end": {"p50": e2e, "p99": 2 * e2e}}}
+
+    text = format_models([run("fp.onnx", 2.0, 4.0), run("q.onnx", 1.5, 3.5, "int8 static QDQ")])
+    row = text.splitlines()[1]
+    assert text.startswith("against fp.onnx") and "q.onnx (int8 static QDQ)" in row
+    assert row.split()[-4:] == ["0.75x", "0.75x", "0.88x", "0.88x"]
 
 
 def test_bench_cmd_without_model_points_at_bench_preset():

@@ -154,3 +154,44 @@ def test_quantize_scope_keeps_the_heads_float_and_the_cli_compares(tiny, tmp_pat
     again = CliRunner().invoke(quantize_cmd, [str(tmp_path / "q.onnx"), "--calib-data", str(data),
                                               "-o", str(tmp_path / "qq.onnx")])
     assert again.exit_code == 2 and "already quantised" in again.output
+
+
+def test_quantize_reduce_range_and_percentile_ranges(tiny, tmp_path):
+    """``reduce_range``: every quantised Conv weight within +-64 (7 bits); ``percentile``: every activation
+    range narrower than the extremes' (``minmax``); both named in the model's quantisation record."""
+    import onnx
+    from onnx import numpy_helper
+
+    from lyrn_train.quantize import quantize_int8
+
+    meta = make_meta(tiny.preset, {"preset": tiny.preset.to_dict()}, "0.1.0")
+    export_model(tiny, tmp_path / "f.onnx", meta)
+    rng = np.random.default_rng(3)
+    samples = {"image": rng.integers(0, 256, (6, 64, 64, 3), dtype=np.uint8), "q": rng.normal(0, 1, (6, 6))}
+
+    def quantised(name, **kw):
+        quantize_int8(tmp_path / "f.onnx", tmp_path / name, samples, meta, **kw)
+        m = onnx.load(str(tmp_path / name))
+        inits = {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
+        produced_by = {o: n for n in m.graph.node for o in n.output}
+        weights, act_scales = [], {}
+        for n in m.graph.node:
+            if n.op_type == "Conv" and produced_by.get(n.input[1]) is not None:
+                dq = produced_by[n.input[1]]
+                if dq.op_type == "DequantizeLinear" and dq.input[0] in inits:
+                    weights.append(inits[dq.input[0]])
+            if n.op_type == "QuantizeLinear" and n.input[1] in inits and n.input[0] not in inits:
+                act_scales[n.input[0]] = float(inits[n.input[1]])
+        record = Policy.load(tmp_path / name, threads=1).meta.extra["lyrn.quantization"]
+        return weights, act_scales, record
+
+    w8, s8, r8 = quantised("q8.onnx")
+    w7, _, r7 = quantised("q7.onnx", reduce_range=True)
+    _, sp, rp = quantised("qp.onnx", calibrate="percentile")
+    assert w8 and len(w7) == len(w8)
+    assert max(int(np.abs(w).max()) for w in w8) > 64  # 8-bit weights use the range
+    assert all(np.abs(w.astype(int)).max() <= 64 for w in w7)  # 255 * 64 * 2 fits int16
+    assert set(sp) == set(s8) and all(sp[k] < s8[k] for k in s8)  # the 0.001 % tails clipped
+    assert "7-bit weights" in r7 and "minmax ranges" in r8 and "7-bit" not in r8 and "percentile ranges" in rp
+    with pytest.raises(ValueError, match="calibrate"):
+        quantize_int8(tmp_path / "f.onnx", tmp_path / "x.onnx", samples, meta, calibrate="entropy")
