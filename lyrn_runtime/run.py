@@ -32,6 +32,8 @@ from lyrn_runtime.errors import LyrnError
 from lyrn_runtime.gripper import GripperError, GripperKind, RobotiqConfig, open_robotiq
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
 from lyrn_runtime.overlay import PALETTE, VideoOverlay  # noqa: F401  (re-exported: the run's video overlay)
+from lyrn_runtime.precision import PRECISIONS, PrecisionError
+from lyrn_runtime.precision import variant as precision_variant
 from lyrn_runtime.sim.episode import sim_judge, sim_reach_probe  # noqa: F401  (re-exported)
 
 #: The oracle's V is exact, so it may wait for a tighter convergence than the network's default.
@@ -211,6 +213,8 @@ def run_robot(
 @click.option("--robot", help="A real UR5: ur-rtde://HOST (needs --camera, --calibration and --model).")
 @click.option("--camera", help="OpenCV device index or video file (real robot).")
 @click.option("--model", type=click.Path(exists=True, dir_okay=False), help="ONNX model from 'lyrn export'.")
+@click.option("--precision", type=click.Choice(PRECISIONS), default="fp32", show_default=True,
+              help="int8: run MODEL-int8.onnx beside --model (lyrn quantize), checked to be made from it.")
 @click.option(
     "--mugs", default=1, show_default=True, type=click.IntRange(1, 4), help="Mugs in the scene (sim)."
 )
@@ -257,8 +261,8 @@ def run_robot(
 )
 @click.pass_context
 def run_cmd(
-    ctx, sim, robot, camera, model, mugs, seed, oracle, video, json_path, gui, calibration, threads, max_time,
-    gripper_kind, gripper_host, gripper_port,
+    ctx, sim, robot, camera, model, precision, mugs, seed, oracle, video, json_path, gui, calibration,
+    threads, max_time, gripper_kind, gripper_host, gripper_port,
 ):
     """Run the closed loop: reach the mug the policy follows, open the gripper inside it and lift."""
     from click.core import ParameterSource
@@ -273,6 +277,13 @@ def run_cmd(
         raise click.UsageError(f"{', '.join(given)}: for --robot (the simulator has its own gripper)")
     if gripper_kind == GripperKind.NONE and (gripper_host or "--gripper-port" in given):
         raise click.UsageError("--gripper-host and --gripper-port are for --gripper robotiq")
+    if precision != "fp32":
+        if oracle or not model:
+            raise click.UsageError("--precision needs --model (the float file whose variant to run)")
+        try:
+            model = str(precision_variant(model, precision))
+        except PrecisionError as e:
+            raise click.UsageError(f"--precision: {e}") from None
     if sim:
         d = run_sim(model, mugs, seed, oracle, video, gui, calibration, threads, max_time)
     else:

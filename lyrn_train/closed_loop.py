@@ -17,6 +17,8 @@ import numpy as np
 from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.model_meta import content_sha256
+from lyrn_runtime.precision import PRECISIONS, PrecisionError
+from lyrn_runtime.precision import variant as precision_variant
 from lyrn_train.evaluator import (  # noqa: F401  (re-exported)
     MRE_EPS,
     Episode,
@@ -309,11 +311,20 @@ def parse_control_overrides(items) -> dict:
               help="Reuse the trajectories already in --json (an interrupted run, or a shorter --limit) "
               "when the file's protocol, shift stream, model content (model_content_sha256), u source and "
               "control settings are this run's; refused otherwise.")
+@click.option("--precision", type=click.Choice(PRECISIONS), default="fp32", show_default=True,
+              help="int8: run MODEL-int8.onnx beside --model (lyrn quantize), checked to be made from it.")
 def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, u_source, json_path,
-                    v_converged, control_kv, shift_name, resume):
+                    v_converged, control_kv, shift_name, resume, precision):
     """Closed-loop reach-and-grasp evaluation in the simulator (paper Table III protocol)."""
     if not oracle and not model:
         raise click.UsageError("give --model PATH or --oracle")
+    if precision != "fp32":
+        if oracle:
+            raise click.UsageError("--precision is for a model, not --oracle")
+        try:
+            model = str(precision_variant(model, precision))
+        except PrecisionError as e:
+            raise click.UsageError(f"--precision: {e}") from None
     json_path = json_path or str(Path("out") / f"{protocol}{'-' + shift_name if shift_name else ''}.json")
     cfg = PROTOCOLS[protocol]
     if shift_name is not None:

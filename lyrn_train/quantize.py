@@ -24,8 +24,10 @@ import click
 import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_bytes, atomic_write_text
+from lyrn_runtime.model_file import DIGEST_KEY
 from lyrn_runtime.model_meta import IOC_THRESHOLD, ModelInfo, ModelMeta, read_header, read_props, stamp
 from lyrn_runtime.policy import Policy
+from lyrn_runtime.precision import QUANTIZED_FROM_KEY
 
 OUTPUTS = ("ioc", "V", "u")
 #: name prefixes of the nodes each scope quantises (None: every op onnxruntime supports)
@@ -170,6 +172,9 @@ def quantize_int8(
         m = onnx.load(str(tmp))
     del m.metadata_props[:]
     props = meta.to_props()
+    source_digest = read_props(Path(fp32_path).read_bytes()).get(DIGEST_KEY)
+    if source_digest:  # what --precision int8 checks: this variant belongs to that float file
+        props[QUANTIZED_FROM_KEY] = source_digest
     props["lyrn.quantization"] = (f"int8 static QDQ per-channel (onnxruntime), {calibrate} ranges"
                                   f"{', 7-bit weights' if reduce_range else ''}, scope {scope}")
     for k, v in props.items():

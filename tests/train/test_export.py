@@ -116,6 +116,16 @@ def test_int8_variant_carries_the_header_of_its_source(tiny, tmp_path):
     assert h["producer_name"] == "lyrn" and h["model_version"] == 2
     assert h["doc_string"] == "the tiny test network (int8 static QDQ)"
     assert Policy.load(tmp_path / "q.onnx", threads=1).meta.extra["lyrn.quantization"].startswith("int8")
+    # the variant names its source, so --precision int8 takes it for f.onnx and for no other file
+    from lyrn_runtime import precision
+
+    (tmp_path / "q.onnx").rename(tmp_path / "f-int8.onnx")
+    assert precision.variant(tmp_path / "f.onnx", "int8") == tmp_path / "f-int8.onnx"
+    other = make_meta(tiny.preset, {"preset": tiny.preset.to_dict()}, "0.2.0")
+    export_model(tiny, tmp_path / "g.onnx", other)
+    (tmp_path / "f-int8.onnx").rename(tmp_path / "g-int8.onnx")
+    with pytest.raises(precision.PrecisionError, match="not quantised from"):
+        precision.variant(tmp_path / "g.onnx", "int8")
 
 
 def test_quantize_scope_keeps_the_heads_float_and_the_cli_compares(tiny, tmp_path, dataset_writer):
