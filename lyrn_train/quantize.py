@@ -188,9 +188,12 @@ def quantize_int8(
 
 
 def _int8_description(description: str, tag: str = " (int8 static QDQ)") -> str:
-    """``description`` marked as the int8 variant's, cut to fit ``ModelInfo.MAX_DESCRIPTION``."""
-    if description.endswith(tag):
+    """``description`` marked as the int8 variant's (its "(fp32)" replaced, else the tag appended), cut to
+    fit ``ModelInfo.MAX_DESCRIPTION``."""
+    if tag.strip() in description:
         return description
+    if "(fp32)" in description:
+        return description.replace("(fp32)", tag.strip(), 1)[: ModelInfo.MAX_DESCRIPTION]
     return description[: ModelInfo.MAX_DESCRIPTION - len(tag)] + tag
 
 

@@ -115,6 +115,10 @@ def test_int8_variant_carries_the_header_of_its_source(tiny, tmp_path):
     h = read_header((tmp_path / "q.onnx").read_bytes())
     assert h["producer_name"] == "lyrn" and h["model_version"] == 2
     assert h["doc_string"] == "the tiny test network (int8 static QDQ)"
+    from lyrn_train.quantize import _int8_description
+
+    assert _int8_description("net e4 (fp32): a grid") == "net e4 (int8 static QDQ): a grid"
+    assert _int8_description("net e4 (int8 static QDQ): a grid") == "net e4 (int8 static QDQ): a grid"
     assert Policy.load(tmp_path / "q.onnx", threads=1).meta.extra["lyrn.quantization"].startswith("int8")
     # the variant names its source, so --precision int8 takes it for f.onnx and for no other file
     from lyrn_runtime import precision
