@@ -120,12 +120,14 @@ def quantize_int8(
     scope: str = "backbone",
     reduce_range: bool = False,
     calibrate: str = "minmax",
+    keep_float: tuple[str, ...] = (),
 ) -> None:
     """Static QDQ int8 quantisation (per-channel weights) of the nodes in ``scope`` (``SCOPES``),
     calibrated on ``samples``; metadata and the header re-attached (``info``, default ``model_info(meta)``,
     its description marked int8). ``reduce_range``: 7-bit weights, so that the pairwise u8 x s8 products
     of AVX2 without VNNI cannot saturate their int16 sums. ``calibrate``: the activation ranges'
-    estimator (``CALIBRATIONS``)."""
+    estimator (``CALIBRATIONS``). ``keep_float``: Conv node names of the scope left in float (all must be
+    in it)."""
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,
@@ -138,6 +140,14 @@ def quantize_int8(
     if calibrate not in CALIBRATIONS:
         raise ValueError(f"calibrate must be one of {sorted(CALIBRATIONS)}, got {calibrate!r}")
     method, extra = CALIBRATIONS[calibrate]
+    nodes = nodes_in_scope(onnx.load(str(fp32_path)), scope)
+    if keep_float:
+        unknown = sorted(set(keep_float) - set(nodes or ()))
+        if unknown:
+            raise ValueError(f"keep_float names nodes outside scope {scope!r}: {', '.join(unknown)}")
+        nodes = [n for n in nodes if n not in set(keep_float)]
+        if not nodes:
+            raise ValueError("keep_float leaves no node to quantise")
 
     from lyrn_runtime.preprocess import to_network_input
 
@@ -164,7 +174,7 @@ def quantize_int8(
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
-            nodes_to_quantize=nodes_in_scope(onnx.load(str(fp32_path)), scope),
+            nodes_to_quantize=nodes,
             reduce_range=reduce_range,
             calibrate_method=getattr(CalibrationMethod, method),
             extra_options=dict(extra),
@@ -176,7 +186,9 @@ def quantize_int8(
     if source_digest:  # what --precision int8 checks: this variant belongs to that float file
         props[QUANTIZED_FROM_KEY] = source_digest
     props["lyrn.quantization"] = (f"int8 static QDQ per-channel (onnxruntime), {calibrate} ranges"
-                                  f"{', 7-bit weights' if reduce_range else ''}, scope {scope}")
+                                  f"{', 7-bit weights' if reduce_range else ''}"
+                                  f"{f', {len(keep_float)} convolution(s) kept float' if keep_float else ''}"
+                                  f", scope {scope}")
     for k, v in props.items():
         m.metadata_props.add(key=k, value=v)
     if info is None:
@@ -222,11 +234,15 @@ def int8_report(fp32_path: Path, int8_path: Path, samples: dict, threads: int = 
               help="7-bit weights: no int16 saturation on AVX2 CPUs without VNNI.")
 @click.option("--calibrate", type=click.Choice(sorted(CALIBRATIONS)), default="minmax", show_default=True,
               help="Activation ranges: the calibration states' extremes, or their 99.999th percentile.")
+@click.option("--keep-float", multiple=True, metavar="NODE",
+              help="A Conv node of the scope to leave in float (repeatable; benchmarks/int8_sensitivity.py "
+              "ranks them).")
 @click.option("-o", "--output", "out", type=click.Path(dir_okay=False), required=True, help="int8 model.")
 @click.option("--threads", type=click.IntRange(1), default=2, show_default=True,
               help="onnxruntime intra-op threads for the latency comparison.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the comparison here.")
-def quantize_cmd(model, calib_data, n_samples, scope, reduce_range, calibrate, out, threads, json_path):
+def quantize_cmd(model, calib_data, n_samples, scope, reduce_range, calibrate, keep_float, out, threads,
+                 json_path):
     """int8 variant of an exported MODEL (static QDQ), with its accuracy and latency against fp32."""
     data = Path(model).read_bytes()
     meta = Policy.load(model, threads=1).meta  # verifies the digest and the metadata
@@ -236,15 +252,22 @@ def quantize_cmd(model, calib_data, n_samples, scope, reduce_range, calibrate, o
     h = read_header(data)
     info = ModelInfo(model_version=max(1, int(h.get("model_version") or 1)),
                      description=h.get("doc_string") or "lyrn model")
+    if keep_float:
+        import onnx
+
+        unknown = sorted(set(keep_float) - set(nodes_in_scope(onnx.load(str(model)), scope) or ()))
+        if unknown:
+            raise click.BadParameter(f"not a Conv node of scope {scope!r}: {', '.join(unknown)}",
+                                     param_hint="--keep-float")
     samples = load_calibration_samples(calib_data, n_samples)
     label = f"quantising ({scope}, {samples['image'].shape[0]} samples)"
     with click.progressbar(length=1, label=label) as bar:
         quantize_int8(model, out, samples, meta, info, scope=scope, reduce_range=reduce_range,
-                      calibrate=calibrate)
+                      calibrate=calibrate, keep_float=tuple(keep_float))
         bar.update(1)
     r = int8_report(Path(model), Path(out), samples, threads)
     r.update(path=str(out), source=str(model), scope=scope, reduce_range=reduce_range, calibrate=calibrate,
-             calib_data=str(calib_data))
+             keep_float=list(keep_float), calib_data=str(calib_data))
     click.echo(f"wrote {out}; on {r['n_samples']} calibration samples:")
     click.echo(f"  {'':6s} {'mae_V':>8s} {'mae_u':>8s} {'ioc_acc':>8s} {'p50 ms':>8s} {'p99 ms':>8s}")
     for k in ("fp32", "int8"):

@@ -168,6 +168,10 @@ def test_quantize_scope_keeps_the_heads_float_and_the_cli_compares(tiny, tmp_pat
     again = CliRunner().invoke(quantize_cmd, [str(tmp_path / "q.onnx"), "--calib-data", str(data),
                                               "-o", str(tmp_path / "qq.onnx")])
     assert again.exit_code == 2 and "already quantised" in again.output
+    bad = CliRunner().invoke(quantize_cmd, [str(tmp_path / "f.onnx"), "--calib-data", str(data),
+                                            "--keep-float", "/heads/Conv", "-o", str(tmp_path / "k.onnx")])
+    assert bad.exit_code == 2 and "not a Conv node of scope 'backbone'" in bad.output
+    assert not (tmp_path / "k.onnx").exists()
 
 
 def test_quantize_reduce_range_and_percentile_ranges(tiny, tmp_path):
@@ -209,3 +213,29 @@ def test_quantize_reduce_range_and_percentile_ranges(tiny, tmp_path):
     assert "7-bit weights" in r7 and "minmax ranges" in r8 and "7-bit" not in r8 and "percentile ranges" in rp
     with pytest.raises(ValueError, match="calibrate"):
         quantize_int8(tmp_path / "f.onnx", tmp_path / "x.onnx", samples, meta, calibrate="entropy")
+
+
+def test_quantize_keep_float_leaves_the_named_convolutions_float(tiny, tmp_path):
+    import onnx
+
+    from lyrn_train.quantize import nodes_in_scope, quantize_int8
+
+    meta = make_meta(tiny.preset, {"preset": tiny.preset.to_dict()}, "0.1.0")
+    export_model(tiny, tmp_path / "f.onnx", meta)
+    names = nodes_in_scope(onnx.load(str(tmp_path / "f.onnx")), "backbone")
+    rng = np.random.default_rng(4)
+    samples = {"image": rng.integers(0, 256, (4, 64, 64, 3), dtype=np.uint8), "q": rng.normal(0, 1, (4, 6))}
+    keep = (names[0], names[-1])
+    quantize_int8(tmp_path / "f.onnx", tmp_path / "q.onnx", samples, meta, keep_float=keep)
+    q = onnx.load(str(tmp_path / "q.onnx"))
+    produced_by = {o: n for n in q.graph.node for o in n.output}
+    for n in q.graph.node:
+        if n.op_type == "Conv" and n.name in names:
+            src = produced_by.get(n.input[1])
+            assert (src is not None and src.op_type == "DequantizeLinear") == (n.name not in keep), n.name
+    record = Policy.load(tmp_path / "q.onnx", threads=1).meta.extra["lyrn.quantization"]
+    assert "2 convolution(s) kept float" in record
+    with pytest.raises(ValueError, match="outside scope"):
+        quantize_int8(tmp_path / "f.onnx", tmp_path / "x.onnx", samples, meta, keep_float=("/heads/Conv",))
+    with pytest.raises(ValueError, match="no node to quantise"):
+        quantize_int8(tmp_path / "f.onnx", tmp_path / "x.onnx", samples, meta, keep_float=tuple(names))
