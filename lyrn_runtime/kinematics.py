@@ -57,18 +57,38 @@ def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
     )
 
 
+#: the constant entries of the six DH link transforms (row 2 and 3), filled per call by ``_frames``
+_LINK_CONST = np.zeros((6, 4, 4))
+_LINK_CONST[:, 2, 1], _LINK_CONST[:, 2, 2], _LINK_CONST[:, 2, 3] = np.sin(DH_ALPHA), np.cos(DH_ALPHA), DH_D
+_LINK_CONST[:, 3, 3] = 1.0
+_CA, _SA = np.cos(DH_ALPHA), np.sin(DH_ALPHA)
+
+
+def _frames(q: np.ndarray) -> np.ndarray:
+    """(7, 4, 4): ``T_base_0`` (identity) and the frame after each DH link, for a checked q (6,) rad.
+
+    ``dh_transform``'s entries for all six links at once, then the same left-to-right products, so the
+    result equals chaining ``dh_transform`` bit for bit (``tests/runtime/test_kinematics.py``) at about
+    half the cost: the control loop's kinematics run every 2 ms period of a grasp's lift."""
+    ct, st = np.cos(q), np.sin(q)
+    A = _LINK_CONST.copy()
+    A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = ct, -st * _CA, st * _SA, DH_A * ct
+    A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = st, ct * _CA, -ct * _SA, DH_A * st
+    F = np.empty((7, 4, 4))
+    F[0] = np.eye(4)
+    for i in range(6):
+        np.matmul(F[i], A[i], out=F[i + 1])
+    return F
+
+
 def joint_frames(q: np.ndarray) -> list[np.ndarray]:
     """``[T_base_0, T_base_1, ..., T_base_6]``: the base frame and the frame after each DH link."""
-    q = _check_q(q)
-    frames = [np.eye(4)]
-    for i in range(6):
-        frames.append(frames[-1] @ dh_transform(q[i], DH_D[i], DH_A[i], DH_ALPHA[i]))
-    return frames
+    return list(_frames(_check_q(q)))
 
 
 def forward_kinematics(q: np.ndarray, tcp: np.ndarray | None = None) -> np.ndarray:
     """``T_base_flange`` (4x4), or ``T_base_tcp`` when ``tcp`` = ``T_flange_tcp`` is given."""
-    T = joint_frames(q)[-1]
+    T = _frames(_check_q(q))[-1]
     return T if tcp is None else T @ np.asarray(tcp, dtype=float)
 
 
@@ -77,22 +97,22 @@ def skew(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _space_jacobian(frames: list[np.ndarray]) -> np.ndarray:
+def _space_jacobian(frames) -> np.ndarray:
+    """(6, 6) from the joint frames (a list, or ``_frames``' array): joint i+1 rotates about z of frame i;
+    the rows ``(omega; v)``, ``v = -omega x p`` (the velocity of the point at the base origin)."""
+    F = frames if isinstance(frames, np.ndarray) else np.stack(frames[:6])
+    z, p = F[:6, :3, 2], F[:6, :3, 3]
     J = np.empty((6, 6))
-    for i in range(6):
-        z, p = frames[i][:3, 2], frames[i][:3, 3]  # joint i+1 rotates about z of frame i
-        J[:3, i] = z
-        J[3:, i] = _cross(p, z)  # v = -omega x p: velocity of the point at the base origin
+    J[:3] = z.T
+    J[3] = p[:, 1] * z[:, 2] - p[:, 2] * z[:, 1]  # p x z, by components
+    J[4] = p[:, 2] * z[:, 0] - p[:, 0] * z[:, 2]
+    J[5] = p[:, 0] * z[:, 1] - p[:, 1] * z[:, 0]
     return J
 
 
 def space_jacobian(q: np.ndarray) -> np.ndarray:
     """Spatial Jacobian (6x6) of the flange in the base frame, rows ``(omega; v)``."""
-    return _space_jacobian(joint_frames(q))
+    return _space_jacobian(_frames(_check_q(q)))
 
 
 def fk_and_body_jacobian(q: np.ndarray, tcp: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +120,7 @@ def fk_and_body_jacobian(q: np.ndarray, tcp: np.ndarray | None = None) -> tuple[
 
     ``J_body = Ad(inv(T)) J_space`` with ``Ad(inv(T)) = [[R^T, 0], [-R^T [p]x, R^T]]``.
     """
-    frames = joint_frames(q)
+    frames = _frames(_check_q(q))
     T = frames[-1] if tcp is None else frames[-1] @ np.asarray(tcp, dtype=float)
     Js = _space_jacobian(frames)
     R, p = T[:3, :3], T[:3, 3]

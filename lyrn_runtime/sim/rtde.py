@@ -33,6 +33,9 @@ from lyrn_runtime.sim.gripper import SimGripper
 from lyrn_runtime.sim.scene import SimScene
 from lyrn_runtime.sim.ur5 import JOINT_EFFORT
 
+_NEG_QD_MAX = -QD_MAX
+_QDD_LIMIT = float(QDD_MAX[0])  # rad/s^2, the bound on a speedJ acceleration
+
 #: rad, max joint error at which a blocking ``moveJ`` has arrived (at rest). The joint motors come to rest
 #: up to ~1.1e-4 rad short of a target under gravity, so a 1e-4 tolerance never arrived (calibrate --physics
 #: timed out on its first view); 5e-4 rad is 0.3 mm at 0.6 m.
@@ -145,7 +148,9 @@ class SimRobot:
                     self.qd_target = np.zeros(6)
                     self.accel = self.cfg.stop_deceleration
             dv = self.accel * self.period
-            self.qd_cmd = self.qd_cmd + np.clip(self.qd_target - self.qd_cmd, -dv, dv)
+            # np.minimum(np.maximum(.)) is np.clip's result at a third of its per-call cost (6 values, every
+            # 2 ms period)
+            self.qd_cmd = self.qd_cmd + np.minimum(np.maximum(self.qd_target - self.qd_cmd, -dv), dv)
             if self.protective_stop:
                 self.qd_cmd[:] = 0.0
             for _ in range(self.substeps):
@@ -172,11 +177,13 @@ class SimRobot:
         if self.stopped:
             return False
         qd = np.asarray(qd, float).reshape(6)
-        if not np.all(np.isfinite(qd)):
+        if not np.isfinite(qd).all():
             raise ValueError(f"speedJ: non-finite joint speed {qd}")
-        self.qd_target = np.clip(qd, -QD_MAX, QD_MAX)
-        a = np.clip(np.asarray(acceleration, float), 1e-3, QDD_MAX[0])
-        self.accel = float(a) if a.ndim == 0 else a
+        self.qd_target = np.minimum(np.maximum(qd, _NEG_QD_MAX), QD_MAX)  # np.clip's values (see advance)
+        if np.ndim(acceleration) == 0:
+            self.accel = min(max(float(acceleration), 1e-3), _QDD_LIMIT)
+        else:
+            self.accel = np.minimum(np.maximum(np.asarray(acceleration, float), 1e-3), _QDD_LIMIT)
         return True
 
 

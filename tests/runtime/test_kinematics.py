@@ -33,6 +33,25 @@ def test_body_jacobian_against_central_differences(rng, tcp):
     assert worst < 1e-6, worst
 
 
+def test_frames_equal_chained_dh_transforms_bit_for_bit(rng):
+    """The vectorised frames are the per-link product written out: evaluations and the rollout's C twin
+    reproduce results exactly, so a rewrite of this hot path must not move a bit."""
+    for _ in range(500):
+        q = rng.uniform(-2 * np.pi, 2 * np.pi, 6)
+        ref = [np.eye(4)]
+        for i in range(6):
+            ref.append(ref[-1] @ kin.dh_transform(q[i], kin.DH_D[i], kin.DH_A[i], kin.DH_ALPHA[i]))
+        frames = kin.joint_frames(q)
+        assert len(frames) == 7 and all(np.array_equal(a, b) for a, b in zip(frames, ref, strict=True))
+        assert np.array_equal(kin.forward_kinematics(q), ref[-1])
+        J = np.empty((6, 6))
+        for i in range(6):
+            z, p = ref[i][:3, 2], ref[i][:3, 3]
+            J[:3, i] = z
+            J[3:, i] = [p[1] * z[2] - p[2] * z[1], p[2] * z[0] - p[0] * z[2], p[0] * z[1] - p[1] * z[0]]
+        assert np.array_equal(kin.space_jacobian(q), J)
+
+
 def test_limits_are_data():
     assert kin.QD_MAX.shape == (6,) and np.all(kin.QD_MAX == 3.15)
     assert np.all(kin.Q_MIN < kin.Q_MAX)
