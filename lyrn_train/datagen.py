@@ -86,6 +86,13 @@ from lyrn_train.scene_sampler import MAX_LOOKALIKES, SceneSampler, instance_labe
     help="Share of scenes with 1-3 look-alikes, never targets (default: the profile's).",
 )
 @click.option(
+    "--lookalike-exclude",
+    multiple=True,
+    metavar="NAME",
+    help="A look-alike never drawn (repeatable): tube, cylinder, cylinder+handle, can, can+handle, bowl, "
+    "box, box+handle (LookalikeConfig.exclude; default: the profile's, none).",
+)
+@click.option(
     "--camera-perturb-deg",
     type=click.FloatRange(0.0, 5.7),
     default=None,
@@ -112,7 +119,8 @@ from lyrn_train.scene_sampler import MAX_LOOKALIKES, SceneSampler, instance_labe
 @click.pass_context
 def datagen_cmd(
     ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out, profile, empty_fraction,
-    lookalike_prob, camera_perturb_deg, camera_perturb_cm, mugs, pose_labels, executor, address
+    lookalike_prob, lookalike_exclude, camera_perturb_deg, camera_perturb_cm, mugs, pose_labels, executor,
+    address
 ):
     """Generate a labelled dataset in the simulator (resumes an interrupted run in the same --out)."""
     if ctx.invoked_subcommand is not None:
@@ -136,6 +144,11 @@ def datagen_cmd(
         scenes_per_shard=scenes_per_shard,
         **{k: v for k, v in options.items() if v is not None},
     )
+    if lookalike_exclude:
+        try:
+            cfg = replace(cfg, lookalikes=replace(cfg.lookalikes, exclude=tuple(lookalike_exclude)))
+        except ValueError as e:
+            raise click.UsageError(f"--lookalike-exclude: {e}") from None
     camera = {}
     if camera_perturb_deg is not None:
         camera["camera_perturb_rot"] = float(np.radians(camera_perturb_deg))

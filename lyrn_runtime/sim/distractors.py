@@ -134,6 +134,10 @@ class LookalikeConfig:
     # m; > 0 rounds radius and height to multiples of it, which bounds the distinct shapes a long run
     # creates (PyBullet keeps one compound per kind, size and handle for the client's life); 0: continuous
     size_step: float = 0.0
+    # look-alikes never drawn, by ``lookalike_name`` ("tube", "cylinder+handle", ...): a draw that gives one
+    # is drawn again on the same stream. A bare mug-coloured tube or cylinder is, from one view, the image of
+    # a mug with its handle turned away, so a presence head taught to reject them rejects such mugs too
+    exclude: tuple = ()
 
     def __post_init__(self):
         lo, hi = self.count
@@ -154,6 +158,22 @@ class LookalikeConfig:
             raise ValueError(f"look-alike beside_prob must be in [0, 1], got {self.beside_prob}")
         if not (0.0 <= self.size_step <= 0.01):
             raise ValueError(f"look-alike size_step must be in [0, 0.01] m, got {self.size_step}")
+        object.__setattr__(self, "exclude", tuple(str(n) for n in self.exclude))
+        unknown = sorted(set(self.exclude) - set(LOOKALIKE_NAMES))
+        if unknown:
+            raise ValueError(f"look-alike exclude: unknown {unknown}; names are {list(LOOKALIKE_NAMES)}")
+        if set(LOOKALIKE_NAMES) <= set(self.exclude):
+            raise ValueError("look-alike exclude leaves no look-alike to draw")
+
+
+def lookalike_name(kind: str, handle: bool) -> str:
+    """``"kind"`` or ``"kind+handle"``: a look-alike's name in ``LookalikeConfig.exclude``."""
+    return f"{kind}+handle" if handle else kind
+
+
+#: every look-alike ``place_lookalikes`` can draw
+LOOKALIKE_NAMES = tuple(lookalike_name(k, h) for k in OBJECT_KINDS for h in (False, True)
+                        if not h or k in HANDLE_KINDS)
 
 
 def place_lookalikes(scene, cfg: LookalikeConfig, rng: np.random.Generator) -> list[int]:
@@ -169,8 +189,11 @@ def place_lookalikes(scene, cfg: LookalikeConfig, rng: np.random.Generator) -> l
     mugs = [d for T in poses for d in mug_footprint(T)]
     handles = []
     for _ in range(int(rng.integers(lo, hi + 1))):
-        kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
-        handle = kind in HANDLE_KINDS and bool(rng.random() < 0.5)
+        while True:  # LookalikeConfig.exclude: draw again (an empty exclude draws once: the stream of old)
+            kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
+            handle = kind in HANDLE_KINDS and bool(rng.random() < 0.5)
+            if lookalike_name(kind, handle) not in cfg.exclude:
+                break
         r, h = (v * rng.uniform(*cfg.scale) for v in default_object_size(kind))
         if cfg.size_step > 0:
             r, h = (max(cfg.size_step, cfg.size_step * round(v / cfg.size_step)) for v in (r, h))

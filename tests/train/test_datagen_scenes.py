@@ -125,6 +125,36 @@ def test_training_lookalikes_anywhere_in_the_workspace_in_the_mug_colour_on_a_si
         LookalikeConfig(beside_prob=1.5)
 
 
+def test_excluded_lookalikes_are_never_drawn():
+    """``LookalikeConfig.exclude``: the bare tube and cylinder (a mug with its handle turned away, from one
+    view) never stand in the scene, the other kinds still do; unknown names and an empty family refused."""
+    from lyrn_runtime.sim.distractors import (
+        LOOKALIKE_NAMES,
+        LookalikeConfig,
+        lookalike_name,
+        place_lookalikes,
+    )
+    from lyrn_runtime.sim.scene import SimScene
+
+    cfg = LookalikeConfig(count=(3, 3), beside_prob=0.0, exclude=["tube", "cylinder"])
+    assert cfg.exclude == ("tube", "cylinder")  # a JSON list becomes the tuple
+    scene = SimScene()
+    try:
+        names = []
+        for seed in range(5):
+            scene.reset(seed, n_mugs=1)
+            for h in place_lookalikes(scene, cfg, np.random.default_rng([seed, 2])):
+                o = scene.objects[h]
+                names.append(lookalike_name(o.kind, o.handle))
+        assert names and not {"tube", "cylinder"} & set(names) and len(set(names)) >= 3
+    finally:
+        scene.close()
+    with pytest.raises(ValueError, match="unknown"):
+        LookalikeConfig(exclude=("mug",))
+    with pytest.raises(ValueError, match="no look-alike"):
+        LookalikeConfig(exclude=LOOKALIKE_NAMES)
+
+
 def test_the_lookalikes_shift_keeps_its_scenes():
     """The shift and the training data share ``place_lookalikes``; the shift's scenes stay fixed: its
     look-alikes (kind, handle, size, position to 1 um) for four seeds, against their golden hash."""
