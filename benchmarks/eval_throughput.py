@@ -3,13 +3,14 @@
 .venv/bin/python benchmarks/eval_throughput.py --model exports/lyrn-edge.onnx --trajectories 8
 
 Runs the first N trajectories of a protocol (default table3) through ``lyrn_train.closed_loop.Evaluator``
-in one process, each in five modes, each one step from the next: ``drawn`` (full frames with the parked
+in one process, each in six modes, each one step from the next: ``drawn`` (full frames with the parked
 bodies drawn, the renderer without ``SimScene._hide_parked``), ``full`` (``Evaluator.crop_only = False``:
 the frame at ``network_render_scale``, cropped and resized by the policy), ``awake`` (crop-only frames,
 ``lyrn_runtime/sim/camera.py``, with the parked bodies awake, the physics without
 ``SimScene._sleep_parked``), ``whole`` (parked bodies asleep, every frame rendered whole, without
-``lyrn_runtime/sim/backdrop.py``) and ``crop`` (the evaluation's setting: all of them), rotating the
-order so that a change of machine load falls on all five.
+``lyrn_runtime/sim/backdrop.py``), ``tied`` (the backdrop, but a frame with a depth tie rendered whole,
+without ``backdrop.depth_order``) and ``crop`` (the evaluation's setting: all of them), rotating the
+order so that a change of machine load falls on all six.
 Prints wall seconds per trajectory and per policy frame of each, the ratios to ``crop``, the time per
 rendered frame and the outcomes (they may differ: a closed loop amplifies small image changes).
 """
@@ -32,14 +33,15 @@ def _render_ms(camera, cr, crop_only: bool, n: int = 30) -> float:
     return (time.perf_counter() - t0) / n * 1e3
 
 
-MODES = ("drawn", "full", "awake", "whole", "crop")
+MODES = ("drawn", "full", "awake", "whole", "tied", "crop")
 
 
 @contextmanager
 def _mode(mode: str):
     """``drawn``: reset leaves the parked bodies opaque (the renderer before they were hidden); ``drawn``,
     ``full`` and ``awake``: it leaves them awake (the physics before they were put to sleep); all but
-    ``crop``: every frame is rendered whole (no backdrop)."""
+    ``crop`` and ``tied``: every frame is rendered whole (no backdrop); ``tied``: a frame with a depth tie is
+    rendered whole (ties not ordered)."""
     from lyrn_runtime.sim.backdrop import Backdrop
     from lyrn_runtime.sim.scene import SimScene
 
@@ -48,8 +50,10 @@ def _mode(mode: str):
         SimScene._hide_parked = lambda self: None
     if mode in ("drawn", "full", "awake"):
         SimScene._sleep_parked = lambda self: None
-    if mode != "crop":
-        Backdrop.render = lambda self, key, draw: None
+    if mode == "tied":
+        Backdrop.render = lambda self, key, draw, near_far=None: compose(self, key, draw, None)
+    elif mode != "crop":
+        Backdrop.render = lambda self, key, draw, near_far=None: None
     try:
         yield
     finally:
@@ -75,7 +79,7 @@ def main(model, protocol, n, threads, json_path):
     for i, tr in enumerate(trajectories(PROTOCOLS[protocol])[:n]):
         k = i % len(MODES)
         for mode in MODES[k:] + MODES[:k]:  # rotate the order
-            ev.crop_only = mode in ("awake", "whole", "crop")
+            ev.crop_only = mode in ("awake", "whole", "tied", "crop")
             with _mode(mode):
                 t0 = time.monotonic()
                 r = ev.run(tr)
@@ -92,8 +96,8 @@ def main(model, protocol, n, threads, json_path):
         f"{m} {per_traj[m]:.2f}" for m in MODES) + "; ms/frame: " + ", ".join(
         f"{m} {per_frame[m]:.1f}" for m in MODES))
     print("ratios to crop, per trajectory: " + ", ".join(
-        f"{m} {per_traj[m] / per_traj['crop']:.2f}x" for m in MODES[:4]) + "; per frame: " + ", ".join(
-        f"{m} {per_frame[m] / per_frame['crop']:.2f}x" for m in MODES[:4]))
+        f"{m} {per_traj[m] / per_traj['crop']:.2f}x" for m in MODES[:-1]) + "; per frame: " + ", ".join(
+        f"{m} {per_frame[m] / per_frame['crop']:.2f}x" for m in MODES[:-1]))
     print(f"frame render: full {ms[False]:.1f} ms, crop {ms[True]:.1f} ms; successes " + ", ".join(
         f"{m} {sum(ok[m])}" for m in MODES) + f"; full/crop discordant: "
         f"{sum(a != b for a, b in zip(ok['full'], ok['crop'], strict=True))}")

@@ -40,7 +40,7 @@ import numpy as np
 
 from lyrn_runtime.calibration_file import Calibration
 from lyrn_runtime.preprocess import CropResize
-from lyrn_runtime.sim.backdrop import Backdrop
+from lyrn_runtime.sim.backdrop import Backdrop, pybullet_near_far
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -228,7 +228,7 @@ class SimCamera:
         rgba = None
         if self.backdrop is not None and not L.shadow:  # shadows fall from moving bodies on static ones
             key = (W, H, tuple(view), tuple(projection), tuple(light[0]), tuple(light[1]), *light[2:])
-            rgba = self.backdrop.render(key, draw)
+            rgba = self.backdrop.render(key, draw, pybullet_near_far(projection))
         if rgba is None:
             rgba = draw(p.ER_NO_SEGMENTATION_MASK)[2]
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)

@@ -130,3 +130,39 @@ def test_backdrop_is_drawn_once_per_view():
         scene.reset(2)
         scene.camera.render_crop(cr)
         assert bd.drawn == 3
+
+
+def test_depth_order_recovers_the_z_buffer_order():
+    """``returned_depth`` folds many clip z values into one returned depth; ``depth_order`` orders two
+    returned depths exactly when their preimages do not share a value, and says 0 when they do."""
+    from lyrn_runtime.sim.backdrop import _clip_z, depth_order, pybullet_near_far, returned_depth
+    from lyrn_runtime.sim.camera import gl_projection
+
+    K = np.array([[120.0, 0, 64], [0, 120.0, 64], [0, 0, 1]])
+    near, far = pybullet_near_far(gl_projection(K, (128, 128)).T.reshape(-1).tolist())
+    assert abs(near - 0.02) < 1e-7 and abs(far - 5.0) < 1e-4
+    z = np.float32(1.2)
+    zs = (np.array(z, np.float32).view(np.int32) + np.arange(-3000, 3000, dtype=np.int32)).view(np.float32)
+    d = returned_depth(zs, near, far)
+    assert np.all(np.isfinite(d))
+    np.testing.assert_allclose(_clip_z(d.astype(np.float64), near, far), zs, rtol=2e-5)
+    assert 10 < np.unique(d).size < 600  # about 50 clip z values per returned depth here
+    a, b = d[100], d[-100]  # nearer, farther: thousands of clip z values apart
+    assert a < b
+    assert depth_order(np.array([a, b, a]), np.array([b, a, a]), near, far).tolist() == [-1, 1, 0]
+    nxt = np.nextafter(a, np.float32(2))  # one returned-depth step: the preimages may interleave
+    assert depth_order(np.array([a]), np.array([nxt]), near, far)[0] in (-1, 0)
+    assert depth_order(np.array([np.float32(0.2)]), np.array([np.float32(0.2)]), near, far)[0] == 0
+
+
+def test_ties_are_ordered_and_equal_whole_renders():
+    """Frames where a resting mug meets the table within ``DEPTH_TIE``: ordered by ``depth_order`` and
+    composed, bit-identical to whole renders."""
+    rng = np.random.default_rng(5)
+    with SimScene() as scene:
+        cr = CropResize(scene.calib.crop, scene.calib.image_size, 128)
+        bd = scene.camera.backdrop
+        for seed in range(6):
+            scene.reset(seed)
+            _check(scene, cr, rng, frames=4)
+        assert bd.ordered > 0, (bd.composed, bd.whole)
