@@ -52,6 +52,7 @@ PRODUCTS = {
     "dagger": Product("out", None, None),
     "train": Product("out", None, "best.pt"),
     "export": Product("out", "model.onnx", "model.onnx", (("json_path", "export.json"),)),
+    "quantize": Product("out", "model-int8.onnx", "model-int8.onnx", (("json_path", "quantize.json"),)),
     "evaluate offline": Product("json_path", "result.json", "result.json"),
     "evaluate closed-loop": Product("json_path", "result.json", "result.json"),
     "evaluate faults": Product("json_path", "result.json", "result.json"),

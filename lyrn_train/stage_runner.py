@@ -148,6 +148,8 @@ def _summary(stage: Stage, out: Path) -> dict | None:
                     **{k: best["val"][k] for k in ("score", "V_mae", "u_mae", "diff_error")}}
         if stage.run == "export":
             return json.loads((folder / "export.json").read_text())
+        if stage.run == "quantize":  # the int8 file's deviation from fp32 on the calibration states
+            return json.loads((folder / "quantize.json").read_text())["max_abs_diff_vs_fp32"]
         r = json.loads((folder / "result.json").read_text())
         return (r.get("summary") or {}).get("overall") or {k: v for k, v in r.items() if isinstance(v, float)}
     except (OSError, KeyError, IndexError, ValueError, TypeError):

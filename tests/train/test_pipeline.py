@@ -34,7 +34,7 @@ def test_edge_recipe_is_the_model_cards_command_list():
     assert c["edge-r0"] == ("lyrn train --preset edge --data runs/edge/data --epochs 10 --lr-step 7 "
                             "--lambda-diff 0.1 --seed 0 --threads 2 --out runs/edge/edge-r0")
     assert [s for s in c if s.startswith("dagger-")] == ["dagger-1", "dagger-2", "dagger-3", "dagger-4",
-                                                         "dagger-r1", "dagger-r2"]
+                                                         "dagger-r1", "dagger-r2", "dagger-int8"]
     assert "--max-time 12 --mugs 1 4 --move-prob 1.0 --seed 3" in c["dagger-4"]
     assert ("--epochs 3 --lr 0.0003 --lr-step 2 --lambda-diff 0.1 --seed 0 --data runs/edge/data "
             "--data runs/edge/dagger-1 --data runs/edge/dagger-2 --data runs/edge/dagger-3 "
@@ -51,7 +51,15 @@ def test_edge_recipe_is_the_model_cards_command_list():
     assert c["lyrn-edge"].endswith("runs/edge/edge-iocconv1/best.pt")
     assert "--model runs/edge/lyrn-edge/model.onnx" in c["table3"] and "lyrn-edge/model.onnx" in c["bench"]
     assert c["oracle-table3"].startswith("lyrn evaluate closed-loop --oracle --protocol table3 --workers 2")
-    assert list(c)[-5:] == ["table1", "table3", "dynamic", "oracle-table3", "bench"]
+    assert c["lyrn-edge-int8"] == (
+        "lyrn quantize --calib-data runs/edge/dagger-int8 --samples 256 --reduce-range --calibrate "
+        "percentile --keep-float /backbone/conv1/Conv --threads 2 --output "
+        "runs/edge/lyrn-edge-int8/model-int8.onnx --json runs/edge/lyrn-edge-int8/quantize.json "
+        "runs/edge/lyrn-edge/model.onnx")
+    assert "--model runs/edge/lyrn-edge/model.onnx" in c["dagger-int8"]
+    assert "--model runs/edge/lyrn-edge-int8/model-int8.onnx" in c["table3-int8"]
+    assert list(c)[-7:] == ["table1", "table3", "dynamic", "table3-int8", "dynamic-int8", "oracle-table3",
+                            "bench"]
     assert not parse_recipe(RECIPES / "edge.toml").requires_gpu
 
 
@@ -113,15 +121,17 @@ def test_tiny_recipe_runs_skips_resumes_and_refuses_an_edited_stage(tmp_path):
     shutil.copy(RECIPES / "tiny.toml", recipe)
     out = tmp_path / "run"
     first = _run(recipe, out)
-    assert first["complete"] and [s["status"] for s in first["stages"]] == ["ran"] * 8
+    assert first["complete"] and [s["status"] for s in first["stages"]] == ["ran"] * 9
     for s in first["stages"]:
         rec = json.loads((out / s["stage"] / "stage.json").read_text())
         assert rec["complete"] and rec["digest"] == s["digest"] and rec["command"].startswith("lyrn ")
     assert (out / "r1-onnx" / "model.onnx").is_file() and (out / "faults" / "result.md").is_file()
+    int8 = next(s for s in first["stages"] if s["stage"] == "r1-int8")
+    assert (out / "r1-int8" / "model-int8.onnx").is_file() and set(int8["result"]) == {"ioc", "V", "u"}
     assert first["stages"][0]["result"]["samples"] == 20
 
     again = _run(recipe, out)
-    assert [s["status"] for s in again["stages"]] == ["skipped"] * 8
+    assert [s["status"] for s in again["stages"]] == ["skipped"] * 9
     assert [s["digest"] for s in again["stages"]] == [s["digest"] for s in first["stages"]]
 
     # an interrupted fine-tune resumes from its last.pt; the stages after it are still current
