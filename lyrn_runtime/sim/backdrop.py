@@ -43,6 +43,9 @@ DEPTH_TIE = 1e-6
 #: to neither value
 _SCAN_ULPS = 8
 _MAX_SCAN = 1 << 20  # clip z values scanned at most per pixel (a wider span is left unknown)
+#: Views whose backdrops are kept (a loop that records a full-frame video beside the network's crop
+#: alternates two)
+VIEWS = 4
 
 
 # --- PyBullet's depth map ------------------------------------------------------------------------------
@@ -102,9 +105,6 @@ def depth_order(d_a: np.ndarray, d_b: np.ndarray, near: np.float32, far: np.floa
         elif za.min() > zb.max():
             out[i] = 1
     return out
-#: Views whose backdrops are kept (a loop that records a full-frame video beside the network's crop
-#: alternates two)
-VIEWS = 4
 
 
 def _link_colours(p, client: int, body: int) -> dict[int, tuple] | None:
