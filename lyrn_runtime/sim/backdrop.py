@@ -21,6 +21,14 @@ are rendered whole (23 % if every tie were). A frame costs 2.8 against 8.4 ms (c
 measured); ``tests/sim/test_backdrop.py`` checks the frames equal whole renders bit for bit, ordered ties,
 look-alikes, noise textures, lifted and tilted mugs and a perturbed camera included.
 
+One thing neither pass controls: where two visual shapes of one body meet at equal depth, TinyRenderer
+keeps the one it draws later, and its draw order moves when ``changeVisualShape`` hides and restores a
+body, so there two whole renders in a row can differ too (one pixel of a mug, 164 or 165 in red, in 2 of
+the 233 frames of Table III trajectory 77). Runs stay deterministic for a given code, but a change in the
+sequence of renders (this module's, a video's) can move such a pixel; on all 400 Table III trajectories
+outcomes and frame counts stayed as they were, and two trajectories' error statistics moved in the 7th
+digit.
+
 Hiding a body sets its links' alpha to 0 and restores the colours read just before. A link whose visual
 shapes have different colours cannot be restored (``changeVisualShape`` colours every shape of a link),
 so a scene with such a body is rendered whole (``Backdrop.usable``); so is one with shadows, which fall
