@@ -189,7 +189,7 @@ def place_lookalikes(scene, cfg: LookalikeConfig, rng: np.random.Generator) -> l
     mugs = [d for T in poses for d in mug_footprint(T)]
     handles = []
     for _ in range(int(rng.integers(lo, hi + 1))):
-        while True:  # LookalikeConfig.exclude: draw again (an empty exclude draws once: the stream of old)
+        while True:  # LookalikeConfig.exclude: draw again (with none excluded, one draw: the same stream)
             kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
             handle = kind in HANDLE_KINDS and bool(rng.random() < 0.5)
             if lookalike_name(kind, handle) not in cfg.exclude:
