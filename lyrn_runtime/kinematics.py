@@ -58,10 +58,10 @@ def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
 
 
 #: the constant entries of the six DH link transforms (row 2 and 3), filled per call by ``_frames``
-_LINK_CONST = np.zeros((6, 4, 4))
-_LINK_CONST[:, 2, 1], _LINK_CONST[:, 2, 2], _LINK_CONST[:, 2, 3] = np.sin(DH_ALPHA), np.cos(DH_ALPHA), DH_D
-_LINK_CONST[:, 3, 3] = 1.0
 _CA, _SA = np.cos(DH_ALPHA), np.sin(DH_ALPHA)
+_LINK_CONST = np.zeros((6, 4, 4))
+_LINK_CONST[:, 2, 1], _LINK_CONST[:, 2, 2], _LINK_CONST[:, 2, 3] = _SA, _CA, DH_D
+_LINK_CONST[:, 3, 3] = 1.0
 
 
 def _frames(q: np.ndarray) -> np.ndarray:

@@ -288,13 +288,17 @@ get_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, const cha
     return 0;
 }
 
+/* The six buffers of both calls: q, T_goal, dh, tcp, clf and a last (6,) one (u_out or qd_max), each
+   released again when a later one is refused. */
 static int
-parse_common(PyObject *const *objs, Py_buffer *bufs, int q_writable)
+parse_common(PyObject *const *objs, Py_buffer *bufs, int q_writable, const char *last_name,
+             int last_writable)
 {
-    static const char *names[] = {"q", "T_goal", "dh", "tcp", "clf"};
-    static const Py_ssize_t sizes[] = {6, 16, 18, 16, 5};
-    for (int i = 0; i < 5; i++) {
-        if (get_buffer(objs[i], &bufs[i], sizes[i], i == 0 && q_writable, names[i]) < 0) {
+    static const char *names[] = {"q", "T_goal", "dh", "tcp", "clf", NULL};
+    static const Py_ssize_t sizes[] = {6, 16, 18, 16, 5, 6};
+    for (int i = 0; i < 6; i++) {
+        const int writable = i == 0 ? q_writable : (i == 5 ? last_writable : 0);
+        if (get_buffer(objs[i], &bufs[i], sizes[i], writable, i == 5 ? last_name : names[i]) < 0) {
             for (int j = 0; j < i; j++) {
                 PyBuffer_Release(&bufs[j]);
             }
@@ -319,13 +323,7 @@ py_control(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "OOOOOO", &objs[0], &objs[1], &objs[2], &objs[3], &objs[4], &objs[5])) {
         return NULL;
     }
-    if (parse_common(objs, bufs, 0) < 0) {
-        return NULL;
-    }
-    if (get_buffer(objs[5], &bufs[5], 6, 1, "u_out") < 0) {
-        for (int i = 0; i < 5; i++) {
-            PyBuffer_Release(&bufs[i]);
-        }
+    if (parse_common(objs, bufs, 0, "u_out", 1) < 0) {
         return NULL;
     }
     const clf_params cfg = params_of((const double *)bufs[4].buf);
@@ -349,13 +347,7 @@ py_rollout(PyObject *self, PyObject *args)
                           &n_steps, &dt, &gain)) {
         return NULL;
     }
-    if (parse_common(objs, bufs, 1) < 0) {
-        return NULL;
-    }
-    if (get_buffer(objs[5], &bufs[5], 6, 0, "qd_max") < 0) {
-        for (int i = 0; i < 5; i++) {
-            PyBuffer_Release(&bufs[i]);
-        }
+    if (parse_common(objs, bufs, 1, "qd_max", 0) < 0) {
         return NULL;
     }
     double *q = (double *)bufs[0].buf;
