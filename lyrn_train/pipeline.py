@@ -3,7 +3,7 @@
 Recipes are read and checked in ``recipe`` (the format, ``parse_recipe``); a stage's folder, its digest and
 when it is skipped, resumed or refused in ``stage_runner`` (``run_stage``); their public names are
 importable from here. This module runs the stages in order (``run_pipeline``; ``plan`` for ``--dry-run``)
-and holds the click command. ``DIR/pipeline.json`` lists every stage's status and wall time.
+and holds the click command. ``DIR/pipeline.json`` lists every stage's status, wall time and CPU time.
 """
 
 from __future__ import annotations
@@ -115,8 +115,9 @@ def pipeline_cmd(recipe, out, workers, device, executor, address, until, dry_run
         return
     doc = run_pipeline(r, out, settings, until)
     for row in doc["stages"]:
-        secs = row.get("seconds")
-        click.echo(f"{row['stage']:>18s}  {row['status']:8s} {'' if secs is None else f'{secs:8.1f} s'}")
+        secs, cpu = row.get("seconds"), row.get("cpu_s")
+        click.echo(f"{row['stage']:>18s}  {row['status']:8s} {'' if secs is None else f'{secs:8.1f} s'}"
+                   f"{'' if cpu is None else f'  cpu {cpu:8.1f} s'}")
     click.echo(f"recipe {r.name}: {'complete' if doc['complete'] else 'stopped'} in {doc['wall_s']:.0f} s; "
                f"{Path(out) / PIPELINE_FILE}")
 

@@ -6,6 +6,13 @@ training run, ``model.onnx``, or ``result.json`` of an evaluation, with its ``.m
 writes one) and ``stage.json`` (the equivalent command line, the config digest, the inputs' digests,
 wall time, a summary of the result).
 
+Time: ``seconds`` is the stage's wall time summed over its attempts and ``cpu_s`` its CPU time (this
+process and the worker processes it waited for; Ray actors are not counted), so that a stage run beside
+other jobs, or resumed across interruptions, still states what it cost. ``attempts`` lists each attempt
+(``started``, ``seconds``, ``cpu_s``, ``complete``); a running attempt's ``seconds`` is rewritten every
+``HEARTBEAT_S``, so an attempt that was killed keeps its wall time up to its last minute (its ``cpu_s``
+stays null).
+
 Resume and skipping: a stage whose ``stage.json`` is complete, with the digest this recipe gives it,
 and whose output exists, is skipped. An interrupted stage reruns in its folder (data generation and
 DAgger resume their shards, training resumes from ``last.pt``). A stage whose folder holds another
@@ -19,6 +26,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import resource
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +39,7 @@ from lyrn_train.executor import ExecutorConfig
 from lyrn_train.recipe import EXECUTION_OPTIONS, PRODUCTS, Recipe, RecipeError, Stage, _command
 
 STAGE_FILE = "stage.json"
+HEARTBEAT_S = 60.0  # s between rewrites of a running attempt's wall time
 
 
 @dataclass(frozen=True)
@@ -185,21 +195,67 @@ def run_stage(stage: Stage, recipe: Recipe, out: Path, settings: RunSettings, di
         )
     if state == "done":
         rec = json.loads((folder / STAGE_FILE).read_text())
-        return {**row, "status": "skipped", "seconds": rec.get("seconds"), "result": rec.get("result")}
+        return {**row, "status": "skipped", "seconds": rec.get("seconds"), "cpu_s": rec.get("cpu_s"),
+                "result": rec.get("result")}
     if stage.run in RESUMABLE and (folder / "last.pt").exists():
         n = len(stage.run.split())  # the flag after the command's words ("pose train --resume ...")
         args = args[:n] + ["--resume"] + args[n:]
+    earlier = _earlier_attempts(folder) if state == "partial" else []
     folder.mkdir(parents=True, exist_ok=True)
+    attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "seconds": 0.0, "cpu_s": None,
+               "complete": False}
+    first_start = (earlier[0].get("started") if earlier else None) or attempt["started"]
     rec = {**row, "recipe": recipe.name, "inputs": {r: digests[r] for r in stage.refs()}, "argv": args,
-           "complete": False, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    atomic_write_text(folder / STAGE_FILE, json.dumps(rec, indent=1))
+           "complete": False, "started": first_start, "attempts": earlier + [attempt]}
+    lock = threading.Lock()
+
+    def write() -> None:
+        with lock:
+            rec["seconds"] = sum(a["seconds"] or 0.0 for a in rec["attempts"])
+            atomic_write_text(folder / STAGE_FILE, json.dumps(rec, indent=1, default=str))
+
+    write()
     click.echo(f"== stage {stage.name}: {shell_line(args)}", err=True)
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), cpu_seconds()
+    stop = threading.Event()
+
+    def heartbeat() -> None:
+        while not stop.wait(HEARTBEAT_S):
+            attempt["seconds"] = time.monotonic() - t0
+            write()
+
+    beat = threading.Thread(target=heartbeat, name=f"stage-{stage.name}-heartbeat", daemon=True)
+    beat.start()
     try:
         main.main(args=args, prog_name="lyrn", standalone_mode=False)
     except click.ClickException as e:
         raise click.ClickException(f"stage {stage.name} failed: {e.format_message()}") from e
-    rec.update(complete=True, seconds=time.monotonic() - t0, result=_summary(stage, out))
-    atomic_write_text(folder / STAGE_FILE, json.dumps(rec, indent=1, default=str))
-    return {**row, "status": "ran", "seconds": rec["seconds"], "result": rec["result"]}
+    finally:
+        stop.set()
+        beat.join()
+        attempt.update(seconds=time.monotonic() - t0, cpu_s=cpu_seconds() - cpu0)
+        write()
+    attempt["complete"] = True
+    cpu = [a["cpu_s"] for a in rec["attempts"]]
+    rec.update(complete=True, cpu_s=None if None in cpu else sum(cpu), result=_summary(stage, out))
+    write()
+    return {**row, "status": "ran", "seconds": rec["seconds"], "cpu_s": rec["cpu_s"], "result": rec["result"]}
 
+
+def cpu_seconds() -> float:
+    """User + system CPU time (s) of this process and of the children it has waited for."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _earlier_attempts(folder: Path) -> list[dict]:
+    """The attempts an interrupted stage record lists (a record from before attempts were kept: one
+    attempt of unknown length)."""
+    try:
+        rec = json.loads((folder / STAGE_FILE).read_text())
+    except (OSError, ValueError):
+        return []
+    attempts = rec.get("attempts")
+    if isinstance(attempts, list):
+        return [a for a in attempts if isinstance(a, dict)]
+    return [{"started": rec.get("started"), "seconds": None, "cpu_s": None, "complete": False}]

@@ -3,6 +3,7 @@ rerun skips what is made, an interrupted stage resumes, and an edited stage is r
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -125,6 +126,9 @@ def test_tiny_recipe_runs_skips_resumes_and_refuses_an_edited_stage(tmp_path):
     for s in first["stages"]:
         rec = json.loads((out / s["stage"] / "stage.json").read_text())
         assert rec["complete"] and rec["digest"] == s["digest"] and rec["command"].startswith("lyrn ")
+        (attempt,) = rec["attempts"]
+        assert attempt["complete"] and attempt["seconds"] == rec["seconds"] == s["seconds"] > 0
+        assert rec["cpu_s"] == attempt["cpu_s"] == s["cpu_s"] > 0
     assert (out / "r1-onnx" / "model.onnx").is_file() and (out / "faults" / "result.md").is_file()
     int8 = next(s for s in first["stages"] if s["stage"] == "r1-int8")
     assert (out / "r1-int8" / "model-int8.onnx").is_file() and set(int8["result"]) == {"ioc", "V", "u"}
@@ -137,10 +141,16 @@ def test_tiny_recipe_runs_skips_resumes_and_refuses_an_edited_stage(tmp_path):
     # an interrupted fine-tune resumes from its last.pt; the stages after it are still current
     rec_path = out / "r1" / "stage.json"
     rec = json.loads(rec_path.read_text())
-    rec_path.write_text(json.dumps({**rec, "complete": False}))
+    killed = {**rec["attempts"][0], "seconds": 7.0, "cpu_s": None, "complete": False}
+    rec_path.write_text(json.dumps({**rec, "complete": False, "attempts": [killed]}))
     resumed = _run(recipe, out)
     assert [s["status"] for s in resumed["stages"]].count("ran") == 1
-    assert json.loads(rec_path.read_text())["argv"][:2] == ["train", "--resume"]
+    rec2 = json.loads(rec_path.read_text())
+    assert rec2["argv"][:2] == ["train", "--resume"]
+    # the killed attempt's wall time is kept and added; its CPU time is unknown, so the stage's is too
+    assert [a["complete"] for a in rec2["attempts"]] == [False, True]
+    assert rec2["seconds"] == pytest.approx(7.0 + rec2["attempts"][1]["seconds"])
+    assert rec2["cpu_s"] is None and rec2["attempts"][1]["cpu_s"] > 0
 
     # an edited stage does not overwrite the folder of its old config
     recipe.write_text(recipe.read_text().replace("max-time = 0.5", "max-time = 0.6"))
@@ -148,3 +158,35 @@ def test_tiny_recipe_runs_skips_resumes_and_refuses_an_edited_stage(tmp_path):
     assert r.exit_code == 1 and "holds another config of stage 'faults'" in r.output
     part = _run(recipe, tmp_path / "part", "--until", "data")
     assert [s["status"] for s in part["stages"]] == ["ran"] and not part["complete"]
+
+
+def test_a_killed_stage_keeps_its_wall_time_and_the_next_attempt_adds_to_it(tmp_path, monkeypatch):
+    from lyrn_runtime import cli
+    from lyrn_train import stage_runner
+
+    recipe = parse_recipe(RECIPES / "tiny.toml")
+    stage, out = recipe.stage("data"), tmp_path / "run"
+    rec_path = out / "data" / "stage.json"
+    monkeypatch.setattr(stage_runner, "HEARTBEAT_S", 0.05)
+    seen = []
+
+    def killed(args, prog_name, standalone_mode):
+        time.sleep(0.4)
+        seen.append(json.loads(rec_path.read_text())["seconds"])  # what a kill now would leave
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli.main, "main", killed)
+    with pytest.raises(KeyboardInterrupt):
+        stage_runner.run_stage(stage, recipe, out, RunSettings(), {})
+    first = json.loads(rec_path.read_text())
+    assert 0.1 < seen[0] <= first["seconds"] and not first["complete"]
+    assert first["attempts"][0]["cpu_s"] is not None  # interrupted, not killed: the finally block ran
+
+    monkeypatch.setattr(cli.main, "main", lambda args, prog_name, standalone_mode: time.sleep(0.1))
+    row = stage_runner.run_stage(stage, recipe, out, RunSettings(), {})
+    rec = json.loads(rec_path.read_text())
+    assert row["status"] == "ran" and rec["complete"] and len(rec["attempts"]) == 2
+    assert rec["started"] == first["started"]
+    assert rec["seconds"] == pytest.approx(sum(a["seconds"] for a in rec["attempts"]))
+    assert rec["seconds"] >= 0.5
+    assert rec["cpu_s"] == pytest.approx(sum(a["cpu_s"] for a in rec["attempts"]))
