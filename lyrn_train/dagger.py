@@ -338,6 +338,10 @@ def collect(
               help="Seconds of closed loop per trajectory.")
 @click.option("--record-every", type=int, default=DaggerConfig.record_every, show_default=True,
               help="Frames between recorded states (50 Hz frames).")
+@click.option("--min-dq", type=click.FloatRange(0), default=DaggerConfig.min_dq, show_default=True,
+              help="rad: a state is recorded only once the arm has moved this much since the last record "
+              "(any joint); 0 records an arm at rest every --record-every frames too, which weights the "
+              "states where the policy sees no target and does not move.")
 @click.option("--seed", type=int, default=DaggerConfig.seed, show_default=True,
               help="Base seed of the scenes (stream PURPOSE_DAGGER, disjoint from datagen and evaluation).")
 @click.option("--mugs", type=(int, int), default=DaggerConfig.mugs, show_default=True,
@@ -357,8 +361,8 @@ def collect(
 @executor_options
 @click.option("--out", type=click.Path(file_okay=False), required=True,
               help="Dataset folder (created; resumed if it exists).")
-def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mugs, move_prob, profile,
-               empty_fraction, lookalike_prob, workers, executor, address, out):
+def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, min_dq, seed, mugs, move_prob,
+               profile, empty_fraction, lookalike_prob, workers, executor, address, out):
     """Run a trained policy closed loop and label the states it visits with the exact cLf (DAgger)."""
     from lyrn_runtime.policy import Policy, PolicyLoadError
 
@@ -371,8 +375,8 @@ def dagger_cmd(model, scenes, starts_per_scene, max_time, record_every, seed, mu
                    if v is not None}
         cfg = DaggerConfig.from_profile(
             profile, model=str(model), preset=meta.preset, model_sha256=file_sha256(model), scenes=scenes,
-            starts_per_scene=starts_per_scene, max_time=max_time, record_every=record_every, seed=seed,
-            mugs=tuple(mugs), move_prob=move_prob, **options,
+            starts_per_scene=starts_per_scene, max_time=max_time, record_every=record_every, min_dq=min_dq,
+            seed=seed, mugs=tuple(mugs), move_prob=move_prob, **options,
         )
     except ValueError as e:
         raise click.UsageError(str(e)) from None

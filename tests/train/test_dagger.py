@@ -368,3 +368,22 @@ def test_collection_equals_the_hand_written_loop(tiny_model, at):
         np.testing.assert_allclose(g["T_base_goal"][0], goal, atol=1e-6)
         np.testing.assert_array_equal(g["ioc"], ioc)
         np.testing.assert_array_equal(g["image"], image)
+
+
+def test_cli_min_dq_reaches_the_config(tiny_model, tmp_path):
+    """``lyrn dagger --min-dq`` sets DaggerConfig.min_dq (0: an arm at rest is recorded too)."""
+    import json
+
+    from click.testing import CliRunner
+
+    from lyrn_runtime.cli import main
+
+    args = ["dagger", "--model", str(tiny_model), "--scenes", "1", "--starts-per-scene", "1",
+            "--max-time", "0.2", "--record-every", "2"]
+    for extra, want in (([], DaggerConfig.min_dq), (["--min-dq", "0"], 0.0)):
+        out = tmp_path / f"d{len(extra)}"
+        r = CliRunner().invoke(main, [*args, *extra, "--out", str(out)])
+        assert r.exit_code == 0, r.output
+        assert json.loads((out / "manifest.json").read_text())["config"]["min_dq"] == want
+    r = CliRunner().invoke(main, [*args, "--min-dq", "-1", "--out", str(tmp_path / "bad")])
+    assert r.exit_code == 2 and "--min-dq" in r.output
