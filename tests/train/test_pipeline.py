@@ -2,6 +2,7 @@
 rerun skips what is made, an interrupted stage resumes, and an edited stage is refused in its old folder."""
 
 import json
+import re
 import shutil
 import time
 from pathlib import Path
@@ -59,8 +60,20 @@ def test_edge_recipe_is_the_model_cards_command_list():
         "runs/edge/lyrn-edge/model.onnx")
     assert "--model runs/edge/lyrn-edge/model.onnx" in c["dagger-int8"]
     assert "--model runs/edge/lyrn-edge-int8/model-int8.onnx" in c["table3-int8"]
-    assert list(c)[-7:] == ["table1", "table3", "dynamic", "table3-int8", "dynamic-int8", "oracle-table3",
-                            "bench"]
+    names = list(c)
+    i = names.index("table1")
+    assert names[i : i + 7] == ["table1", "table3", "dynamic", "table3-int8", "dynamic-int8", "oracle-table3",
+                                "bench"]
+    # the vanilla twin: each training stage is its edge stage with --lambda-diff 0 and the vanilla inits,
+    # on the same data and DAgger states
+    twins = {"edge-r0": "vanilla-r0", **{f"edge-dagger{k}": f"vanilla-dagger{k}" for k in range(1, 5)},
+             "edge-iocconv1": "vanilla-iocconv1"}
+    for w, v in twins.items():
+        want = re.sub(r"runs/edge/edge-(r0|dagger\d|iocconv1)\b", r"runs/edge/vanilla-\1", c[w])
+        want = want.replace("--lambda-diff 0.1", "--lambda-diff 0.0")
+        assert c[v] == want and ("--lambda-diff 0.0" in c[v] or "--trainable ioc" in c[v])
+    assert c["lyrn-edge-vanilla"].endswith("runs/edge/vanilla-iocconv1/best.pt")
+    assert "--model runs/edge/lyrn-edge-vanilla/model.onnx --protocol table3" in c["vanilla-table3"]
     assert not parse_recipe(RECIPES / "edge.toml").requires_gpu
 
 
