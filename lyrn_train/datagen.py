@@ -105,6 +105,13 @@ from lyrn_train.scene_sampler import MAX_LOOKALIKES, SceneSampler, instance_labe
     help="Rendering camera moved per scene by up to this, cm (default: the profile's).",
 )
 @click.option(
+    "--near-miss-prob",
+    type=click.FloatRange(0.0, 1.0),
+    default=None,
+    help="Share of samples rolled out towards a goal 5-12 cm beside the followed mug, the gripper beside "
+    "it (lyrn_train.near_miss; labels are the real mugs'; default: the profile's, 0).",
+)
+@click.option(
     "--mugs",
     default=None,
     help="Mugs per scene, N or LO-HI (1-4; default: 1-3). The pose baseline's data uses 1.",
@@ -119,8 +126,8 @@ from lyrn_train.scene_sampler import MAX_LOOKALIKES, SceneSampler, instance_labe
 @click.pass_context
 def datagen_cmd(
     ctx, scenes, samples_per_scene, preset, workers, seed, scenes_per_shard, out, profile, empty_fraction,
-    lookalike_prob, lookalike_exclude, camera_perturb_deg, camera_perturb_cm, mugs, pose_labels, executor,
-    address
+    lookalike_prob, lookalike_exclude, camera_perturb_deg, camera_perturb_cm, near_miss_prob, mugs,
+    pose_labels, executor, address
 ):
     """Generate a labelled dataset in the simulator (resumes an interrupted run in the same --out)."""
     if ctx.invoked_subcommand is not None:
@@ -156,6 +163,8 @@ def datagen_cmd(
         camera["camera_perturb_pos"] = camera_perturb_cm / 100.0
     if camera:
         cfg = replace(cfg, scene=replace(cfg.scene, **camera))
+    if near_miss_prob is not None:
+        cfg = replace(cfg, near_miss=replace(cfg.near_miss, prob=near_miss_prob))
     m = generate(cfg, out, executor=executor_from_options(executor, workers, address))
     g = m["generation"]
     size = sum(f.stat().st_size for f in Path(out).glob("shard-*.npz"))

@@ -19,6 +19,8 @@ sample of a config that leaves them off, stays as it is:
   V, u and T_base_goal are base-frame labels either way.
 - ``occluders`` / ``sensor``: an occluder, then blur, noise and JPEG on the network image
   (``lyrn_train.degrade``); the labels do not change.
+- ``near_miss``: a share of the samples rolled out towards a goal beside the followed mug
+  (``lyrn_train.near_miss``): the gripper beside a mug, labelled with the real mugs.
 
 Options enter the config digest only when set (``ShardedConfig.DIGEST_WHEN_SET``), and the manifest's
 ``config`` records all of them; the per-sample records they add are ``dataset_writer.OPTIONAL_KEYS``.
@@ -35,6 +37,7 @@ import numpy as np
 from lyrn_runtime.sim.distractors import LookalikeConfig
 from lyrn_runtime.sim.scene_config import SceneConfig
 from lyrn_train.degrade import OccluderConfig, SensorConfig
+from lyrn_train.near_miss import NearMissConfig
 from lyrn_train.presets import get_preset
 from lyrn_train.sampling import StartPoseConfig
 
@@ -124,6 +127,9 @@ class DatagenConfig(ShardedConfig):
     # then the camera's blur, noise and JPEG compression; the labels do not change
     occluders: OccluderConfig = field(default_factory=OccluderConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    # a share of the samples rolled out towards a goal beside the followed mug (lyrn_train.near_miss),
+    # per sample on its own stream; the labels are the real mugs'
+    near_miss: NearMissConfig = field(default_factory=NearMissConfig)
     profile: str = "default"  # the PROFILES entry the options came from (a label: the fields are the data)
     # the pose baseline's labels (lyrn_runtime.pose_points): each instance's T_base_mug and its 9 control
     # points in input pixels through the rendering camera, and that camera (``T_base_mug``, ``keypoints``,
@@ -131,7 +137,7 @@ class DatagenConfig(ShardedConfig):
     pose_labels: bool = False
 
     DIGEST_WHEN_SET = ("empty_fraction", "lookalike_prob", "lookalikes", "scene", "ioc_view", "occluders",
-                       "sensor", "profile", "pose_labels")
+                       "sensor", "near_miss", "profile", "pose_labels")
 
     def __post_init__(self):
         get_preset(self.preset)

@@ -69,12 +69,14 @@ def npz_bytes(arrays: dict) -> bytes:
 #: ``lookalike_box`` (N, 6, 4) float32, the look-alikes' projected boxes (input px, NaN rows: none; through
 #: the IoC's camera); ``camera_error`` (N, 2) float32, the rendering camera against the calibration (deg, m);
 #: ``occluder`` (N, 4) float32, its box in fractions of the image (NaN: none); ``sensor`` (N, 3) float32, the
-#: blur sigma (px), noise std (grey levels) and JPEG quality applied (0: not applied); ``T_base_mug`` (N, K,
+#: blur sigma (px), noise std (grey levels) and JPEG quality applied (0: not applied); ``near_miss`` (N, 3)
+#: float32, the rollout goal's base-frame offset from the followed mug's (m, NaN: none); ``T_base_mug`` (N, K,
 #: 4, 4) float32, ``keypoints`` (N, K, 9, 2) float32 and ``T_base_cam`` (N, 4, 4) float32 (``pose_labels``):
 #: each instance's pose and its control points (``lyrn_runtime.pose_points``) in input px through the
 #: rendering camera, NaN-padded, and that camera's pose
 OPTIONAL_KEYS = (
-    "lookalike_box", "camera_error", "occluder", "sensor", "T_base_mug", "keypoints", "T_base_cam"
+    "lookalike_box", "camera_error", "occluder", "sensor", "near_miss", "T_base_mug", "keypoints",
+    "T_base_cam",
 )
 
 

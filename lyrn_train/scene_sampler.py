@@ -27,6 +27,7 @@ from lyrn_runtime.sim.scene_config import SceneConfig
 from lyrn_train.datagen_config import DatagenConfig, RolloutConfig
 from lyrn_train.degrade import apply_occluder, apply_sensor
 from lyrn_train.labels import ioc_and_owner, mug_box_input, points_box_input
+from lyrn_train.near_miss import draw_goal, near_miss_rng
 from lyrn_train.presets import get_preset
 from lyrn_train.sampling import PURPOSE_TRAIN, sample_start_q, scene_seed
 
@@ -123,8 +124,10 @@ class SceneSampler:
                 if q0 is None:
                     continue
                 k = int(rng.integers(n_mugs)) if n_mugs else -1
-                q = rollout(q0, goals[max(k, 0)], rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout,
-                            self.rollout_backend)
+                goal, offset = goals[max(k, 0)], None
+                if cfg.near_miss.prob > 0:  # its own stream: the main one is the same with it off
+                    goal, offset = draw_goal(goal, cfg.near_miss, near_miss_rng(seed, len(out), _try))
+                q = rollout(q0, goal, rng.uniform(0.0, cfg.rollout.t_max), cfg.rollout, self.rollout_backend)
                 if self._collides(q):
                     continue
                 image = preprocess(self.scene.camera.network_frame(self.cr, self.crop_only), self.cr)
@@ -144,6 +147,8 @@ class SceneSampler:
                     **sc["record"],
                     **degraded,
                 )
+                if cfg.near_miss.prob > 0:  # the goal's offset from the followed mug's (m), NaN if none
+                    s["near_miss"] = np.array([np.nan] * 3 if offset is None else offset, np.float32)
                 out.append(s)
                 break
         return out
