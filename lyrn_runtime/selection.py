@@ -28,6 +28,12 @@ class Selection:
 #: measured); 0.6 converges in ~25 iterations to the 3 groups. ``max_iter`` bounds the latency.
 AP_DAMPING = 0.6
 AP_MAX_ITER = 100
+#: A frame whose clustering does not converge at ``AP_DAMPING`` within ``AP_MAX_ITER`` is clustered again at
+#: this damping. Non-convergence leaves the oscillating exemplars of the last iteration, and the min-V
+#: choice then picks a fragment of a mug: 22 clusters for 3 mugs' 44 cells, in 315 of 750 frames of one
+#: 3-mug table3 trajectory (IoC tower edge-tower5, trajectory 138, a timeout 1.9 cm off); at 0.8 all 315
+#: converge, to 3 clusters in 35 iterations (median). Converged frames are unchanged.
+AP_RETRY_DAMPING = 0.8
 
 
 def select_target(
@@ -40,6 +46,7 @@ def select_target(
     position_weight: float = 0.0,
     preference_scale: float = 1.0,
     keep: np.ndarray | None = None,
+    retry_damping: float | None = AP_RETRY_DAMPING,
 ) -> Selection:
     """Keep cells with ``ioc > threshold``, cluster their ``(V, u)`` 7-vectors by affinity propagation,
     average each cluster and choose the one with the smallest mean V. ``ioc``, ``V`` (S, S), ``u`` (S, S, 6).
@@ -48,7 +55,8 @@ def select_target(
     (9-vectors), so that two adjacent mugs with similar (V, u) are less likely to share a cluster; 0 is
     the paper's 7-vector. The means are of (V, u) either way. ``preference_scale`` multiplies affinity
     propagation's median preference (1: the paper's; below 1: more, smaller clusters). ``keep`` (S, S)
-    bool: the mask ``ioc > threshold`` when the caller already computed it."""
+    bool: the mask ``ioc > threshold`` when the caller already computed it. ``retry_damping``: the damping
+    of a second clustering when the first does not converge (kept if it converges; None: no retry)."""
     rows, cols = np.nonzero(ioc > threshold if keep is None else keep)
     n = rows.size
     if n == 0:
@@ -62,8 +70,12 @@ def select_target(
     if position_weight > 0.0:
         X[:, 7] = position_weight * rows
         X[:, 8] = position_weight * cols
-    labels = affinity_propagation_result(X, damping=damping, max_iter=max_iter,
-                                         preference_scale=preference_scale).labels
+    ap = affinity_propagation_result(X, damping=damping, max_iter=max_iter, preference_scale=preference_scale)
+    if not ap.converged and retry_damping is not None and retry_damping != damping:
+        again = affinity_propagation_result(X, damping=retry_damping, max_iter=max_iter,
+                                            preference_scale=preference_scale)
+        ap = again if again.converged else ap
+    labels = ap.labels
     if labels.size and labels[0] < 0:
         labels = np.arange(n)
     M = int(labels.max()) + 1

@@ -50,6 +50,40 @@ def test_position_weight_separates_adjacent_mugs_with_equal_outputs():
         ControlConfig(cluster_position_weight=-1)
 
 
+def test_a_clustering_that_does_not_converge_is_retried_at_a_higher_damping():
+    """44 kept cells of three mugs (V, u recorded from a closed-loop frame) on which affinity propagation
+    oscillates at the policy's damping: the last iteration's 22 exemplars would fragment the mugs. The
+    retry at AP_RETRY_DAMPING converges to scikit-learn's 3 clusters at that damping."""
+    import warnings
+    from pathlib import Path
+
+    from sklearn.cluster import AffinityPropagation
+
+    from lyrn_runtime.cluster import affinity_propagation_result
+    from lyrn_runtime.selection import AP_DAMPING, AP_MAX_ITER, AP_RETRY_DAMPING
+
+    X = np.load(Path(__file__).parent / "fixtures" / "ap_oscillating_cells.npy")  # (44, 7): V, u
+    first = affinity_propagation_result(X, damping=AP_DAMPING, max_iter=AP_MAX_ITER)
+    assert not first.converged and len(first.exemplars) == 22
+    S = 8
+    ioc, V, u = np.zeros((S, S)), np.zeros((S, S)), np.zeros((S, S, 6))
+    rows, cols = np.divmod(np.arange(len(X)), S)
+    ioc[rows, cols], V[rows, cols], u[rows, cols] = 0.9, X[:, 0], X[:, 1:]
+    without = select_target(ioc, V, u, 0.6, retry_damping=None)
+    assert without.cluster_V.size == 22
+    sel = select_target(ioc, V, u, 0.6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # scikit-learn warns when it does not converge
+        ref = AffinityPropagation(damping=AP_RETRY_DAMPING, max_iter=AP_MAX_ITER, random_state=0).fit(X)
+    assert sel.cluster_V.size == len(ref.cluster_centers_indices_) == 3
+    same = sel.labels[:, None] == sel.labels[None, :]
+    np.testing.assert_array_equal(same, ref.labels_[:, None] == ref.labels_[None, :])  # the same partition
+    # a frame that converges at the first damping is not clustered again
+    easy = select_target(*grid_with_targets(TWO), 0.6, retry_damping=0.95)
+    ref2 = select_target(*grid_with_targets(TWO), 0.6, retry_damping=None)
+    np.testing.assert_array_equal(easy.labels, ref2.labels)
+
+
 def test_preference_scale_splits_more_and_is_validated():
     """Two groups of cells with slightly different outputs: the median preference merges them, a smaller
     preference scale splits them; the scale reaches affinity propagation through the Policy's config."""
