@@ -1,12 +1,12 @@
 """int8 variants of an exported model: onnxruntime static quantisation and its fp32 comparison.
 
 ``scope`` says which nodes become int8. ``backbone`` (the default) quantises the convolutions of the
-ResNet backbone and the FPN only: they hold 94 % of the shipped network's multiply-adds (199 of 212
-M), while the joint embedding, the trunk, the heads and the kinematic head's chain of 67 MatMuls
-(partly float64) stay float. ``all`` is onnxruntime's default (every supported op), which on the
-shipped model moves V by up to the gap between two mugs' values: 45 % grasp success on the first 40
-Table III trajectories against 92.5 % in fp32. Calibration images should be closed-loop states (a
-``lyrn dagger`` folder), the distribution the policy sees.
+ResNet backbone and the FPN, and a ``tower`` IoC head's own layers and FPN: they hold 94 % of the
+``conv`` head network's multiply-adds (199 of 212 M), while the joint embedding, the trunk, the heads
+and the kinematic head's chain of 67 MatMuls (partly float64) stay float. ``all`` is onnxruntime's
+default (every supported op), which on the edge-dagger4 model moves V by up to the gap between two mugs'
+values: 45 % grasp success on the first 40 Table III trajectories against 92.5 % in fp32. Calibration
+images should be closed-loop states (a ``lyrn dagger`` folder), the distribution the policy sees.
 
     lyrn quantize exports/lyrn-edge.onnx --calib-data data/dagger-1 -o out/lyrn-edge-int8.onnx
 """
@@ -30,8 +30,13 @@ from lyrn_runtime.policy import Policy
 from lyrn_runtime.precision import QUANTIZED_FROM_KEY
 
 OUTPUTS = ("ioc", "V", "u")
-#: name prefixes of the nodes each scope quantises (None: every op onnxruntime supports)
-SCOPES = {"backbone": ("/backbone/", "/fpn/"), "all": None}
+#: name prefixes of the nodes each scope quantises (None: every op onnxruntime supports). A ``tower``
+#: IoC head's model calls the backbone's stem and pyramid as methods, so its exporter names their nodes
+#: at the top level (``/conv1/``, ``/layer1/``..``/layer4/``); the tower's own layers lie under
+#: ``/ioc_tower/``.
+SCOPES = {"backbone": ("/backbone/", "/fpn/", "/conv1/", "/layer1/", "/layer2/", "/layer3/", "/layer4/",
+                       "/ioc_tower/"),
+          "all": None}
 #: activation-range estimators: onnxruntime's CalibrationMethod and its options
 CALIBRATIONS = {"minmax": ("MinMax", ()), "percentile": ("Percentile", (("CalibPercentile", 99.999),))}
 

@@ -174,6 +174,29 @@ def test_quantize_scope_keeps_the_heads_float_and_the_cli_compares(tiny, tmp_pat
     assert not (tmp_path / "k.onnx").exists()
 
 
+@pytest.mark.parametrize("head", ["conv", "tower"])
+def test_quantize_backbone_scope_is_every_feature_convolution(head, tmp_path):
+    """The ``backbone`` scope holds exactly the convolutions of the backbone, the FPN and a ``tower``
+    head's own layers (counted on the torch modules), whatever names the exporter gives them: a tower
+    model's stem and pyramid are exported at the top level."""
+    from dataclasses import replace
+
+    import onnx
+
+    from lyrn_train.network import LyrnNet
+    from lyrn_train.presets import get_preset
+    from lyrn_train.quantize import nodes_in_scope
+
+    torch.manual_seed(0)
+    net = LyrnNet(replace(get_preset("tiny"), ioc_head=head)).eval()
+    export_model(net, tmp_path / "m.onnx", make_meta(net.preset, {"preset": net.preset.to_dict()}, "0.1.0"))
+    feature_modules = [net.backbone, net.fpn] + ([net.ioc_tower] if head == "tower" else [])
+    n_feature_convs = sum(isinstance(m, torch.nn.Conv2d) for f in feature_modules for m in f.modules())
+    names = nodes_in_scope(onnx.load(str(tmp_path / "m.onnx")), "backbone")
+    assert len(names) == n_feature_convs
+    assert not [n for n in names if n.startswith(("/ioc_branch/", "/reg_branch/", "/trunk/", "/embed"))]
+
+
 def test_quantize_reduce_range_and_percentile_ranges(tiny, tmp_path):
     """``reduce_range``: every quantised Conv weight within +-64 (7 bits); ``percentile``: every activation
     range narrower than the extremes' (``minmax``); both named in the model's quantisation record."""
