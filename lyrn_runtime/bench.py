@@ -367,7 +367,8 @@ def bench_options(f: Callable) -> Callable:
     metavar="SETTING",
     help="onnxruntime setting to time against the defaults in one interleaved run (--frames steps each): "
     "field=value[,field=value] over policy.OrtOptions and threads, e.g. spinning=false, feed=binding, "
-    "threads=1; 'standard' = every single-field change. Repeatable.",
+    "threads=1; model=PATH times another ONNX file (an int8 variant, another network); 'standard' = "
+    "every single-field change. Repeatable.",
 )
 @click.option(
     "--compare-period",
@@ -384,11 +385,11 @@ def bench_cmd(models, no_floor, compare, compare_period, frames, threads, frame_
             "pass --model PATH (an ONNX file; repeatable); for a random-weight network of a preset "
             "use 'lyrn bench-preset --preset edge' (needs torch)"
         )
-    from lyrn_runtime.bench_compare import expand, parse_setting
+    from lyrn_runtime.bench_compare import expand, resolve_setting
 
     for spec in expand(compare, threads):
         try:
-            parse_setting(spec, threads)
+            resolve_setting(spec, threads, None)
         except ValueError as e:
             raise click.BadParameter(str(e), param_hint="--compare") from None
     results: list[dict] = []

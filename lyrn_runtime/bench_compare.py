@@ -2,11 +2,13 @@
 
 A setting is ``field=value[,field=value]`` over the fields of ``policy.OrtOptions`` and ``threads``
 (``spinning=false``, ``feed=binding``, ``threads=1``, ``pin_threads=true,spinning=false``); ``standard``
-stands for every single-field change from the defaults. Each setting gets its own ``Policy`` of the same
-model; all step the same frames in interleaved blocks (``interleave.interleaved``), so each setting's
-p50 / p99 over the default's is a ratio measured under the same load, next to the share of its steps
-that the scheduler preempted. The 1-minute load average is reported with them: absolute times on a
-loaded machine are not the machine's figures, the ratios are the finding.
+stands for every single-field change from the defaults. ``model=PATH`` (alone or with other fields, a path
+without commas) times another ONNX file under those options: an int8 variant against its float source, or
+one network against another. Each setting gets its own ``Policy``; all step the same frames in interleaved
+blocks (``interleave.interleaved``), so each setting's p50 / p99 over the default's is a ratio measured
+under the same load, next to the share of its steps that the scheduler preempted. The 1-minute load
+average is reported with them: absolute times on a loaded machine are not the machine's figures, the
+ratios are the finding.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from lyrn_runtime.interleave import InterleaveConfig, interleaved, pct_ms, ratio
 
 BASELINE = "default"
 STANDARD = "standard"
+#: the setting field that names another model file
+MODEL_FIELD = "model"
 #: the value ``standard`` tries for each integer field at its default (a short spin window, a backoff, a
 #: dynamic block base)
 PROBES = {"spin_us": (-1, 200), "spin_backoff": (1, 8), "block_base": (0, 4)}
@@ -38,6 +42,37 @@ def _parse_value(name: str, text: str, default):
     if isinstance(default, int):
         return int(t)
     return type(default)(t)  # an Enum field such as feed
+
+
+def split_model(spec: str) -> tuple[str, str | None]:
+    """``"model=PATH[,field=value...]"`` -> (the other fields joined by commas, PATH); ``(spec, None)``
+    when the setting names no model. A model given twice or an empty path raises ``ValueError``."""
+    rest, model = [], None
+    for part in spec.split(","):
+        name, sep, text = part.partition("=")
+        if sep and name.strip() == MODEL_FIELD:
+            if model is not None:
+                raise ValueError(f"setting {spec!r}: {MODEL_FIELD} is given twice")
+            if not text.strip():
+                raise ValueError(f"setting {spec!r}: {MODEL_FIELD}= needs an ONNX file")
+            model = text.strip()
+        else:
+            rest.append(part)
+    return ",".join(rest), model
+
+
+def resolve_setting(spec: str, threads: int, model):
+    """A setting -> ``(threads, OrtOptions, model file)``: ``model`` unless the setting names another
+    (``model=PATH``, which must be a file)."""
+    from pathlib import Path
+
+    from lyrn_runtime.policy import OrtOptions
+
+    rest, other = split_model(spec)
+    if other is not None and not Path(other).is_file():
+        raise ValueError(f"setting {spec!r}: no file {other}")
+    t, o = parse_setting(rest, threads) if rest.strip() else (threads, OrtOptions())
+    return t, o, other if other is not None else model
 
 
 def parse_setting(spec: str, threads: int):
@@ -96,10 +131,10 @@ def run_compare(model, specs, imgs: list, qs: np.ndarray, threads: int, frames: 
     ``expand``), ``frames`` timed steps per setting in ``cfg.blocks`` interleaved blocks."""
     from lyrn_runtime.policy import OrtOptions, Policy
 
-    settings = {BASELINE: (threads, OrtOptions())}
+    settings = {BASELINE: (threads, OrtOptions(), model)}
     for s in expand(specs, threads):
-        settings[s] = parse_setting(s, threads)
-    policies = {n: Policy.load(model, threads=t, ort_options=o) for n, (t, o) in settings.items()}
+        settings[s] = resolve_setting(s, threads, model)
+    policies = {n: Policy.load(m, threads=t, ort_options=o) for n, (t, o, m) in settings.items()}
 
     def stepper(policy):
         def step(i: int) -> dict:
@@ -113,8 +148,9 @@ def run_compare(model, specs, imgs: list, qs: np.ndarray, threads: int, frames: 
     per_block = max(1, frames // cfg.blocks)
     times, load = interleaved({n: stepper(p) for n, p in policies.items()}, per_block, cfg)
     rows = {}
-    for n, (t, o) in settings.items():
-        row = {"threads": t, "options": {k: getattr(v, "value", v) for k, v in asdict(o).items()},
+    for n, (t, o, m) in settings.items():
+        row = {"threads": t, "model": str(m),
+               "options": {k: getattr(v, "value", v) for k, v in asdict(o).items()},
                **{k: pct_ms(times[n][k]) for k in KEYS},
                "preempted_steps": float(np.mean(np.concatenate(times[n]["preempted"])))}
         if n != BASELINE:
@@ -135,7 +171,8 @@ def format_compare(res: dict) -> str:
         f"interleaved comparison: {res['blocks']} blocks x {res['frames_per_block']} steps per setting, "
         f"{pace}; load (1 min) {ld['min']:.2f}-{ld['max']:.2f} on {res['cpus']} CPUs",
         f"{'setting':34s} {'step p50':>8s} {'step p99':>8s} {'inf p50':>8s} {'inf p99':>8s} {'preempt':>7s}"
-        f"   {'p50 ratio [' + lvl + ']':>20s}   {'p99 ratio [' + lvl + ']':>20s}",
+        f"   {'p50 ratio [' + lvl + ']':>20s}   {'p99 ratio [' + lvl + ']':>20s}"
+        f"   {'inf p50 ratio [' + lvl + ']':>24s}",
     ]
     for n, r in res["settings"].items():
         e, i = r["end_to_end"], r["inference"]
@@ -143,8 +180,10 @@ def format_compare(res: dict) -> str:
                  f"{100 * r['preempted_steps']:6.0f}%")
         if "ratio" in r:
             x = r["ratio"]["end_to_end"]
+            y = r["ratio"]["inference"]["p50"]
             cells += "".join(f"   {x[q]['ratio']:5.2f} [{x[q]['lo']:5.2f}, {x[q]['hi']:5.2f}]  "
                              for q in ("p50", "p99"))
+            cells += f"       {y['ratio']:5.2f} [{y['lo']:5.2f}, {y['hi']:5.2f}]"
         lines.append(cells.rstrip())
     lines.append("ratios < 1: faster than the default; preempt: steps with an involuntary context switch; "
                  "absolute times depend on the load shown")

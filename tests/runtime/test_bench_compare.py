@@ -70,3 +70,35 @@ def test_bench_cmd_compare_json_and_bad_setting(conv_model, tmp_path, monkeypatc
     assert "floor" not in res and list(res["compare"]["settings"]) == ["default", "feed=buffer"]
     r = CliRunner().invoke(bench.bench_cmd, [*args, "--compare", "spin=false"])
     assert r.exit_code == 2 and "field among" in r.output
+
+
+def test_a_setting_may_name_another_model(conv_model, tmp_path):
+    """``model=PATH`` times another file under the setting's options, interleaved with the default."""
+    other = tmp_path / "other.onnx"
+    other.write_bytes(conv_model.read_bytes())
+    assert bench_compare.split_model(f"model={other},threads=1") == ("threads=1", str(other))
+    assert bench_compare.split_model("spinning=false") == ("spinning=false", None)
+    for bad, msg in ((f"model={other},model={other}", "twice"), ("model=", "needs an ONNX file")):
+        with pytest.raises(ValueError, match=msg):
+            bench_compare.split_model(bad)
+    with pytest.raises(ValueError, match="no file"):
+        bench_compare.resolve_setting(f"model={tmp_path / 'missing.onnx'}", 2, conv_model)
+    assert bench_compare.resolve_setting(f"model={other}", 2, conv_model) == (2, OrtOptions(), str(other))
+    assert bench_compare.resolve_setting("spinning=false", 2, conv_model) == (
+        2, OrtOptions(spinning=False), conv_model)
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 256, (77, 128, 3), dtype=np.uint8) for _ in range(2)]
+    cfg = InterleaveConfig(blocks=2, warmup=1, settle=0.0, bootstrap=20)
+    res = bench_compare.run_compare(conv_model, [f"model={other}", f"model={other},feed=binding"], imgs,
+                                    np.zeros((2, 6)), threads=1, frames=4, cfg=cfg)
+    rows = res["settings"]
+    assert rows["default"]["model"] == str(conv_model) and rows[f"model={other}"]["model"] == str(other)
+    assert rows[f"model={other},feed=binding"]["options"]["feed"] == "binding"
+    assert set(rows[f"model={other}"]["ratio"]) == {"end_to_end", "inference"}
+    assert f"model={other}" in bench_compare.format_compare(res)
+
+
+def test_bench_cmd_refuses_a_missing_model_setting(conv_model, tmp_path):
+    r = CliRunner().invoke(bench.bench_cmd, ["--model", str(conv_model), "--frames", "40", "--no-floor",
+                                             "--compare", f"model={tmp_path / 'nope.onnx'}"])
+    assert r.exit_code == 2 and "no file" in r.output
