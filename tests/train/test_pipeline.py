@@ -36,7 +36,8 @@ def test_edge_recipe_is_the_model_cards_command_list():
     assert c["edge-r0"] == ("lyrn train --preset edge --data runs/edge/data --epochs 10 --lr-step 7 "
                             "--lambda-diff 0.1 --seed 0 --threads 2 --out runs/edge/edge-r0")
     assert [s for s in c if s.startswith("dagger-")] == ["dagger-1", "dagger-2", "dagger-3", "dagger-4",
-                                                         "dagger-r1", "dagger-r2", "dagger-int8"]
+                                                         "dagger-r1", "dagger-r2", "dagger-int8",
+                                                         "dagger-t3a", "dagger-t3b", "dagger-t4a"]
     assert "--max-time 12 --mugs 1 4 --move-prob 1.0 --seed 3" in c["dagger-4"]
     assert ("--epochs 3 --lr 0.0003 --lr-step 2 --lambda-diff 0.1 --seed 0 --data runs/edge/data "
             "--data runs/edge/dagger-1 --data runs/edge/dagger-2 --data runs/edge/dagger-3 "
@@ -50,15 +51,31 @@ def test_edge_recipe_is_the_model_cards_command_list():
         "--data runs/edge/edge-d --seed 0 --threads 2 --out runs/edge/edge-iocconv1")
     assert c["dagger-r2"].startswith("lyrn dagger --model runs/edge/edge-robust2-onnx/model.onnx "
                                      "--profile robust --empty-fraction 0.2 --lookalike-prob 0.8 --scenes 70")
-    assert c["lyrn-edge"].endswith("runs/edge/edge-iocconv1/best.pt")
+    assert c["edge-iocconv1-onnx"].endswith("runs/edge/edge-iocconv1/best.pt")
+    # the tower IoC head (edge-tower5, the shipped file) trained alone over edge-iocconv1 in three stages
+    assert c["edge-tower3"] == (
+        "lyrn train --preset edge --init runs/edge/edge-iocconv1-onnx/model.onnx --trainable ioc "
+        "--ioc-head tower --lambda-hardneg 0.8 --lr 0.001 --lr-step 6 --epochs 8 --max-samples-per-epoch "
+        "20000 --data runs/edge/la3-fixedcam --data runs/edge/robust-t3 --data runs/edge/edge-f --seed 0 "
+        "--threads 2 --out runs/edge/edge-tower3")
+    assert "--lookalike-exclude tube --lookalike-exclude cylinder" in c["la3-fixedcam"]
+    assert "--camera-perturb-deg 0 --camera-perturb-cm 0" in c["la3-fixedcam"]
+    assert c["dagger-t3a"].startswith("lyrn dagger --model runs/edge/edge-tower3-onnx/model.onnx "
+                                      "--scenes 100")
+    assert "--mugs 1 2 --move-prob 0.5 --min-dq 0 --seed 22" in c["dagger-t4a"]
+    assert "--model runs/edge/edge-tower4-onnx/model.onnx" in c["dagger-t4a"]
+    assert "--near-miss-prob 0.6" in c["near-miss"]
+    assert "--init runs/edge/edge-tower4/best.pt" in c["edge-tower5"] and "--epochs 3" in c["edge-tower5"]
+    assert c["edge-tower5"].count("--data ") == 8 and "--data runs/edge/dagger-int8" in c["edge-tower5"]
+    assert c["lyrn-edge"].endswith("runs/edge/edge-tower5/best.pt")
     assert "--model runs/edge/lyrn-edge/model.onnx" in c["table3"] and "lyrn-edge/model.onnx" in c["bench"]
     assert c["oracle-table3"].startswith("lyrn evaluate closed-loop --oracle --protocol table3 --workers 2")
     assert c["lyrn-edge-int8"] == (
         "lyrn quantize --calib-data runs/edge/dagger-int8 --samples 256 --reduce-range --calibrate "
-        "percentile --keep-float /backbone/conv1/Conv --threads 2 --output "
+        "percentile --keep-float /conv1/Conv --threads 2 --output "
         "runs/edge/lyrn-edge-int8/model-int8.onnx --json runs/edge/lyrn-edge-int8/quantize.json "
         "runs/edge/lyrn-edge/model.onnx")
-    assert "--model runs/edge/lyrn-edge/model.onnx" in c["dagger-int8"]
+    assert "--model runs/edge/edge-iocconv1-onnx/model.onnx" in c["dagger-int8"]
     assert "--model runs/edge/lyrn-edge-int8/model-int8.onnx" in c["table3-int8"]
     names = list(c)
     i = names.index("table1")
@@ -67,12 +84,13 @@ def test_edge_recipe_is_the_model_cards_command_list():
     # the vanilla twin: each training stage is its edge stage with --lambda-diff 0 and the vanilla inits,
     # on the same data and DAgger states
     twins = {"edge-r0": "vanilla-r0", **{f"edge-dagger{k}": f"vanilla-dagger{k}" for k in range(1, 5)},
-             "edge-iocconv1": "vanilla-iocconv1"}
+             "edge-iocconv1": "vanilla-iocconv1",
+             **{f"edge-tower{k}": f"vanilla-tower{k}" for k in (3, 4, 5)}}
     for w, v in twins.items():
-        want = re.sub(r"runs/edge/edge-(r0|dagger\d|iocconv1)\b", r"runs/edge/vanilla-\1", c[w])
+        want = re.sub(r"runs/edge/edge-(r0|dagger\d|iocconv1|tower\d)\b", r"runs/edge/vanilla-\1", c[w])
         want = want.replace("--lambda-diff 0.1", "--lambda-diff 0.0")
         assert c[v] == want and ("--lambda-diff 0.0" in c[v] or "--trainable ioc" in c[v])
-    assert c["lyrn-edge-vanilla"].endswith("runs/edge/vanilla-iocconv1/best.pt")
+    assert c["lyrn-edge-vanilla"].endswith("runs/edge/vanilla-tower5/best.pt")
     assert "--model runs/edge/lyrn-edge-vanilla/model.onnx --protocol table3" in c["vanilla-table3"]
     assert not parse_recipe(RECIPES / "edge.toml").requires_gpu
 
