@@ -14,23 +14,26 @@ import argparse
 import json
 from pathlib import Path
 
-#: column -> (results folder, file of each row kind); the LyRN column is the shipped model's default settings
+#: column -> (results folder, file of each row kind); the LyRN column is the shipped model's default settings.
+#: ``bench_model``: the model's path as the bench JSON names it (one bench run for both learnt columns)
 COLUMNS = {
     "LyRN edge (`lyrn-edge.onnx`)": (
-        "edge-iocconv1",
+        "edge-tower5",
         {
             "table3": "table3.json",
             "dynamic": "dynamic.json",
             "bench": "bench.json",
+            "bench_model": "runs/tower5/model.onnx",
             "model": "exports/lyrn-edge.onnx",
         },
-    ),  # one bench run for both columns
+    ),
     "PBVS (`pbvs-pose.onnx`)": (
         "pbvs-pose",
         {
             "table3": "table3-v2.json",
             "dynamic": "dynamic-v2.json",
-            "bench": "../edge-iocconv1/bench.json",
+            "bench": "../edge-tower5/bench.json",
+            "bench_model": "exports/pbvs-pose.onnx",
             "pose": "pose.json",
             "model": "exports/pbvs-pose.onnx",
         },
@@ -68,11 +71,12 @@ def _gss(d: dict | None, key: str | None = None) -> str:
 
 
 def _bench(d: dict | None, label: str) -> str:
+    """End-to-end p50 / p99 of the run whose model is ``label`` (the path as the bench JSON gives it)."""
     if d is None:
         return "-"
     rows = d.get("runs", [d])  # lyrn bench --json: one run, or {"runs": [...]} for several models
     for r in rows:
-        if Path(r["model"]).name == Path(label).name:
+        if Path(r["model"]) == Path(label):
             e = r["stages_ms"]["end_to_end"]
             return f"{e['p50']:.2f} / {e['p99']:.2f} ms"
     return "-"
@@ -116,7 +120,7 @@ def table(results: Path, root: Path) -> str:
     )
     row(
         "`lyrn bench` end to end p50 / p99 (2 threads)",
-        [_bench(_load(d / f["bench"]), f["model"]) if "bench" in f else "-" for d, f in files.values()],
+        [_bench(_load(d / f["bench"]), f["bench_model"]) if "bench" in f else "-" for d, f in files.values()],
     )
     row(
         "model file",
