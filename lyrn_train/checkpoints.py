@@ -8,6 +8,7 @@ exported ONNX file, or a ``pretrained`` backbone).
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import zipfile
@@ -200,6 +201,25 @@ def _transplant(model: LyrnNet, state: dict, source) -> None:
     click.echo(f"init: a fresh {model.preset.ioc_head} IoC head on the weights of {source}", err=True)
 
 
+def vu_lambda_diff(cfg: TrainConfig) -> float:
+    """The differential-constraint weight the run's V and u were trained with: its own ``lambda_diff``
+    when it trains them (``trainable='all'``); an IoC-only run keeps its init's V and u, so its init's
+    (an exported model's ``lyrn.lambda_diff``, a checkpoint's ``vu_lambda_diff``, else its loss's)."""
+    if cfg.trainable == "all" or not cfg.init:
+        return float(cfg.lambda_diff)
+    return _init_lambda_diff(str(cfg.init))
+
+
+@functools.lru_cache(maxsize=8)
+def _init_lambda_diff(init: str) -> float:
+    if init.endswith(".onnx"):
+        from lyrn_runtime.model_meta import read_props
+
+        return float(read_props(Path(init).read_bytes()).get("lyrn.lambda_diff", 0.0))
+    config = read_checkpoint(init)["config"]
+    return float(config.get("vu_lambda_diff", (config.get("loss") or {}).get("lambda_diff", 0.0)))
+
+
 def make_checkpoint(
     model, opt, cfg: TrainConfig, epoch: int, step: int, metrics: dict, best: float, manifest,
     extra_manifests=(),
@@ -210,6 +230,7 @@ def make_checkpoint(
         "preset": model.preset.to_dict(),
         "train": asdict(cfg),
         "loss": asdict(cfg.loss_config()),
+        "vu_lambda_diff": vu_lambda_diff(cfg),
         "dataset": {k: manifest[k] for k in keep if k in manifest},
         "extra_datasets": [{k: m[k] for k in keep if k in m} for m in extra_manifests],
     }

@@ -59,7 +59,9 @@ def make_meta(
     else:
         cal = load_calibration()
         crop, full_size = cal.crop, cal.image_size
+    # the weight V and u were trained with (an IoC-only run's own loss has none: its init's, vu_lambda_diff)
     lam = (config.get("loss") or {}).get("lambda_diff", (config.get("train") or {}).get("lambda_diff", 0.0))
+    lam = config.get("vu_lambda_diff", lam)
     return ModelMeta(
         version=str(version),
         preset=preset.name,

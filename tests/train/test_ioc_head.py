@@ -170,6 +170,14 @@ def test_tower_on_an_exported_conv_model_keeps_V_and_u_and_round_trips(tiny_data
     export_checkpoint(tmp_path / "b" / "last.pt", tmp_path / "b.onnx")
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / "b.onnx")).metadata_props}
     assert meta[IOC_HEAD_KEY] == "tower"
+    # lyrn.lambda_diff: the weight V and u were trained with (a's), not the IoC-only run's loss (0)
+    a_meta = {p.key: p.value for p in onnx.load(str(tmp_path / "a.onnx")).metadata_props}
+    assert ck["config"]["loss"]["lambda_diff"] == 0.0 and float(a_meta["lyrn.lambda_diff"]) > 0
+    assert meta["lyrn.lambda_diff"] == a_meta["lyrn.lambda_diff"]
+    train(_cfg(tiny_data, tmp_path / "c", init=str(tmp_path / "b" / "last.pt"), trainable="ioc",
+               ioc_head="tower"), show_progress=False)  # a checkpoint init passes it on
+    c_config = load_model(tmp_path / "c" / "last.pt")[1]["config"]
+    assert c_config["vu_lambda_diff"] == float(a_meta["lyrn.lambda_diff"])
     back = model_from_onnx(tmp_path / "b.onnx")
     with torch.no_grad():
         i2, V2, _ = back(x, q)
