@@ -8,7 +8,6 @@ exported ONNX file, or a ``pretrained`` backbone).
 
 from __future__ import annotations
 
-import functools
 import os
 import platform
 import zipfile
@@ -207,11 +206,7 @@ def vu_lambda_diff(cfg: TrainConfig) -> float:
     (an exported model's ``lyrn.lambda_diff``, a checkpoint's ``vu_lambda_diff``, else its loss's)."""
     if cfg.trainable == "all" or not cfg.init:
         return float(cfg.lambda_diff)
-    return _init_lambda_diff(str(cfg.init))
-
-
-@functools.lru_cache(maxsize=8)
-def _init_lambda_diff(init: str) -> float:
+    init = str(cfg.init)
     if init.endswith(".onnx"):
         from lyrn_runtime.model_meta import read_props
 
