@@ -124,6 +124,13 @@ class ControlConfig:
     # phantoms (1-6 cells: a clutter object under the gripper, an object that rolled) persist while the arm
     # is at rest and vanish once it moves, so the default stays 1.
     evidence_cells: int = 0  # cells
+    # The same evidence asked only of an arm at rest: it starts on a target whose cluster holds at least
+    # start_cells cells with IoC >= evidence_ioc, and once moving follows any kept cluster. Measured on
+    # edge-tower5 (table3, first trajectories; the default run loses none of them): evidence_cells = 3,
+    # 16 of 27 grasped, every lone mug timed out; start_cells = 3 keeps the one `empty` phantom start (76)
+    # still but loses 4 of the first 23 (three lone mugs, one 2-mug scene): a lone mug seen from a start
+    # pose often holds fewer than 3 cells at IoC >= 0.9. Off by default (0).
+    start_cells: int = 0  # cells
     evidence_ioc: float = 0.9
     confirm_frames: int = 1  # frames
     progress_frames: int = 50  # frames (0: off)
@@ -191,7 +198,7 @@ class ControlConfig:
                 f"hover_release >= 0, got {self.stall_commanded}, {self.stall_follow}, {self.lift_speed}, "
                 f"{self.hover_release}"
             )
-        for name, lo in (("evidence_cells", 0), ("confirm_frames", 1)):
+        for name, lo in (("evidence_cells", 0), ("start_cells", 0), ("confirm_frames", 1)):
             v = getattr(self, name)
             if int(v) != v or not lo <= v <= 1000:
                 raise ValueError(f"{name} must be an integer in [{lo}, 1000], got {v!r}")

@@ -336,12 +336,14 @@ class Policy:
             cells=sel.cells,
             labels=sel.labels,
         )
-        weak = (sel.chosen is not None and c.evidence_cells > 0
-                and self._confident_cells(sel, ioc) < c.evidence_cells)
+        need = c.evidence_cells
+        if c.start_cells > need and not np.any(self._state.qd_prev):  # an arm at rest: the start rule
+            need = c.start_cells
+        weak = sel.chosen is not None and need > 0 and self._confident_cells(sel, ioc) < need
         if sel.chosen is None or weak:
             why = "no cell above the IoC threshold"
             if weak:
-                why = (f"no confident target: fewer than {c.evidence_cells} cells with IoC >= "
+                why = (f"no confident target: fewer than {need} cells with IoC >= "
                        f"{c.evidence_ioc:g} in the followed cluster")
             cmd = self._state.advance(None, None, dt, why_none=why, **extra)
         else:

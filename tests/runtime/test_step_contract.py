@@ -235,14 +235,15 @@ def test_invalid_metadata_is_refused(const_model, key, value, match):
 @given(
     st.lists(st.tuples(st.integers(0, 3), st.floats(-3.0, 3.0), st.sampled_from([Q, Q + 0.02, Q - 0.05])),
              min_size=1, max_size=60),
-    st.integers(1, 6), st.sampled_from([0, 2]), st.floats(0.0, 0.95), st.sampled_from([0, 5]),
+    st.integers(1, 6), st.sampled_from([0, 2]), st.sampled_from([0, 3]), st.floats(0.0, 0.95),
+    st.sampled_from([0, 5]),
 )
-def test_without_a_target_no_joint_speeds_up_under_any_settings(stream, confirm, evidence, eta, stall):
-    """Whatever the momentum, the confirmation, the evidence rule and the lift recovery (a short stall
+def test_without_a_target_no_joint_speeds_up_under_any_settings(stream, confirm, evidence, start, eta, stall):
+    """Whatever the momentum, the confirmation, the evidence rules and the lift recovery (a short stall
     window that fires on a still q): a ``no_target`` command is never faster than the last one on any joint,
     never reverses it, and the stream keeps the contract."""
-    pol, sess = fake_policy(confirm_frames=confirm, evidence_cells=evidence, evidence_ioc=0.5, eta=eta,
-                            stall_frames=stall, progress_frames=0)
+    pol, sess = fake_policy(confirm_frames=confirm, evidence_cells=evidence, start_cells=start,
+                            evidence_ioc=0.5, eta=eta, stall_frames=stall, progress_frames=0)
     cmds, prev = [], np.zeros(6)
     for n, scale, q in stream:
         sess.out = grids(scale, False, n)  # n = 0: no cell, no target
@@ -253,3 +254,42 @@ def test_without_a_target_no_joint_speeds_up_under_any_settings(stream, confirm,
         cmds.append(c)
         prev = np.asarray(c.qd, float)
     check_contract(cmds, pol.control)
+
+
+def _cluster(n_cells: int, ioc: float = 0.95):
+    """One target of ``n_cells`` adjacent cells at IoC ``ioc`` (the rest 0.1), V 0.3, u 0.5 rad/s."""
+    cells = [(r, c) for r in range(2) for c in range(3)][:n_cells]
+    grid_ioc, V, u = grid_with_targets([(cells, 0.3, np.full(6, 0.5))])
+    grid_ioc[grid_ioc > 0.5] = ioc
+    return grid_ioc, V, u
+
+
+def test_start_cells_hold_an_arm_at_rest_and_not_a_moving_one():
+    """``start_cells``: at rest, a followed cluster with fewer confident cells is no target; once the arm
+    moves, the same cluster is followed. ``evidence_cells`` asks the same on every frame."""
+    pol, sess = fake_policy(start_cells=3, eta=0.0, stall_frames=0, progress_frames=0)
+    sess.out = _cluster(2)
+    c = pol.step(FRAME, Q, 0.02)
+    assert c.status == Status.NO_TARGET and "fewer than 3 cells" in c.reason
+    assert np.all(c.qd == 0.0)
+    sess.out = _cluster(4, ioc=0.85)  # four kept cells, none at evidence_ioc
+    assert pol.step(FRAME, Q, 0.02).status == Status.NO_TARGET
+    sess.out = _cluster(3)
+    c = pol.step(FRAME, Q, 0.02)
+    assert c.status == Status.TRACKING and np.any(c.qd != 0.0)
+    sess.out = _cluster(2)  # moving: followed at once
+    c = pol.step(FRAME, Q, 0.02)
+    assert c.status == Status.TRACKING and np.any(c.qd != 0.0)
+
+    every, sess = fake_policy(evidence_cells=3, eta=0.0, stall_frames=0, progress_frames=0)
+    sess.out = _cluster(3)
+    assert every.step(FRAME, Q, 0.02).status == Status.TRACKING
+    sess.out = _cluster(2)
+    assert every.step(FRAME, Q, 0.02).status == Status.NO_TARGET
+
+
+def test_start_cells_is_checked():
+    with pytest.raises(ValueError, match="start_cells"):
+        ControlConfig(start_cells=-1)
+    with pytest.raises(ValueError, match="start_cells"):
+        ControlConfig(start_cells=2.5)
