@@ -127,12 +127,20 @@ class ControlConfig:
     # The same evidence asked only of an arm at rest: it starts on a target whose cluster holds at least
     # start_cells cells with IoC >= evidence_ioc, and once moving follows any kept cluster. Measured on
     # edge-tower5 (table3, first trajectories; the default run loses none of them): evidence_cells = 3,
-    # 16 of 27 grasped, every lone mug timed out; start_cells = 3 keeps the one `empty` phantom start (76)
-    # still but loses 4 of the first 23 (three lone mugs, one 2-mug scene): a lone mug seen from a start
-    # pose often holds fewer than 3 cells at IoC >= 0.9. Off by default (0).
+    # 16 of 27 grasped (11 timeouts with 696-750 of 750 frames without a target); start_cells = 3 keeps
+    # the one `empty` phantom start (76) still but loses 5 of the first 23 (three lone mugs, two 2-mug
+    # scenes) that never start: from a start pose such a mug often holds fewer than 3 cells at
+    # IoC >= 0.9. Off by default (0).
     start_cells: int = 0  # cells
     evidence_ioc: float = 0.9
     confirm_frames: int = 1  # frames
+    # A blank frame is no evidence: a network crop whose grey-level standard deviation (every 4th pixel,
+    # levels of 255) is below blank_std (a lens cap, a dead or saturated camera) is no target, without
+    # inference. What the network makes of one is chance: an IoC tower fine-tuned with hollow tubes among
+    # the look-alikes kept cells on every black frame (`lyrn evaluate frames`: black 0 % no_target),
+    # edge-tower5 on none. The dimmest simulated crops (the `light` shift, first frames of 20
+    # trajectories) have a deviation of 7.4 levels, the default scenes 17.0. 0: off.
+    blank_std: float = 3.0  # grey levels
     progress_frames: int = 50  # frames (0: off)
     progress_commanded: float = 0.015  # rad
     progress_drop: float = 0.1  # dimensionless fraction of V_hat
@@ -202,6 +210,8 @@ class ControlConfig:
             v = getattr(self, name)
             if int(v) != v or not lo <= v <= 1000:
                 raise ValueError(f"{name} must be an integer in [{lo}, 1000], got {v!r}")
+        if not (isinstance(self.blank_std, (int, float)) and 0.0 <= self.blank_std <= 128.0):
+            raise ValueError(f"blank_std must be a number in [0, 128] grey levels, got {self.blank_std!r}")
         if not 0.0 < self.evidence_ioc < 1.0:
             raise ValueError(f"evidence_ioc must be in (0, 1), got {self.evidence_ioc}")
         if int(self.progress_frames) != self.progress_frames or not 0 <= self.progress_frames <= 1000:

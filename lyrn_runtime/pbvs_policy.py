@@ -153,6 +153,11 @@ class PbvsPolicy(Policy):
         if isinstance(checked, Command):
             return checked
         q_ok, rgb = checked
+        blank = self._blank(rgb, dt)
+        if blank is not None:  # as in Policy._step: no inference, a lift in progress ends
+            blank = self._stall_guard(blank, q_ok, qd_sent, dt)
+            blank.timings.update(preprocess=time.perf_counter() - t0)
+            return blank
         t1 = time.perf_counter()
         try:
             conf, kp = self.infer(rgb)

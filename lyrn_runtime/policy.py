@@ -226,11 +226,28 @@ class Policy:
         except ValueError as e:
             return self._state.stop(f"frame rejected by preprocessing: {e}")
 
+    def _blank(self, rgb: np.ndarray, dt: float) -> Command | None:
+        """The ``no_target`` command of a blank network image ``rgb`` (S_in, S_in, 3) uint8
+        (``ControlConfig.blank_std``), or None when the image has content."""
+        lo = self.control.blank_std
+        if lo <= 0.0:
+            return None
+        spread = float(rgb[::4, ::4].std())
+        if spread >= lo:
+            return None
+        return self._state.advance(None, None, dt, why_none=f"blank frame: grey-level deviation {spread:.2f} "
+                                                             f"< {lo:g}, no image to act on")
+
     def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
         checked = self._checked_input(image_bgr, q)
         if isinstance(checked, Command):
             return checked
         q_ok, rgb = checked
+        blank = self._blank(rgb, dt)
+        if blank is not None:  # no inference; a lift in progress ends as on any frame without a target
+            blank = self._stall_guard(blank, q_ok, qd_sent, dt)
+            blank.timings.update(preprocess=time.perf_counter() - t0)
+            return blank
         t1 = time.perf_counter()
         try:
             if self.u_source == "network":

@@ -7,7 +7,9 @@ period with the arm's q held: ``noise`` (uniform random pixels, a new frame each
 view: the table, the clutter and the arm remain) and ``lookalikes`` (the same scenes with 1-3 look-alikes,
 ``LookalikeConfig``'s defaults, placed beside the mugs before the mugs are moved away: mug-shaped objects
 in the mugs' colour, and no mug). Per kind: the share of steps that are ``no_target`` and
-the share of streams whose command ever exceeded ``MOVE_SPEED`` (rad/s).
+the share of streams whose command ever exceeded ``MOVE_SPEED`` (rad/s). Black frames meet the runtime's
+blank-frame rule (``ControlConfig.blank_std``) before the network; ``--control blank_std=0`` shows what
+the network makes of them.
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
     out = {}
     with click.progressbar(length=streams * len(KINDS), label="frames") as bar:
         for kind in KINDS:
-            no_target = moved = total = placed = 0
+            no_target = blank = moved = total = placed = 0
             for k in range(streams):
                 scene = None
                 if kind in ("mugless", "lookalikes"):
@@ -76,6 +78,7 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
                         frame = scene.camera.render(scale)
                     cmd = policy.step(frame, q)
                     no_target += cmd.status == Status.NO_TARGET
+                    blank += cmd.reason.startswith("blank frame")
                     fast |= float(np.max(np.abs(cmd.qd))) > MOVE_SPEED
                     total += 1
                 moved += fast
@@ -83,6 +86,7 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
                     scene.close()
                 bar.update(1)
             out[kind] = {"streams": streams, "steps": total, "no_target_percent": 100.0 * no_target / total,
+                         "blank_percent": 100.0 * blank / total,
                          "moved_percent": 100.0 * moved / streams}
             if kind == "lookalikes":  # a look-alike with no free place is left out (place_lookalikes)
                 out[kind]["lookalikes_placed"] = placed
@@ -107,6 +111,7 @@ def frames_cmd(model, streams, steps, control_kv, json_path):
            "kinds": check_frames(model, streams, steps, control)}
     for kind, r in out["kinds"].items():
         click.echo(f"{kind:10s} no_target {r['no_target_percent']:5.1f} % of {r['steps']} steps, "
-                   f"moved (> {MOVE_SPEED} rad/s) in {r['moved_percent']:5.1f} % of {r['streams']} streams")
+                   f"moved (> {MOVE_SPEED} rad/s) in {r['moved_percent']:5.1f} % of {r['streams']} streams, "
+                   f"blank-frame rule {r['blank_percent']:5.1f} %")
     if json_path:
         atomic_write_text(json_path, json.dumps(out, indent=2) + "\n")

@@ -5,7 +5,8 @@ from _onnx_graphs import GRID, grid_with_targets, make_meta
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.policy import REQUIRED_KEYS, ModelMeta, Policy, PolicyLoadError, keep_target, select_target
 
-FRAME = np.zeros((192, 320, 3), np.uint8)  # 0.25 scale of the 1280x768 camera
+# 0.25 scale of the 1280x768 camera; textured, since a blank frame is no target (ControlConfig.blank_std)
+FRAME = np.random.default_rng(0).integers(0, 256, (192, 320, 3), dtype=np.uint8)
 Q = np.zeros(6)
 U_A, U_B = np.array([0.5, 0, 0, 0, 0, 0]), np.array([0, -0.5, 0, 0, 0, 0])
 TWO = [([(0, 0), (0, 1), (1, 0)], 0.4, U_A), ([(3, 3), (3, 2), (2, 3)], 0.1, U_B)]
@@ -219,7 +220,8 @@ def test_step_on_onnx_graph(const_model):
     c = pol.step(FRAME, Q)
     assert c.status == "tracking" and c.n_cells == 6 and c.clusters == 2 and np.isclose(c.clf, 0.1)
     assert set(c.timings) >= {"preprocess", "inference", "postprocess", "control", "recovery", "total"}
-    assert pol.step(np.zeros((768, 1280, 3), np.uint8), Q).status == "tracking"  # full-size frame
+    full = np.random.default_rng(1).integers(0, 256, (768, 1280, 3), dtype=np.uint8)
+    assert pol.step(full, Q).status == "tracking"  # full-size frame
 
 
 @pytest.mark.parametrize(

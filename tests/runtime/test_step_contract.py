@@ -16,7 +16,7 @@ from lyrn_runtime.kinematics import QD_MAX
 from lyrn_runtime.model_meta import DIGEST_KEY, model_digest, stamp_digest
 from lyrn_runtime.policy import Policy, PolicyLoadError, Status
 
-FRAME = np.full((192, 320, 3), 90, np.uint8)
+FRAME = np.random.default_rng(0).integers(0, 256, (192, 320, 3), dtype=np.uint8)  # textured: not blank
 Q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
 CELLS = [(0, 0), (0, 1), (1, 0)]
 
@@ -293,3 +293,47 @@ def test_start_cells_is_checked():
         ControlConfig(start_cells=-1)
     with pytest.raises(ValueError, match="start_cells"):
         ControlConfig(start_cells=2.5)
+
+
+class CountingSession(FakeSession):
+    def __init__(self):
+        super().__init__()
+        self.runs = 0
+
+    def run(self, names, feeds):
+        self.runs += 1
+        return super().run(names, feeds)
+
+
+@pytest.mark.parametrize("blank", [np.zeros((192, 320, 3), np.uint8), np.full((192, 320, 3), 200, np.uint8),
+                                   np.random.default_rng(1).normal(40, 1.0, (192, 320, 3)).astype(np.uint8)])
+def test_a_blank_frame_is_no_target_without_inference(blank):
+    """``blank_std``: a black, a saturated and a flat noisy frame (deviation ~1 level) are no target; the
+    network is not run and a moving command decays; with the rule off the network answers the same frame."""
+    pol, _ = fake_policy(eta=0.0, stall_frames=0, progress_frames=0)
+    sess = CountingSession()
+    pol.session = sess
+    moving = pol.step(FRAME, Q, 0.02)
+    assert moving.status == Status.TRACKING and sess.runs == 1
+    c = pol.step(blank, Q, 0.02)
+    assert c.status == Status.NO_TARGET and "blank frame" in c.reason and sess.runs == 1
+    assert np.all(np.abs(c.qd) <= np.abs(moving.qd)) and np.any(c.qd != 0.0)  # decays, not a jump to zero
+
+    off, _ = fake_policy(eta=0.0, stall_frames=0, progress_frames=0, blank_std=0.0)
+    off.session = CountingSession()
+    assert off.step(blank, Q, 0.02).status == Status.TRACKING and off.session.runs == 1
+
+
+def test_a_dim_frame_is_not_blank():
+    """A dark low-contrast frame with scene-scale structure (deviation ~7 levels, the dimmest simulated
+    crops'; pixel-scale noise would be averaged away by the resize) is run."""
+    x = np.arange(320)[None, :, None]
+    dim = np.broadcast_to(30 + 10 * np.sin(2 * np.pi * x / 40), (192, 320, 3)).astype(np.uint8)
+    pol, _ = fake_policy(eta=0.0, stall_frames=0, progress_frames=0)
+    assert pol.step(dim, Q, 0.02).status == Status.TRACKING
+
+
+def test_blank_std_is_checked():
+    for bad in (-1.0, float("nan"), 200.0, "3"):
+        with pytest.raises(ValueError, match="blank_std"):
+            ControlConfig(blank_std=bad)

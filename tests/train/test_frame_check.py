@@ -42,3 +42,9 @@ def test_frames_command_reports_every_kind(tmp_path):
         assert r["steps"] == 6 and r["streams"] == 2
         assert 0.0 <= r["no_target_percent"] <= 100.0 and r["moved_percent"] in (0.0, 50.0, 100.0)
     assert "lookalikes" in res.output and 2 <= kinds["lookalikes"]["lookalikes_placed"] <= 6
+    assert kinds["black"]["blank_percent"] == 100.0 and kinds["black"]["no_target_percent"] == 100.0
+    assert kinds["noise"]["blank_percent"] == 0.0 and kinds["mugless"]["blank_percent"] == 0.0
+    off = CliRunner().invoke(frames_cmd, ["--model", str(model), "--streams", "2", "--steps", "3",
+                                          "--control", "blank_std=0", "--json", str(js)])
+    assert off.exit_code == 0, off.output
+    assert json.loads(js.read_text())["kinds"]["black"]["blank_percent"] == 0.0

@@ -171,6 +171,9 @@ def test_pbvs_step_contract_on_bad_input(pose_run):
     q = np.array([0.0, -1.2, 1.2, -1.5, -1.57, 0.0])
     frame = np.full((768, 1280, 3), 90, np.uint8)
     cmd = pol.step(frame, q)
+    assert cmd.status == Status.NO_TARGET and "blank frame" in cmd.reason and not np.any(cmd.qd)
+    frame = np.random.default_rng(0).integers(0, 256, (768, 1280, 3), dtype=np.uint8)
+    cmd = pol.step(frame, q)
     assert cmd.status in (Status.TRACKING, Status.NO_TARGET) and np.all(np.isfinite(cmd.qd))
     for bad_frame, bad_q in ((None, q), (frame, np.full(6, np.nan)), (frame[:10], q)):
         cmd = pol.step(bad_frame, bad_q)
@@ -191,7 +194,7 @@ def test_pbvs_follows_the_min_v_pose_through_the_control_state(pose_run, monkeyp
     near[:3, 3], far[:3, 3] = [0.0, -0.45, 0.0], [0.15, -0.6, 0.0]
     dets = [(Detection(0.9, (1, 1), np.zeros((9, 2))), far), (Detection(0.8, (5, 5), np.zeros((9, 2))), near)]
     monkeypatch.setattr(pol, "poses", lambda conf, kp: dets)
-    cmd = pol.step(np.full((768, 1280, 3), 90, np.uint8), q)
+    cmd = pol.step(np.random.default_rng(0).integers(0, 256, (768, 1280, 3), dtype=np.uint8), q)
     Vs = [clf_control(q, mug_goal(T), tcp=pol.T_flange_tcp)[0] for _, T in dets]
     assert cmd.chosen == int(np.argmin(Vs)) and cmd.clf == pytest.approx(min(Vs))
     assert cmd.cells.tolist() == [[1, 1], [5, 5]]
@@ -310,7 +313,7 @@ def test_bad_network_output_or_metadata_stops_or_refuses(pose_run, monkeypatch):
 
     pol = PbvsPolicy.load(pose_run["onnx"], calib=default_calibration(), threads=1)
     q = np.array([0.0, -1.2, 1.2, -1.5, -1.57, 0.0])
-    frame = np.full((768, 1280, 3), 90, np.uint8)
+    frame = np.random.default_rng(0).integers(0, 256, (768, 1280, 3), dtype=np.uint8)  # not blank
     S = pol.meta.grid
     for conf, kp in (
         (np.full((S, S), np.nan), np.zeros((S, S, 9, 2))),
