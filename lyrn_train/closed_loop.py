@@ -9,6 +9,7 @@ import json
 import sys
 import time
 from dataclasses import asdict
+from functools import lru_cache
 from pathlib import Path
 
 import click
@@ -189,7 +190,7 @@ def _resume_from(json_path, model, oracle, protocol, u_source, control, limit=No
             raise TypeError("'trajectories' is not a list of results with an index")
         # JSON round trip: tuples in the protocol become lists, as in the file
         current = json.loads(json.dumps(_identity(protocol, oracle, model, u_source, control)))
-        bad = resume_mismatches(previous, current)
+        bad = resume_mismatches(previous, current) + host_mismatches(previous.get("host"))
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise click.UsageError(f"{what}: {path} is not an evaluation's JSON ({e})") from None
     if bad:
@@ -232,12 +233,52 @@ def _identity(protocol, oracle, model, u_source, control) -> dict:
     }
 
 
+HOST_PACKAGES = ("onnxruntime", "numpy", "pybullet", "opencv-python-headless", "scipy")
+
+
+@lru_cache(maxsize=1)
+def host_record() -> dict:
+    """The machine and numeric packages this process measures on (the pool's workers are its children):
+    outcomes are bit-reproducible on one machine, not across machines, whose CPUs give onnxruntime other
+    kernels (the first 80 table3 trajectories of one model and code differ in 12 frame counts between an
+    AVX-512 and an earlier host; ``docs/experiments.md``, 2026-12-25)."""
+    import platform
+    from importlib import metadata
+
+    from lyrn_runtime.bench import cpu_int8
+
+    def version(name):
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
+    cpu = cpu_int8()
+    return {"cpu": cpu["model"], "int8_dot": cpu["int8_dot"], "python": platform.python_version(),
+            **{name: version(name) for name in HOST_PACKAGES}}
+
+
+#: what a resumed run must share with the file's (``host_record``): the outcomes depend on them
+HOST_RESUME_KEYS = ("cpu", "int8_dot", "onnxruntime", "numpy", "pybullet")
+
+
+def host_mismatches(previous: dict | None) -> list[str]:
+    """Why a file measured on the host ``previous`` (its ``host`` record; None for a file without one)
+    cannot be resumed here: one line per differing ``HOST_RESUME_KEYS`` field."""
+    if not isinstance(previous, dict):
+        return []
+    here = host_record()
+    return [f"host {k}: {previous.get(k)!r} in the file, {here[k]!r} here" for k in HOST_RESUME_KEYS
+            if previous.get(k) != here[k]]
+
+
 def _output(results, identity, model, limit, run, t0, n_total, control=None) -> dict:
     results = sorted(results, key=lambda r: r["index"])
     return {
         **identity,
         "model": model,
         "limit": limit,
+        "host": dict(host_record()),
         "control_overrides": None if identity["mode"] == "oracle" else dict(control or {}),
         **run,  # executor, workers, address, reused
         "complete": len(results) == n_total,

@@ -250,6 +250,23 @@ def test_dynamic_oracle_moves_the_followed_mug_in_crowded_scenes():
         assert r.summary()["judge"] == r.judge
 
 
+def test_host_record_names_the_machine_and_packages():
+    import importlib.metadata
+
+    import onnxruntime
+
+    import lyrn_train.closed_loop as cl
+
+    h = cl.host_record()
+    assert set(cl.HOST_RESUME_KEYS) <= set(h) and h["onnxruntime"] == onnxruntime.__version__
+    assert h["numpy"] == importlib.metadata.version("numpy") and isinstance(h["python"], str)
+    assert cl.host_mismatches(None) == [] and cl.host_mismatches(dict(h)) == []
+    bad = cl.host_mismatches({**h, "onnxruntime": "0.1", "numpy": "1.0"})
+    assert len(bad) == 2 and bad[0].startswith("host onnxruntime: '0.1' in the file")
+    out = cl._output([], {"mode": "oracle"}, None, None, {}, 0.0, 0)
+    assert out["host"] == h and out["host"] is not h  # a copy: the record cannot be edited through it
+
+
 def test_resume_reuses_only_results_of_the_same_evaluation(tmp_path, monkeypatch):
     """``--resume`` runs only the trajectories the JSON lacks, and refuses a file of another evaluation
     (another control setting, model content or protocol) before any trajectory runs."""
@@ -301,6 +318,14 @@ def test_resume_reuses_only_results_of_the_same_evaluation(tmp_path, monkeypatch
     res = run(cl.closed_loop_cmd, base + ["--limit", "3", "--resume"])  # would drop trajectories 3 and 4
     assert res.exit_code != 0 and "2 trajectories past --limit 3" in res.output and "--limit 5" in res.output
     assert len(calls) == 2
+    doc = json.loads(js.read_text())  # measured on another machine: its outcomes are that machine's
+    doc["host"] = {**cl.host_record(), "cpu": "another CPU"}
+    js.write_text(json.dumps(doc))
+    res = run(cl.closed_loop_cmd, base + ["--limit", "6", "--resume"])
+    assert res.exit_code != 0 and "host cpu: 'another CPU' in the file" in res.output and len(calls) == 2
+    doc["host"] = cl.host_record()
+    js.write_text(json.dumps(doc))
+    assert run(cl.closed_loop_cmd, base + ["--limit", "6", "--resume"]).exit_code == 0 and calls[-1] == [5]
     for bad in ("{not json", '{"trajectories": {"a": 1}}', '{"trajectories": [1, 2]}', "[]"):
         js.write_text(bad)
         res = run(cl.closed_loop_cmd, base + ["--resume"])
