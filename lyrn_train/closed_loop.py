@@ -346,7 +346,8 @@ def parse_control_overrides(items) -> dict:
 @click.option("--shift", "shift_name", type=click.Choice(sorted(PURPOSE_SHIFTS)), default=None,
               help="Run the protocol under a distribution shift of lyrn_train.shifts, on scenes of its own "
               "(table3 / dynamic: reported; dev / dev-dynamic: for choosing): colour, lookalikes, light, "
-              "camera-error (1.5 deg, 1 cm), occlusion (up to 25 % of the crop), far, packed (4 mugs), empty "
+              "camera-error (1.5 deg, 1 cm), occlusion (up to 25 % of the crop), far, packed (4 mugs), "
+              "joint-noise (0.02 rad per joint reading), empty "
               "(no mug: success = no motion; not the dynamic shapes).")
 @click.option("--resume", is_flag=True,
               help="Reuse the trajectories already in --json (an interrupted run, or a shorter --limit) "

@@ -34,6 +34,7 @@ PURPOSE_SHIFTS = {
     "far": {"table3": 17, "dynamic": 18, "dev": 32, "dev-dynamic": 33},
     "packed": {"table3": 19, "dynamic": 20, "dev": 34, "dev-dynamic": 35},
     "empty": {"table3": 21, "dev": 36},
+    "joint-noise": {"table3": 37, "dynamic": 38, "dev": 39, "dev-dynamic": 40},
 }
 
 #: tool pointing straight down (tcp z = -base z), tcp x = base x

@@ -7,7 +7,7 @@ A ``Shift`` (one of ``SHIFTS``, by name) changes a protocol's scenes in up to th
 - objects added to every scene after its reset (``ShiftedScene``, through ``SimScene.add_object``): the
   look-alikes, which are never targets (not in ``mug_goals()``);
 - the episode (``ShiftPerturbation.wrap``, the ``perturb`` protocol of ``Evaluator.run``): an occluder in
-  the camera's frames, the no-motion judge of the empty scenes.
+  the camera's frames, noise on the joint readings, the no-motion judge of the empty scenes.
 
 ``Shift.protocol(PROTOCOLS["table3"])`` gives the shifted protocol: the shift's name in
 ``ProtocolConfig.shift``, its mug count where it fixes one (``packed`` 4, ``empty`` 0) with the 40 scenes
@@ -33,6 +33,8 @@ The shifts (training ranges in ``SceneConfig``'s defaults):
   cannot be reached by any policy).
 - ``far``: every mug centre within 3 cm of the workspace's boundary.
 - ``packed``: 4 mugs, each after the first 0.8-2 cm (body to body) from another one.
+- ``joint-noise``: every joint reading (``getActualQ``) with independent Gaussian noise of 0.02 rad
+  standard deviation per joint, drawn anew per reading; the arm itself and the judge see the true joints.
 - ``empty``: no mug. Success is that the arm does not move (``lyrn_runtime.sim.judge.judge_no_motion``:
   after 0.2 s no command above 0.05 rad/s and every frame ``no_target``); table3 only.
 """
@@ -72,6 +74,7 @@ class Shift:
     occlusion: tuple = (0.0, 0.0)  # fraction of the crop covered by the occluder (0: no occluder)
     occlusion_max_cover: float = 0.5  # largest fraction of a mug's projected box it may cover at the start
     no_motion: NoMotionConfig | None = None  # the judge of a scene without a mug (empty)
+    joint_noise: float = 0.0  # rad, std of the Gaussian noise on each joint of each reading (0: none)
 
     def __post_init__(self):
         if self.name not in PURPOSE_SHIFTS:
@@ -81,6 +84,8 @@ class Shift:
         lo, hi = self.occlusion
         if not (0.0 <= lo <= hi <= 0.5):
             raise ValueError(f"occlusion must be (low, high) with 0 <= low <= high <= 0.5, got {(lo, hi)}")
+        if not 0.0 <= self.joint_noise <= 0.1:
+            raise ValueError(f"joint_noise must be in [0, 0.1] rad, got {self.joint_noise!r}")
         if (self.mug_count == 0) != (self.no_motion is not None):
             raise ValueError("a shift without mugs is judged by no_motion, and only such a shift")
 
@@ -135,6 +140,7 @@ SHIFTS: dict[str, Shift] = {
         Shift("occlusion", "an occluder over 10-25 % of the crop", occlusion=(0.10, 0.25)),
         Shift("far", "mug centres within 3 cm of the workspace boundary", scene=(("mug_edge_band", 0.03),)),
         Shift("packed", "4 mugs 0.8-2 cm apart", mug_count=4, scene=(("mug_max_gap", 0.02),)),
+        Shift("joint-noise", "joint readings with Gaussian noise, 0.02 rad std per joint", joint_noise=0.02),
         Shift("empty", "no mug: success = no motion", mug_count=0, no_motion=NoMotionConfig()),
     )
 }
@@ -207,6 +213,23 @@ def draw_occluder(scene, shift: Shift, rng: np.random.Generator) -> dict:
     return {"box": list(best[0]), "area": best[2], "color": list(color), "mug_cover": float(best[1])}
 
 
+class NoisyJoints:
+    """The receive interface with independent Gaussian noise of ``std`` rad on each joint of every
+    ``getActualQ`` reading, drawn from ``rng``; every other reading passes through."""
+
+    def __init__(self, inner, rng: np.random.Generator, std: float):
+        self._inner, self.rng, self.std = inner, rng, float(std)
+        self.readings = 0
+
+    def getActualQ(self):
+        self.readings += 1
+        q = np.asarray(self._inner.getActualQ(), float)
+        return [float(v) for v in q + self.rng.normal(0.0, self.std, q.shape)]
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
 class CommandLog:
     """The control interface, recording ``(t, qd)`` of every speedJ, t in s of robot time from ``t0``."""
 
@@ -223,9 +246,10 @@ class CommandLog:
 
 @dataclass
 class ShiftPerturbation:
-    """The shift's ``perturb`` object for one trajectory: ``wrap`` puts the occluder before the camera and,
-    for a scene without a mug, the command log before the control and the no-motion judge in place of the
-    grasp judge; ``result`` returns what the scene and the episode drew (``TrajectoryResult.shift``)."""
+    """The shift's ``perturb`` object for one trajectory: ``wrap`` puts the occluder before the camera, the
+    joint noise behind the receive interface and, for a scene without a mug, the command log before the
+    control and the no-motion judge in place of the grasp judge; ``result`` returns what the scene and the
+    episode drew (``TrajectoryResult.shift``)."""
 
     shift: Shift
     rng: np.random.Generator
@@ -240,6 +264,9 @@ class ShiftPerturbation:
             changes["camera"] = OccludedCamera(ep.camera, CropResize(cal.crop, cal.image_size, 128),
                                                tuple(occ["box"]), tuple(occ["color"]))
             self.state["occluder"] = occ
+        if s.joint_noise > 0:
+            changes["receive"] = NoisyJoints(ep.receive, self.rng, s.joint_noise)
+            self.state["joint_noise_rad"] = s.joint_noise
         if s.no_motion is not None:
             log = CommandLog(ep.control, ep.receive, float(ep.receive.getTimestamp()))
             changes["control"] = log
@@ -267,5 +294,5 @@ class ShiftPerturbation:
         return out
 
 
-__all__ = ["SHIFTS", "CommandLog", "OccludedCamera", "Shift", "ShiftPerturbation", "ShiftedScene",
-           "draw_occluder", "get_shift", "in_crop", "place_lookalikes", "shifted_protocol"]
+__all__ = ["SHIFTS", "CommandLog", "NoisyJoints", "OccludedCamera", "Shift", "ShiftPerturbation",
+           "ShiftedScene", "draw_occluder", "get_shift", "in_crop", "place_lookalikes", "shifted_protocol"]

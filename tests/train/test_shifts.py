@@ -258,3 +258,44 @@ def test_shifted_trajectories_run_end_to_end_with_the_shipped_model():
             assert r["shift"]["camera_error"]["rot_deg"] == pytest.approx(1.5)
         if name == "occlusion":
             assert 0.10 <= r["shift"]["occluder"]["area"] <= 0.25
+
+
+def test_joint_noise_perturbs_the_joint_readings_only():
+    """``joint-noise``: every getActualQ reading carries independent N(0, 0.02 rad) noise per joint, seeded
+    per trajectory; the other readings, the control, the camera and the scene are the episode's own."""
+    from lyrn_train.evaluator import Episode
+    from lyrn_train.shifts import NoisyJoints, Shift
+
+    q = np.array([0.1, -1.2, 1.5, -1.9, -1.57, 0.3])
+
+    class Receive:
+        def getActualQ(self):
+            return list(q)
+
+        def getTimestamp(self):
+            return 1.25
+
+    shift = get_shift("joint-noise")
+    assert shift.joint_noise == 0.02 and "0.02 rad" in shift.description
+    tr = trajectories(shifted_protocol("table3", "joint-noise"))[0]
+    ep = Episode(scene=None, control="control", receive=Receive(), gripper=None, camera="camera",
+                 policy=None, config=None, rng=np.random.default_rng(0))
+    pert = shift.perturbation(tr)
+    wrapped = pert.wrap(ep)
+    assert isinstance(wrapped.receive, NoisyJoints) and wrapped.control == "control"
+    assert wrapped.camera == "camera" and wrapped.scene is None
+    assert wrapped.receive.getTimestamp() == 1.25
+    reads = np.array([wrapped.receive.getActualQ() for _ in range(4000)])
+    assert wrapped.receive.readings == 4000
+    assert np.allclose(reads.std(axis=0), 0.02, rtol=0.06)
+    assert np.all(np.abs(reads.mean(axis=0) - q) < 4 * 0.02 / np.sqrt(4000))
+    assert abs(np.corrcoef(reads[:, 0], reads[:, 1])[0, 1]) < 0.06  # independent joints
+    assert np.abs(np.diff(reads[:, 0])).mean() > 0.01  # a new draw per reading
+    again = shift.perturbation(tr).wrap(ep).receive  # the same trajectory draws the same noise
+    assert np.array_equal(np.array([again.getActualQ() for _ in range(4000)]), reads)
+    assert pert.state["joint_noise_rad"] == 0.02
+    for name in SHIFTS:  # no other shift touches the readings
+        if name != "joint-noise":
+            assert get_shift(name).joint_noise == 0.0
+    with pytest.raises(ValueError, match="joint_noise"):
+        Shift("joint-noise", "too much", joint_noise=0.5)
