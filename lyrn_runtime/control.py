@@ -141,6 +141,12 @@ class ControlConfig:
     # edge-tower5 on none. The dimmest simulated crops (the `light` shift, first frames of 20
     # trajectories) have a deviation of 7.4 levels, the default scenes 17.0. 0: off.
     blank_std: float = 3.0  # grey levels
+    # Joint readings blended with the commanded motion before the network reads them (``blend_q``): each
+    # frame the estimate moves by the last command times dt, then q_weight of the way to the reading. 1 takes
+    # every reading as it is (a UR5's encoders); below 1 suits an arm whose joint readings are noisy (the
+    # `joint-noise` shift: 0.02 rad per joint). The blocked-motion tests keep the raw readings.
+    q_weight: float = 1.0  # dimensionless in (0, 1]
+    q_reset: float = 0.2  # rad: a reading this far from the prediction (any joint) restarts the estimate
     progress_frames: int = 50  # frames (0: off)
     progress_commanded: float = 0.015  # rad
     progress_drop: float = 0.1  # dimensionless fraction of V_hat
@@ -210,6 +216,10 @@ class ControlConfig:
             v = getattr(self, name)
             if int(v) != v or not lo <= v <= 1000:
                 raise ValueError(f"{name} must be an integer in [{lo}, 1000], got {v!r}")
+        if not (isinstance(self.q_weight, (int, float)) and 0.0 < self.q_weight <= 1.0):
+            raise ValueError(f"q_weight must be in (0, 1] (dimensionless), got {self.q_weight!r}")
+        if not (isinstance(self.q_reset, (int, float)) and 0.0 < self.q_reset <= 3.15):
+            raise ValueError(f"q_reset must be in (0, 3.15] rad, got {self.q_reset!r}")
         if not (isinstance(self.blank_std, (int, float)) and 0.0 <= self.blank_std <= 128.0):
             raise ValueError(f"blank_std must be a number in [0, 128] grey levels, got {self.blank_std!r}")
         if not 0.0 < self.evidence_ioc < 1.0:
@@ -233,6 +243,22 @@ class ControlConfig:
 #: ``ControlConfig.dt``: 0 or a negative value would freeze or invert the acceleration clamp, and a gap of
 #: more than 1 s says nothing about the next 20 ms.
 DT_MIN, DT_MAX = 1e-4, 1.0
+
+
+def blend_q(q_est: np.ndarray | None, q_read: np.ndarray, qd_sent: np.ndarray, dt: float,
+            weight: float, reset: float) -> np.ndarray:
+    """The joint estimate (6,) rad after a reading ``q_read`` (6,) rad: the previous estimate ``q_est``
+    moved by the command sent ``qd_sent`` (6,) rad/s over ``dt`` s, then ``weight`` of the way to the reading
+    (a fixed-gain complementary filter: speedJ makes the arm follow its command). The reading itself when
+    there is no estimate, when ``weight`` is 1, or when it lies more than ``reset`` rad (any joint) from the
+    prediction. For noise of std s on a reading at rest the estimate's std is s * sqrt(w / (2 - w))."""
+    q_read = np.asarray(q_read, float)
+    if q_est is None or weight >= 1.0:
+        return q_read.copy()
+    pred = np.asarray(q_est, float) + np.asarray(qd_sent, float) * dt
+    if float(np.max(np.abs(q_read - pred))) > reset:
+        return q_read.copy()
+    return pred + weight * (q_read - pred)
 
 
 def step_period(dt, cfg: ControlConfig) -> tuple[float, bool]:

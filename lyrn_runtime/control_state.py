@@ -9,7 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from lyrn_runtime.command import Command, Status
-from lyrn_runtime.control import ControlConfig, command, enforce_limits, step_period
+from lyrn_runtime.control import ControlConfig, blend_q, command, enforce_limits, step_period
 from lyrn_runtime.recovery import MotionWindow
 
 
@@ -33,6 +33,13 @@ class ControlState:
         self.evident = 0  # consecutive frames with an evident target (ControlConfig.confirm_frames)
         self.lift_left = 0  # frames of lifting left
         self.hover_left = 0  # frames of no-descent tracking left after the lift
+        self.q_est = None  # (6,) rad joint estimate (ControlConfig.q_weight; None: take the next reading)
+
+    def estimate_q(self, q_read: np.ndarray, qd_sent: np.ndarray, dt: float) -> np.ndarray:
+        """The joints the network reads this frame (``control.blend_q``), kept for the next."""
+        c = self.control
+        self.q_est = blend_q(self.q_est, q_read, qd_sent, dt, c.q_weight, c.q_reset)
+        return self.q_est
 
     def stop(self, reason: str, **kw) -> Command:
         self.reset()

@@ -243,6 +243,7 @@ class Policy:
         if isinstance(checked, Command):
             return checked
         q_ok, rgb = checked
+        q_net = self._state.estimate_q(q_ok, qd_sent, dt)  # q_ok itself unless ControlConfig.q_weight < 1
         blank = self._blank(rgb, dt)
         if blank is not None:  # no inference; a lift in progress ends as on any frame without a target
             blank = self._stall_guard(blank, q_ok, qd_sent, dt)
@@ -251,14 +252,14 @@ class Policy:
         t1 = time.perf_counter()
         try:
             if self.u_source == "network":
-                ioc, V, u = self.infer(rgb, q_ok)
+                ioc, V, u = self.infer(rgb, q_net)
                 V_pert = None
             else:
-                ioc, V, u, V_pert = self._infer_perturbed(rgb, q_ok)
+                ioc, V, u, V_pert = self._infer_perturbed(rgb, q_net)
         except Exception as e:  # never raise inside the loop
             return self._state.stop(f"inference failed: {type(e).__name__}: {e}")
         t2 = time.perf_counter()
-        cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_ok)
+        cmd = self.postprocess(ioc, V, u, dt=dt, V_perturbed=V_pert, q=q_net)
         t3 = time.perf_counter()
         if self.control.stall_frames > 0 or self.control.progress_frames > 0:
             cmd = self._stall_guard(cmd, q_ok, qd_sent, dt)

@@ -1,7 +1,15 @@
 import numpy as np
 import pytest
 
-from lyrn_runtime.control import ControlConfig, clamp_acceleration, clamp_velocity, command, decay, momentum
+from lyrn_runtime.control import (
+    ControlConfig,
+    blend_q,
+    clamp_acceleration,
+    clamp_velocity,
+    command,
+    decay,
+    momentum,
+)
 from lyrn_runtime.kinematics import QD_MAX, QDD_MAX
 
 
@@ -49,6 +57,10 @@ def test_command_no_target_decays_and_stays_bounded():
         dict(k_converged=0),
         dict(decay=1.0),
         dict(qdd_max=-1.0),
+        dict(q_weight=0.0),
+        dict(q_weight=1.5),
+        dict(q_weight=float("nan")),
+        dict(q_reset=0.0),
     ],
 )
 def test_config_validation(kw):
@@ -103,3 +115,34 @@ def test_no_descent_removes_only_the_downward_tcp_velocity():
     slow = ControlConfig()
     out = no_descent(np.full(6, 1.0), q, T_FLANGE_TCP, np.zeros(6), slow, 0.02)
     assert np.all(np.abs(out) <= slow.qdd_max * 0.02 + 1e-12)
+
+
+def test_blend_q_moves_with_the_command_then_towards_the_reading():
+    q0 = np.array([0.1, -1.2, 1.5, -1.9, -1.57, 0.3])
+    qd = np.array([0.5, -0.2, 0.0, 0.1, 0.0, -0.3])
+    read = q0 + qd * 0.02 + np.array([0.01, 0.0, -0.02, 0.0, 0.005, 0.0])
+    assert np.array_equal(blend_q(None, read, qd, 0.02, 0.3, 0.2), read)  # no estimate yet
+    assert np.array_equal(blend_q(q0, read, qd, 0.02, 1.0, 0.2), read)  # weight 1: the reading
+    pred = q0 + qd * 0.02
+    assert np.allclose(blend_q(q0, read, qd, 0.02, 0.3, 0.2), 0.7 * pred + 0.3 * read, atol=1e-15)
+    far = read + np.array([0.0, 0.0, 0.0, 0.25, 0.0, 0.0])
+    assert np.array_equal(blend_q(q0, far, qd, 0.02, 0.3, 0.2), far)  # a jump restarts the estimate
+    # an arm that follows its command exactly: the estimate is the reading, without lag
+    est, q = q0.copy(), q0.copy()
+    for _ in range(200):
+        q = q + qd * 0.02
+        est = blend_q(est, q, qd, 0.02, 0.2, 0.2)
+    assert np.allclose(est, q, atol=1e-12)
+
+
+def test_blend_q_at_rest_has_the_first_order_filters_noise():
+    """Readings at rest with N(0, s) noise: the estimate's std is s * sqrt(w / (2 - w)) (the stationary
+    variance of x_k = (1 - w) x_{k-1} + w n_k)."""
+    rng = np.random.default_rng(0)
+    s, w, q0 = 0.02, 0.2, np.zeros(6)
+    est, out = None, []
+    for _ in range(40000):
+        est = blend_q(est, q0 + rng.normal(0.0, s, 6), np.zeros(6), 0.02, w, 0.2)
+        out.append(est)
+    std = np.array(out[1000:]).std(axis=0)
+    assert np.allclose(std, s * np.sqrt(w / (2 - w)), rtol=0.06)

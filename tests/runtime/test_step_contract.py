@@ -337,3 +337,35 @@ def test_blank_std_is_checked():
     for bad in (-1.0, float("nan"), 200.0, "3"):
         with pytest.raises(ValueError, match="blank_std"):
             ControlConfig(blank_std=bad)
+
+
+class FeedSession(FakeSession):
+    def __init__(self):
+        super().__init__()
+        self.q = []
+
+    def run(self, names, feeds):
+        self.q.append(np.asarray(feeds["q"], float).reshape(6).copy())
+        return super().run(names, feeds)
+
+
+def test_the_network_reads_the_blended_joints_only_when_asked():
+    """``q_weight``: 1 (default) feeds every reading as it is; 0.5 feeds the prediction from the last
+    command halfway to the reading; a stop restarts the estimate from the next reading."""
+    noisy = Q + np.array([0.01, -0.01, 0.0, 0.0, 0.0, 0.0])
+    for w in (1.0, 0.5):
+        pol, _ = fake_policy(eta=0.0, stall_frames=0, progress_frames=0, q_weight=w)
+        pol.session = sess = FeedSession()
+        first = pol.step(FRAME, Q, 0.02)
+        pol.step(FRAME, noisy, 0.02)
+        want = noisy if w == 1.0 else 0.5 * (Q + first.qd * 0.02) + 0.5 * noisy
+        assert np.allclose(sess.q[0], Q, atol=1e-6) and np.allclose(sess.q[1], want, atol=1e-6)
+        assert pol.step(FRAME, np.full(6, np.nan), 0.02).status == Status.STOPPED
+        pol.step(FRAME, noisy, 0.02)
+        assert np.allclose(sess.q[2], noisy, atol=1e-6)  # restarted at the reading
+
+
+def test_q_weight_is_checked():
+    for bad in (0.0, -0.1, 1.01, "0.5"):
+        with pytest.raises(ValueError, match="q_weight"):
+            ControlConfig(q_weight=bad)
