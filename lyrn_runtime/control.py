@@ -245,6 +245,23 @@ class ControlConfig:
 DT_MIN, DT_MAX = 1e-4, 1.0
 
 
+def parse_overrides(items) -> dict:
+    """``["v_settle=1e-3", "k_settle=25"]`` -> ``{"v_settle": 0.001, "k_settle": 25}`` (ints stay ints):
+    ``ControlConfig`` field overrides as the CLIs take them (``--control FIELD=VALUE``, numbers only);
+    ValueError names the item that is not one."""
+    out = {}
+    for item in items:
+        name, sep, value = str(item).partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"--control expects FIELD=VALUE, got {item!r}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise ValueError(f"--control {name}: {value!r} is not a number") from None
+        out[name.strip()] = int(v) if v.is_integer() and "." not in value and "e" not in value.lower() else v
+    return out
+
+
 def blend_q(q_est: np.ndarray | None, q_read: np.ndarray, qd_sent: np.ndarray, dt: float,
             weight: float, reset: float) -> np.ndarray:
     """The joint estimate (6,) rad after a reading ``q_read`` (6,) rad: the previous estimate ``q_est``

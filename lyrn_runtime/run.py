@@ -27,7 +27,7 @@ from contextlib import ExitStack
 import click
 import numpy as np
 
-from lyrn_runtime.control import ControlConfig
+from lyrn_runtime.control import ControlConfig, parse_overrides
 from lyrn_runtime.errors import LyrnError
 from lyrn_runtime.gripper import GripperError, GripperKind, RobotiqConfig, open_robotiq
 from lyrn_runtime.loop import LoopConfig, LoopResult, LoopRunner
@@ -169,6 +169,7 @@ def run_robot(
     robot: str, camera: str, calibration: str, model: str, threads: int = 2,
     max_time: float = LoopConfig.max_time, gripper: str = GripperKind.ROBOTIQ,
     gripper_host: str | None = None, gripper_port: int = RobotiqConfig.port,
+    control: ControlConfig | None = None,
 ) -> dict:
     """One run on the real arm. ``gripper``: ``robotiq`` (activated and closed before the reach, opened
     in the cavity on convergence) or ``none`` (reach only: the run ends at convergence, ``success`` None).
@@ -183,7 +184,7 @@ def run_robot(
     kind = GripperKind(gripper)
     url = parse_url(robot)  # RobotURLError (one line in the CLI) before anything connects
     calib = load_calibration(calibration)
-    policy = load_policy(model, calib=calib, threads=threads, control=None)  # LyRN or PBVS
+    policy = load_policy(model, calib=calib, threads=threads, control=control)  # LyRN or PBVS
     check_crop(policy.meta, calib)
     with ExitStack() as stack:
         # frames at the calibrated size, undistorted by a remap built once (lyrn_runtime/undistort.py):
@@ -259,10 +260,13 @@ def run_robot(
     type=click.IntRange(1, 65535),
     help="TCP port of the Robotiq URCap server.",
 )
+@click.option("--control", "control_kv", multiple=True, metavar="FIELD=VALUE",
+              help="Override a ControlConfig field of the network policy, e.g. --control q_weight=0.1 for an "
+              "arm with noisy joint readings (repeatable; numbers only).")
 @click.pass_context
 def run_cmd(
     ctx, sim, robot, camera, model, precision, mugs, seed, oracle, video, json_path, gui, calibration,
-    threads, max_time, gripper_kind, gripper_host, gripper_port,
+    threads, max_time, gripper_kind, gripper_host, gripper_port, control_kv,
 ):
     """Run the closed loop: reach the mug the policy follows, open the gripper inside it and lift."""
     from click.core import ParameterSource
@@ -277,6 +281,14 @@ def run_cmd(
         raise click.UsageError(f"{', '.join(given)}: for --robot (the simulator has its own gripper)")
     if gripper_kind == GripperKind.NONE and (gripper_host or "--gripper-port" in given):
         raise click.UsageError("--gripper-host and --gripper-port are for --gripper robotiq")
+    control = None
+    if control_kv:
+        if oracle:
+            raise click.UsageError("--control is for the network policy (the oracle keeps its own)")
+        try:
+            control = ControlConfig(**parse_overrides(control_kv))
+        except (TypeError, ValueError) as e:
+            raise click.UsageError(f"--control: {e}") from None
     if precision != "fp32":
         if oracle or not model:
             raise click.UsageError("--precision needs --model (the float file whose variant to run)")
@@ -285,7 +297,7 @@ def run_cmd(
         except PrecisionError as e:
             raise click.UsageError(f"--precision: {e}") from None
     if sim:
-        d = run_sim(model, mugs, seed, oracle, video, gui, calibration, threads, max_time)
+        d = run_sim(model, mugs, seed, oracle, video, gui, calibration, threads, max_time, control=control)
     else:
         missing = [
             n for n, v in (("--camera", camera), ("--calibration", calibration), ("--model", model)) if not v
@@ -295,7 +307,7 @@ def run_cmd(
         if oracle:
             raise click.UsageError("--oracle needs the simulator's ground truth (use --sim)")
         d = run_robot(robot, camera, calibration, model, threads, max_time, gripper_kind, gripper_host,
-                      gripper_port)
+                      gripper_port, control=control)
     click.echo(summary_line(d))
     if json_path:
         atomic_write_text(json_path, json.dumps(d, indent=2, default=float) + "\n")

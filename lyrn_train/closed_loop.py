@@ -16,7 +16,7 @@ import click
 import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
-from lyrn_runtime.control import ControlConfig
+from lyrn_runtime.control import ControlConfig, parse_overrides
 from lyrn_runtime.model_meta import content_sha256
 from lyrn_runtime.precision import PRECISIONS, PrecisionError
 from lyrn_runtime.precision import variant as precision_variant
@@ -289,18 +289,11 @@ def _output(results, identity, model, limit, run, t0, n_total, control=None) -> 
 
 
 def parse_control_overrides(items) -> dict:
-    """``["v_settle=1e-3", "k_settle=25"]`` -> ``{"v_settle": 0.001, "k_settle": 25}`` (ints stay ints)."""
-    out = {}
-    for item in items:
-        name, sep, value = str(item).partition("=")
-        if not sep or not name.strip():
-            raise click.UsageError(f"--control expects FIELD=VALUE, got {item!r}")
-        try:
-            v = float(value)
-        except ValueError:
-            raise click.UsageError(f"--control {name}: {value!r} is not a number") from None
-        out[name.strip()] = int(v) if v.is_integer() and "." not in value and "e" not in value.lower() else v
-    return out
+    """``control.parse_overrides`` with its error as a usage error."""
+    try:
+        return parse_overrides(items)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
 
 
 @click.command("closed-loop")

@@ -285,3 +285,28 @@ def test_real_frames_are_opened_at_the_calibrated_size_and_undistorted(rig, arm)
     calib = load(DEFAULT_PATH)
     assert (kw["width"], kw["height"]) == tuple(calib.image_size)
     assert isinstance(kw["undistort"], Undistorter)
+
+
+def test_control_overrides_reach_the_policy(rig, monkeypatch):
+    """``lyrn run --control FIELD=VALUE`` builds the policy with those ControlConfig fields; a bad field or
+    value is a usage error before anything connects, and the oracle takes none."""
+    seen = []
+
+    def load(*a, **k):
+        seen.append(k.get("control"))
+        return Policy()
+
+    monkeypatch.setattr("lyrn_runtime.policy.Policy.load", staticmethod(load))
+    r = _invoke([*rig, "--gripper", "none", "--control", "q_weight=0.1", "--control", "blank_std=0"])
+    assert r.exit_code == 0, r.output
+    assert seen[-1].q_weight == 0.1 and seen[-1].blank_std == 0.0 and seen[-1].k_settle == 25
+    r = _invoke([*rig, "--gripper", "none"])
+    assert r.exit_code == 0 and seen[-1] is None  # no override: the model's defaults
+    for bad, message in (("q_weight=2", "q_weight must be in (0, 1]"), ("nofield=1", "nofield"),
+                         ("q_weight", "FIELD=VALUE")):
+        n = len(seen)
+        r = _invoke([*rig, "--gripper", "none", "--control", bad])
+        assert r.exit_code == 2 and "--control" in r.output and message in r.output, r.output
+        assert len(seen) == n  # refused before the policy is built
+    r = _invoke(["run", "--sim", "--oracle", "--control", "q_weight=0.1"])
+    assert r.exit_code == 2 and "--control is for the network policy" in r.output
