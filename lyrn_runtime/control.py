@@ -138,8 +138,8 @@ class ControlConfig:
     # levels of 255) is below blank_std (a lens cap, a dead or saturated camera) is no target, without
     # inference. What the network makes of one is chance: an IoC tower fine-tuned with hollow tubes among
     # the look-alikes kept cells on every black frame (`lyrn evaluate frames`: black 0 % no_target),
-    # edge-tower5 on none. The dimmest simulated crops (the `light` shift, first frames of 20
-    # trajectories) have a deviation of 7.4 levels, the default scenes 17.0. 0: off.
+    # edge-tower5 on none. The dimmest simulated crops (the dev `light` stream, the first second of 20
+    # reaches: benchmarks/blank_spread.py) keep 6.5 levels, every other dev stream 13.9 or more. 0: off.
     blank_std: float = 3.0  # grey levels
     # Joint readings blended with the commanded motion before the network reads them (``blend_q``): each
     # frame the estimate moves by the last command times dt, then q_weight of the way to the reading. 1 takes

@@ -153,10 +153,9 @@ class PbvsPolicy(Policy):
         if isinstance(checked, Command):
             return checked
         q_ok, rgb = checked
-        blank = self._blank(rgb, dt)
-        if blank is not None:  # as in Policy._step: no inference, a lift in progress ends
-            blank = self._stall_guard(blank, q_ok, qd_sent, dt)
-            blank.timings.update(preprocess=time.perf_counter() - t0)
+        q_net = self._state.estimate_q(q_ok, qd_sent, dt)  # the joints the control law reads (q_weight)
+        blank = self._blank_step(rgb, q_ok, qd_sent, dt, t0)
+        if blank is not None:
             return blank
         t1 = time.perf_counter()
         try:
@@ -175,7 +174,7 @@ class PbvsPolicy(Policy):
         if not poses:
             cmd = self._state.advance(None, None, dt, why_none="no mug pose estimated")
         else:
-            real = [clf_control(q_ok, mug_goal(T, self.mug), tcp=self.T_flange_tcp, cfg=self.clf)
+            real = [clf_control(q_net, mug_goal(T, self.mug), tcp=self.T_flange_tcp, cfg=self.clf)
                     for _, T in poses]
             Vs = np.array([v for v, _ in real])
             k = int(np.argmin(Vs))

@@ -238,16 +238,25 @@ class Policy:
         return self._state.advance(None, None, dt, why_none=f"blank frame: grey-level deviation {spread:.2f} "
                                                              f"< {lo:g}, no image to act on")
 
+    def _blank_step(self, rgb: np.ndarray, q: np.ndarray, qd_sent: np.ndarray, dt: float,
+                    t0: float) -> Command | None:
+        """The whole step of a blank frame (``_blank``): no inference, and a lift in progress ends as on any
+        frame without a target; None when the frame has content. Shared by every policy built on this one."""
+        cmd = self._blank(rgb, dt)
+        if cmd is None:
+            return None
+        cmd = self._stall_guard(cmd, q, qd_sent, dt)
+        cmd.timings.update(preprocess=time.perf_counter() - t0)
+        return cmd
+
     def _step(self, image_bgr, q, dt: float, qd_sent: np.ndarray, t0: float) -> Command:
         checked = self._checked_input(image_bgr, q)
         if isinstance(checked, Command):
             return checked
         q_ok, rgb = checked
         q_net = self._state.estimate_q(q_ok, qd_sent, dt)  # q_ok itself unless ControlConfig.q_weight < 1
-        blank = self._blank(rgb, dt)
-        if blank is not None:  # no inference; a lift in progress ends as on any frame without a target
-            blank = self._stall_guard(blank, q_ok, qd_sent, dt)
-            blank.timings.update(preprocess=time.perf_counter() - t0)
+        blank = self._blank_step(rgb, q_ok, qd_sent, dt, t0)
+        if blank is not None:
             return blank
         t1 = time.perf_counter()
         try:
