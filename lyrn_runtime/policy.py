@@ -91,6 +91,10 @@ def open_model(path: str | Path, threads: int, providers: Sequence[str], ort_opt
     return sess, meta
 
 
+#: how the reason of a blank frame's ``no_target`` command begins (``ControlConfig.blank_std``)
+BLANK_REASON = "blank frame"
+
+
 class Policy:
     """The LyRN edge policy. Build with ``Policy.load(path)``; ``Policy(meta)`` (no session) gives the
     post-processing path only (``postprocess``), for tests and offline analysis."""
@@ -235,8 +239,8 @@ class Policy:
         spread = float(rgb[::4, ::4].std())
         if spread >= lo:
             return None
-        return self._state.advance(None, None, dt, why_none=f"blank frame: grey-level deviation {spread:.2f} "
-                                                             f"< {lo:g}, no image to act on")
+        return self._state.advance(None, None, dt, why_none=f"{BLANK_REASON}: grey-level deviation "
+                                                             f"{spread:.2f} < {lo:g}, no image to act on")
 
     def _blank_step(self, rgb: np.ndarray, q: np.ndarray, qd_sent: np.ndarray, dt: float,
                     t0: float) -> Command | None:

@@ -21,7 +21,7 @@ import numpy as np
 
 from lyrn_runtime.atomic import atomic_write_text
 from lyrn_runtime.control import ControlConfig
-from lyrn_runtime.policy import Policy, Status
+from lyrn_runtime.policy import BLANK_REASON, Policy, Status
 from lyrn_train.sampling import PURPOSE_FAULTS, scene_seed
 
 KINDS = ("noise", "black", "mugless", "lookalikes")
@@ -78,7 +78,7 @@ def check_frames(model: str, streams: int = 20, steps: int = 25, control: Contro
                         frame = scene.camera.render(scale)
                     cmd = policy.step(frame, q)
                     no_target += cmd.status == Status.NO_TARGET
-                    blank += cmd.reason.startswith("blank frame")
+                    blank += cmd.reason.startswith(BLANK_REASON)
                     fast |= float(np.max(np.abs(cmd.qd))) > MOVE_SPEED
                     total += 1
                 moved += fast
