@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: venv test lint demo tour eval bench clean
 
-$(STAMP): pyproject.toml lyrn_runtime/_ap.c lyrn_train/_rollout.c
+$(STAMP): pyproject.toml lyrn_runtime/_ap.c lyrn_runtime/_area.c lyrn_train/_rollout.c
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned to the CPU wheel, so no extra resolves it to a CUDA build

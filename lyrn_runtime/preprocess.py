@@ -4,14 +4,29 @@ Pipeline: full camera frame (BGR, any render scale) -> crop the workspace region
 network input (``cv2.INTER_AREA``) -> RGB uint8 ``(S_in, S_in, 3)``. ``to_network_input`` then makes
 the float tensor the ONNX graph takes (``(B, 3, S_in, S_in)`` RGB in [0, 1]); ImageNet mean/std
 normalisation is baked into the graph.
+
+A crop that is an integer multiple of the input size in both directions (the 768 px crop of the 1280 x 768
+camera: 6 x 128) is shrunk by ``lyrn_runtime._area`` when that optional C module is built: the same
+bytes as ``cv2.resize(INTER_AREA)`` + ``cv2.cvtColor(BGR2RGB)`` (tested against both for every factor
+pair up to 8 x 8), because OpenCV's own loop for factors other than 2 x 2 is its generic per-pixel one.
+``AREA_BACKEND`` says which is in use; any other crop goes through OpenCV.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+
+try:  # the optional integer-factor area resize (lyrn_runtime/_area.c)
+    from lyrn_runtime import _area as _area_c
+except ImportError:  # not built (no C compiler at install time): OpenCV for every crop
+    _area_c = None
+
+#: ``"c"`` when integer-factor crops are shrunk by ``lyrn_runtime._area``, else ``"opencv"``.
+AREA_BACKEND = "c" if _area_c is not None else "opencv"
 
 #: ``lyrn.resize`` values the runtime implements: ``INTER_AREA`` when shrinking (``INTER_LINEAR`` when a
 #: frame is smaller than the network input), as ``preprocess`` does.
@@ -67,12 +82,40 @@ def check_frame(image_bgr: np.ndarray) -> str | None:
     return None
 
 
+@lru_cache(maxsize=16)
+def area_lut(kx: int, ky: int) -> bytes:
+    """OpenCV's INTER_AREA rounding of a ``kx`` x ``ky`` block's sum (0 .. 255 kx ky) to its uint8 mean:
+    half up in integers for 2 x 2 (its vector path), else the float32 product with 1 / (kx ky) rounded
+    to nearest even (its generic path)."""
+    n = kx * ky
+    s = np.arange(255 * n + 1)
+    if (kx, ky) == (2, 2):
+        mean = (s + 2) // 4
+    else:
+        mean = np.rint(s.astype(np.float32) * np.float32(1.0 / n))
+    return np.clip(mean, 0, 255).astype(np.uint8).tobytes()
+
+
+def _area_factors(w: int, h: int, size: int) -> tuple[int, int] | None:
+    """``(kx, ky)`` when a ``w`` x ``h`` crop shrinks to ``size`` by integer factors the C loop takes."""
+    if _area_c is None or w % size or h % size:
+        return None
+    kx, ky = w // size, h // size
+    return (kx, ky) if 1 <= kx <= 16 and 1 <= ky <= 16 else None
+
+
 def preprocess(image_bgr: np.ndarray, cr: CropResize) -> np.ndarray:
     """Full frame (H, W, 3) uint8 BGR -> network image (S_in, S_in, 3) uint8 RGB."""
     reason = check_frame(image_bgr)
     if reason:
         raise ValueError(reason)
-    x0, y0, w, h = cr.crop_at_scale(image_bgr.shape[1], image_bgr.shape[0])
+    H, W = image_bgr.shape[:2]
+    x0, y0, w, h = cr.crop_at_scale(W, H)
+    k = _area_factors(w, h, cr.input_size)
+    if k is not None and image_bgr.flags.c_contiguous:
+        out = np.empty((cr.input_size, cr.input_size, 3), np.uint8)
+        _area_c.area_rgb(image_bgr, out, H, W, cr.input_size, x0, y0, k[0], k[1], area_lut(*k))
+        return out
     roi = image_bgr[y0 : y0 + h, x0 : x0 + w]
     interp = cv2.INTER_AREA if w >= cr.input_size else cv2.INTER_LINEAR
     out = cv2.resize(roi, (cr.input_size, cr.input_size), interpolation=interp)
