@@ -7,8 +7,8 @@ normalisation is baked into the graph.
 
 A crop that is an integer multiple of the input size in both directions (the 768 px crop of the 1280 x 768
 camera: 6 x 128) is shrunk by ``lyrn_runtime._area`` when that optional C module is built: the same
-bytes as ``cv2.resize(INTER_AREA)`` + ``cv2.cvtColor(BGR2RGB)`` (tested against both for every factor
-pair up to 8 x 8), because OpenCV's own loop for factors other than 2 x 2 is its generic per-pixel one.
+bytes as ``cv2.resize(INTER_AREA)`` + ``cv2.cvtColor(BGR2RGB)`` (tested against both; the rounding for
+every factor pair up to 8 x 8), because OpenCV's own loop for factors other than 2 x 2 is its generic per-pixel one.
 ``AREA_BACKEND`` says which is in use; any other crop goes through OpenCV.
 """
 
@@ -112,7 +112,7 @@ def preprocess(image_bgr: np.ndarray, cr: CropResize) -> np.ndarray:
     H, W = image_bgr.shape[:2]
     x0, y0, w, h = cr.crop_at_scale(W, H)
     k = _area_factors(w, h, cr.input_size)
-    if k is not None and image_bgr.flags.c_contiguous:
+    if k is not None and image_bgr.flags.c_contiguous and x0 + w <= W and y0 + h <= H:
         out = np.empty((cr.input_size, cr.input_size, 3), np.uint8)
         _area_c.area_rgb(image_bgr, out, H, W, cr.input_size, x0, y0, k[0], k[1], area_lut(*k))
         return out
