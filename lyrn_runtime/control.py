@@ -144,7 +144,9 @@ class ControlConfig:
     # Joint readings blended with the commanded motion before the network reads them (``blend_q``): each
     # frame the estimate moves by the last command times dt, then q_weight of the way to the reading. 1 takes
     # every reading as it is (a UR5's encoders); below 1 suits an arm whose joint readings are noisy (the
-    # `joint-noise` shift: 0.02 rad per joint). The blocked-motion tests keep the raw readings.
+    # `joint-noise` shift: 0.02 rad per joint: 82.5 -> 97.5 % at 0.1). Without noise 0.1 gains 12 and
+    # loses 12 of the suite's trajectories, 5 of them in `packed` (paired on one machine,
+    # docs/experiments.md), so 1 is the default. The blocked-motion tests keep the raw readings.
     q_weight: float = 1.0  # dimensionless in (0, 1]
     q_reset: float = 0.2  # rad: a reading this far from the prediction (any joint) restarts the estimate
     progress_frames: int = 50  # frames (0: off)
