@@ -8,7 +8,8 @@ normalisation is baked into the graph.
 A crop that is an integer multiple of the input size in both directions (the 768 px crop of the 1280 x 768
 camera: 6 x 128) is shrunk by ``lyrn_runtime._area`` when that optional C module is built: the same
 bytes as ``cv2.resize(INTER_AREA)`` + ``cv2.cvtColor(BGR2RGB)`` (tested against both; the rounding for
-every factor pair up to 8 x 8), because OpenCV's own loop for factors other than 2 x 2 is its generic per-pixel one.
+every factor pair up to 8 x 8), because OpenCV's own loop for factors other than 2 x 2 is its generic
+per-pixel one.
 ``AREA_BACKEND`` says which is in use; any other crop goes through OpenCV.
 """
 
