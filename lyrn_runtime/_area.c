@@ -4,8 +4,9 @@
  * each kx x ky block. OpenCV takes its generic per-pixel path for every factor but 2 x 2 (0.5-0.7 ms for
  * the 768 x 768 crop of the 1280 x 768 camera on two cores); this loop sums the rows of a block into a
  * uint16 row (contiguous, vectorised by the compiler), then the columns, and maps each block sum through
- * a lookup table that holds OpenCV's rounding of sum / (kx * ky) (built and checked against cv2.resize
- * by lyrn_runtime.preprocess). The output is the same bytes as cv2.resize + cv2.cvtColor(BGR2RGB).
+ * a lookup table that holds OpenCV's rounding of sum / (kx * ky) (built by lyrn_runtime.preprocess.area_lut,
+ * checked against cv2.resize by tests/runtime/test_area_resize.py). The output is the same bytes as
+ * cv2.resize + cv2.cvtColor(BGR2RGB).
  *
  * area_rgb(frame, out, H, W, S, x0, y0, kx, ky, lut) -> None
  *   frame: C-contiguous (H, W, 3) uint8 BGR, read only (the buffer's length is checked against H * W * 3).
@@ -94,7 +95,8 @@ done:
 
 static PyMethodDef methods[] = {
     {"area_rgb", area_rgb, METH_VARARGS,
-     "area_rgb(frame, out, H, W, S, x0, y0, kx, ky, lut): the integer-factor area resize of a crop, BGR -> RGB."},
+     "area_rgb(frame, out, H, W, S, x0, y0, kx, ky, lut): the integer-factor area resize of a crop, "
+     "BGR -> RGB."},
     {NULL, NULL, 0, NULL},
 };
 
