@@ -16,7 +16,6 @@ import json
 import time
 
 import click
-import cv2
 import numpy as np
 
 from calibration.io import atomic_write_bytes
@@ -24,10 +23,8 @@ from lyrn_runtime import preprocess as P
 
 
 def opencv_rgb(frame: np.ndarray, cr: P.CropResize) -> np.ndarray:
-    """What ``preprocess`` computes without the C loop: OpenCV's INTER_AREA, then BGR -> RGB."""
-    x0, y0, w, h = cr.crop_at_scale(frame.shape[1], frame.shape[0])
-    out = cv2.resize(frame[y0 : y0 + h, x0 : x0 + w], (cr.input_size,) * 2, interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+    """What ``preprocess`` computes without the C loop (``shrink_opencv``), from the crop on."""
+    return P.shrink_opencv(frame, cr.crop_at_scale(frame.shape[1], frame.shape[0]), cr.input_size)
 
 
 def interleaved(fns: dict, frames: list, calls: int, block: int, seed: int = 0) -> dict:

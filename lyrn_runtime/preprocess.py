@@ -117,9 +117,16 @@ def preprocess(image_bgr: np.ndarray, cr: CropResize) -> np.ndarray:
         out = np.empty((cr.input_size, cr.input_size, 3), np.uint8)
         _area_c.area_rgb(image_bgr, out, H, W, cr.input_size, x0, y0, k[0], k[1], area_lut(*k))
         return out
-    roi = image_bgr[y0 : y0 + h, x0 : x0 + w]
-    interp = cv2.INTER_AREA if w >= cr.input_size else cv2.INTER_LINEAR
-    out = cv2.resize(roi, (cr.input_size, cr.input_size), interpolation=interp)
+    return shrink_opencv(image_bgr, (x0, y0, w, h), cr.input_size)
+
+
+def shrink_opencv(image_bgr: np.ndarray, crop: tuple, size: int) -> np.ndarray:
+    """The crop ``(x0, y0, w, h)`` px of a frame (H, W, 3) uint8 BGR -> (size, size, 3) uint8 RGB by OpenCV:
+    ``INTER_AREA`` when shrinking, ``INTER_LINEAR`` when the crop is narrower than ``size``. What
+    ``preprocess`` does where the C loop does not apply."""
+    x0, y0, w, h = crop
+    interp = cv2.INTER_AREA if w >= size else cv2.INTER_LINEAR
+    out = cv2.resize(image_bgr[y0 : y0 + h, x0 : x0 + w], (size, size), interpolation=interp)
     return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
 
 
