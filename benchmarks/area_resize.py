@@ -76,7 +76,8 @@ def main(calls, block, json_path):
     r = interleaved({"c": lambda f: P.preprocess(f, cr), "opencv": lambda f: opencv_rgb(f, cr)},
                     frames, calls, block)
     out = {"crop": list(cr.crop), "full_size": list(cr.full_size), "input_size": cr.input_size,
-           "factors": list(P._area_factors(768, 768, 128)), "calls": calls, "block": block}
+           "factors": list(P._area_factors(cr.crop[2], cr.crop[3], cr.input_size)), "calls": calls,
+           "block": block}
     for k, ts in r["times"].items():
         ms = 1e3 * np.asarray(ts)
         out[k] = {"p50_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}

@@ -21,7 +21,6 @@
 
 #include <stdint.h>
 #include <stdlib.h>
-#include <string.h>
 
 static void
 area_loop(const uint8_t *frame, Py_ssize_t row_bytes, uint8_t *out, Py_ssize_t S, Py_ssize_t x0,
