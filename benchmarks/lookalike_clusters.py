@@ -59,10 +59,13 @@ def _pct(rows: list[dict], key: str) -> str:
 @click.option("--trajectories", type=click.IntRange(1), default=40, show_default=True)
 @click.option("--seconds", type=click.FloatRange(0.1), default=2.0, show_default=True)
 @click.option("--every", type=click.IntRange(1), default=5, show_default=True, help="frames between samples")
+@click.option("--control", "control_kv", multiple=True, metavar="FIELD=VALUE",
+              help="Override a ControlConfig field as in 'lyrn evaluate', e.g. --control ioc_power=2.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None)
-def main(model, protocol, trajectories, seconds, every, json_path):
+def main(model, protocol, trajectories, seconds, every, control_kv, json_path):
     cfg = get_shift("lookalikes").protocol(cl.PROTOCOLS[protocol])
-    ev = cl.Evaluator(model, False, cfg)
+    control = cl.parse_control_overrides(control_kv)
+    ev = cl.Evaluator(model, False, cfg, control=control or None)
     cr, meta = ev.policy.crop_resize, ev.policy.meta
     cell_px = meta.input_size / meta.grid
     rows: list[dict] = []
@@ -105,7 +108,7 @@ def main(model, protocol, trajectories, seconds, every, json_path):
                    f"{np.median([r['ioc_mean'] for r in g]):.3f}")
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        doc = {"model": model, "protocol": protocol, "rows": rows}
+        doc = {"model": model, "protocol": protocol, "control_overrides": control, "rows": rows}
         atomic_write_bytes(json_path, json.dumps(doc).encode())
         click.echo(f"wrote {json_path}")
 

@@ -76,6 +76,14 @@ class ControlConfig:
     switch_ratio: float = 0.5  # dimensionless
     switch_margin: float = 0.002  # V units
     track_radius: float = 1.5  # grid cells
+    # Confidence in the choice: ioc_power > 0 ranks the clusters by V / (mean IoC)**ioc_power instead of
+    # V (``selection.confidence_rank``; the hysteresis above compares the same values), so that a nearer
+    # object the network is less sure of does not win over a mug it is sure of. Chosen on dev
+    # --shift lookalikes (edge-tower5): 87.5 % at 0, 90.0 % at 2, 86.2 % at 4. On the reported streams
+    # (paired, one machine) 2 gains look-alikes (76.2 -> 80.0 %, +7 / -4) and loses packed mugs (96.2 ->
+    # 90.0 %, +0 / -5) and 2 of the first 80 table3 trajectories, so 0 (the paper's min-V rule) is the
+    # default; 2 suits scenes with mug-like objects and mugs that stand apart.
+    ioc_power: float = 0.0  # dimensionless
     # Position-aware clustering: > 0 appends cluster_position_weight * (row, col) to each kept cell's
     # (V, u) before affinity propagation (V/u units per grid cell). 0 is the paper's 7-vector (default).
     cluster_position_weight: float = 0.0
@@ -191,6 +199,8 @@ class ControlConfig:
                 f"need 0 <= switch_ratio <= 10 and 0 <= switch_margin <= 1 (V units), got "
                 f"{self.switch_ratio}, {self.switch_margin}"
             )
+        if not 0.0 <= self.ioc_power <= 10.0:
+            raise ValueError(f"ioc_power must be in [0, 10] (dimensionless), got {self.ioc_power}")
         if not 0.0 <= self.cluster_position_weight <= 10.0:
             raise ValueError(
                 f"cluster_position_weight must be in [0, 10] (V/u units per grid cell), got "

@@ -350,10 +350,11 @@ class Policy:
             return self._state.stop("network output contains NaN or inf")
         sel = select_target(ioc, V, u, self.ioc_threshold,
                             position_weight=self.control.cluster_position_weight,
-                            preference_scale=self.control.cluster_preference_scale, keep=keep)
+                            preference_scale=self.control.cluster_preference_scale, keep=keep,
+                            ioc_power=self.control.ioc_power)
         c = self.control
         if sel.chosen is not None and c.hysteresis:
-            k = keep_target(sel.cluster_V, sel.centroids, self._state.target, c.track_radius,
+            k = keep_target(sel.rank, sel.centroids, self._state.target, c.track_radius,
                             c.switch_ratio, c.switch_margin)
             sel = replace(sel, chosen=k)
         if sel.chosen is not None:

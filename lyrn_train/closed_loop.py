@@ -289,11 +289,17 @@ def _output(results, identity, model, limit, run, t0, n_total, control=None) -> 
 
 
 def parse_control_overrides(items) -> dict:
-    """``control.parse_overrides`` with its error as a usage error."""
+    """``control.parse_overrides``, checked against ``ControlConfig``'s names and ranges; either error as a
+    usage error, before any simulator or worker starts."""
     try:
-        return parse_overrides(items)
+        control = parse_overrides(items)
     except ValueError as e:
         raise click.UsageError(str(e)) from None
+    try:
+        ControlConfig(**control)
+    except (TypeError, ValueError) as e:
+        raise click.UsageError(f"--control: {e}") from None
+    return control
 
 
 @click.command("closed-loop")

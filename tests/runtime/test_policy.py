@@ -4,6 +4,7 @@ from _onnx_graphs import GRID, grid_with_targets, make_meta
 
 from lyrn_runtime.control import ControlConfig
 from lyrn_runtime.policy import REQUIRED_KEYS, ModelMeta, Policy, PolicyLoadError, keep_target, select_target
+from lyrn_runtime.selection import confidence_rank
 
 # 0.25 scale of the 1280x768 camera; textured, since a blank frame is no target (ControlConfig.blank_std)
 FRAME = np.random.default_rng(0).integers(0, 256, (192, 320, 3), dtype=np.uint8)
@@ -135,6 +136,44 @@ def test_policy_hysteresis_keeps_the_followed_mug_until_the_other_is_clearly_bet
     assert hyst.postprocess(*f2).qd[1] < 0  # reset forgets the target
     with pytest.raises(ValueError, match="switch_ratio"):
         ControlConfig(switch_ratio=-1)
+
+
+def test_confidence_rank_against_the_quotient_and_its_sign_rule():
+    V, ioc = np.array([0.2, 0.05, 0.0, -0.004]), np.array([0.9, 0.75, 0.6, 0.8])
+    assert np.array_equal(confidence_rank(V, ioc, 0.0), V)
+    r = confidence_rank(V, ioc, 2.0)
+    np.testing.assert_allclose(r[:3], V[:3] / ioc[:3] ** 2)  # V >= 0: the quotient
+    # V < 0: raised by the same amount a positive V of that size is, so less confidence never ranks lower
+    np.testing.assert_allclose(r[3] - V[3], confidence_rank(-V[3:], ioc[3:], 2.0)[0] - (-V[3]))
+    assert r[3] > V[3]
+    assert np.all(confidence_rank(V, np.ones(4), 3.0) == V)  # certain clusters keep their V
+
+
+def test_ioc_power_chooses_the_confident_cluster_over_the_nearer_one():
+    """Two clusters: A nearer (V 0.08) at IoC 0.8, B farther (V 0.10) at IoC 0.95. The paper's min-V rule
+    follows A; with ioc_power 2 (0.08 / 0.64 = 0.125 > 0.10 / 0.9025 = 0.111) the policy follows B, and
+    the hysteresis keeps it on B while the ranks stay apart."""
+    A, B = [(0, 0), (0, 1), (1, 0)], [(3, 3), (3, 2), (2, 3)]
+    ioc, V, u = grid_with_targets([(A, 0.08, U_A), (B, 0.10, U_B)])
+    ioc[0, 0], ioc[0, 1], ioc[1, 0] = 0.8, 0.75, 0.85
+    for r, c in B:
+        ioc[r, c] = 0.95
+    paper = select_target(ioc, V, u, 0.6)
+    sure = select_target(ioc, V, u, 0.6, ioc_power=2.0)
+    a = paper.chosen
+    assert np.allclose(paper.cluster_u[a], U_A) and np.allclose(sure.cluster_u[sure.chosen], U_B)
+    np.testing.assert_allclose(sure.cluster_ioc[a], 0.8)  # mean IoC of A's three cells
+    np.testing.assert_allclose(sure.cluster_ioc[1 - a], 0.95)
+    np.testing.assert_allclose(sure.rank, sure.cluster_V / sure.cluster_ioc ** 2)
+    np.testing.assert_array_equal(paper.rank, paper.cluster_V)
+    base = dict(eta=0.0, gain=1.0, qdd_max=np.full(6, 1000.0))
+    for power, sign in ((0.0, "A"), (2.0, "B")):
+        pol = Policy(make_meta(grid=GRID), control=ControlConfig(**base, ioc_power=power))
+        followed = ["A" if pol.postprocess(ioc, V, u).qd[0] > 0 else "B" for _ in range(3)]
+        assert followed == [sign] * 3
+        assert pol.postprocess(ioc, V, u).clf == pytest.approx(0.08 if sign == "A" else 0.10)  # V, not rank
+    with pytest.raises(ValueError, match="ioc_power"):
+        ControlConfig(ioc_power=-1)
 
 
 def test_postprocess_momentum_and_statuses():
