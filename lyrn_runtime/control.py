@@ -79,7 +79,7 @@ class ControlConfig:
     # Confidence in the choice: ioc_power > 0 ranks the clusters by V / (mean IoC)**ioc_power instead of
     # V (``selection.confidence_rank``; the hysteresis above compares the same values), so that a nearer
     # object the network is less sure of does not win over a mug it is sure of. Chosen on dev
-    # --shift lookalikes (edge-tower5): 87.5 % at 0, 90.0 % at 2, 86.2 % at 4. On the reported streams
+    # --shift lookalikes (edge-tower5): 87.5 % at 0 and 1, 90.0 % at 2, 86.2 % at 4. On the reported streams
     # (paired, one machine) 2 gains look-alikes (76.2 -> 80.0 %, +7 / -4) and loses packed mugs (96.2 ->
     # 90.0 %, +0 / -5) and 2 of the first 80 table3 trajectories, so 0 (the paper's min-V rule) is the
     # default; 2 suits scenes with mug-like objects and mugs that stand apart.
