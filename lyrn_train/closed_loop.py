@@ -377,13 +377,8 @@ def closed_loop_cmd(model, oracle, protocol, workers, executor, address, limit, 
             raise click.UsageError(f"--shift: {e}") from None
     if limit is not None and limit < 1:
         raise click.UsageError("--limit must be >= 1")
-    control = parse_control_overrides(control_kv)
-    if v_converged is not None:
-        control["v_converged"] = v_converged
-    try:
-        ControlConfig(**control)  # validate names and ranges before any worker starts
-    except (TypeError, ValueError) as e:
-        raise click.UsageError(f"--control: {e}") from None
+    shorthand = () if v_converged is None else (f"v_converged={float(v_converged)!r}",)
+    control = parse_control_overrides((*control_kv, *shorthand))  # checked before any worker starts
     reuse = _resume_from(json_path, model, oracle, cfg, u_source, control, limit) if resume else None
 
     def save(out):  # after every trajectory: an interrupted run keeps what it measured
